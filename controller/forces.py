@@ -1,0 +1,50 @@
+"""Force conventions, Eq. 1-2 (sensor to base frame) and Eq. 3 (human-caused rates).
+
+Convention used everywhere in this project: tau is the force the trocar exerts on the
+tool, in mN, as the sensor on the tool holder reads it. When the tool axis sits off the
+trocar centre, the trocar pushes the tool back toward its centre. With this sign,
+the paper's update law (Eq. 21-23) as printed is gradient *descent* on
+g = |tau|^2 / 2, and Eq. 3 and Eq. 27 act in the directions the paper describes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def sensor_rotation(theta_rad: np.ndarray) -> np.ndarray:
+    """R(theta1, theta2) of Eq. 2 (R = Ry(theta1) Rx(theta2)); tau_abc = R tau_xyz."""
+    c1, s1 = np.cos(theta_rad[0]), np.sin(theta_rad[0])
+    c2, s2 = np.cos(theta_rad[1]), np.sin(theta_rad[1])
+    return np.array([
+        [c1, s1 * s2, s1 * c2],
+        [0.0, c2, -s2],
+        [-s1, s2 * c1, c1 * c2],
+    ])
+
+
+def sensor_to_base(tau_abc_mN: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
+    """Eq. 1: tau_xyz = R^-1 tau_abc (R is a rotation, so R^-1 = R^T)."""
+    return sensor_rotation(theta_rad).T @ tau_abc_mN
+
+
+def base_to_sensor(tau_xyz_mN: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
+    """Inverse of Eq. 1, used by the twin's sensor model."""
+    return sensor_rotation(theta_rad) @ tau_xyz_mN
+
+
+def human_caused_rates(tau_xyz_mN: np.ndarray, thetadot_max_rad_s: float) -> np.ndarray:
+    """Eq. 3: angular rates (rad/s) toward the lateral force, at most thetadot_max.
+
+    Rotating theta1 positive moves the part of the tool below the RCM point toward +x,
+    so sign(tau_x) moves the tool at the trocar toward the trocar centre (for a trocar
+    below the RCM point, as in the paper's set-up).
+    """
+    tx, ty, tz = tau_xyz_mN
+    norm = float(np.sqrt(tx * tx + ty * ty + tz * tz))
+    if norm == 0.0:
+        return np.zeros(2)
+    return np.array([
+        np.sign(tx) * thetadot_max_rad_s * np.sqrt(tx * tx + tz * tz) / norm,
+        np.sign(ty) * thetadot_max_rad_s * np.sqrt(ty * ty + tz * tz) / norm,
+    ])

@@ -1,0 +1,223 @@
+"""HPSM kinematics: tool axis, RCM angles and the 5x5 RCM Jacobian.
+
+Frames and units
+----------------
+Base frame: x, y horizontal, z up, origin at the lower gimbal A at home. Everything
+here is in millimetres and radians; the URDF is in metres (as the format asks) and
+the conversion happens only inside this module.
+
+Joint vector q = [q1, q2, q3, q4, q5] in mm (DESIGN.md section 3, an assumption):
+lower gimbal A = (q1, q2, 0), upper gimbal B = (q3, q4, h), tool axis
+t = (A - B) / |A - B| (pointing down, into the eye), insertion q5 slides the tool
+along t, tip = A + (d0 + q5) t.
+
+RCM angles: theta1 = atan((q1 - q3) / h), theta2 = atan((q2 - q4) / h).
+
+The 5x5 Jacobian J(a, q) maps qdot (mm/s) to
+[velocity of the tool's material point at depth a below A on the axis (mm/s, 3);
+theta1dot, theta2dot (rad/s)]. Pinocchio holds the serial-equivalent chain loaded
+from the URDF; the map between its coordinates and q is analytic.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import pinocchio as pin
+
+MM_PER_M = 1000.0
+
+
+class RobotKinematics(Protocol):
+    """What the controller, the twin and the scene need from a robot model."""
+
+    joint_lower_mm: np.ndarray
+    joint_upper_mm: np.ndarray
+
+    def angles(self, q_mm: np.ndarray) -> np.ndarray:
+        """RCM angles [theta1, theta2] in rad."""
+        ...
+
+    def tool_axis(self, q_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(lower gimbal A in mm, unit tool axis t pointing into the eye), base frame."""
+        ...
+
+    def jacobian(self, q_mm: np.ndarray, rcm_depth_mm: float) -> np.ndarray:
+        """5x5 RCM Jacobian at the axis point rcm_depth_mm below A."""
+        ...
+
+    def axis_rates(self, q_mm: np.ndarray,
+                   qdot_mm_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(velocity of A in mm/s, rate of change of the unit axis t in 1/s)."""
+        ...
+
+    def urdf_configuration(self, q_mm: np.ndarray) -> np.ndarray:
+        """Actuated-joint values in URDF order (metres, radians) for display."""
+        ...
+
+
+def default_urdf_path() -> Path:
+    """The HPSM URDF shipped inside the package."""
+    return Path(str(resources.files("controller") / "robots" / "hpsm.urdf"))
+
+
+@dataclass(frozen=True)
+class _ChainIndex:
+    lower_x: int
+    lower_y: int
+    theta1: int
+    theta2: int
+    insertion: int
+    upper_x: int
+    upper_y: int
+
+
+class HpsmKinematics:
+    """Kinematics of the two-point HPSM, backed by Pinocchio.
+
+    h_mm (gimbal spacing) and d0_mm (tip offset at q5 = 0) are read from the URDF, so
+    a different build of the same design only needs another URDF.
+    """
+
+    def __init__(self, urdf_path: Path | None = None) -> None:
+        path = urdf_path or default_urdf_path()
+        self.urdf_path = path
+        self.model = pin.buildModelFromUrdf(str(path))
+        self.data = self.model.createData()
+
+        def idx(name: str) -> int:
+            return int(self.model.idx_qs[self.model.getJointId(name)])
+
+        self._i = _ChainIndex(
+            idx("lower_x"), idx("lower_y"), idx("gimbal_theta1"), idx("gimbal_theta2"),
+            idx("insertion"), idx("upper_x"), idx("upper_y"),
+        )
+        self.h_mm = float(self.model.jointPlacements[self.model.getJointId("upper_x")]
+                          .translation[2] * MM_PER_M)
+        tip_frame = self.model.frames[self.model.getFrameId("tip_link")]
+        self.d0_mm = float(-tip_frame.placement.translation[2] * MM_PER_M)
+        self._needle_frame = self.model.getFrameId("needle_link")
+        self._needle_joint = self.model.getJointId("insertion")
+
+        lower = self.model.lowerPositionLimit * MM_PER_M
+        upper = self.model.upperPositionLimit * MM_PER_M
+        order = [self._i.lower_x, self._i.lower_y, self._i.upper_x, self._i.upper_y,
+                 self._i.insertion]
+        self.joint_lower_mm = np.array([lower[k] for k in order])
+        self.joint_upper_mm = np.array([upper[k] for k in order])
+        # Joint names in URDF order of the actuated joints, for ViserUrdf.
+        self.urdf_joint_names = [self.model.names[j] for j in range(1, self.model.njoints)]
+
+    # ---- coordinates -------------------------------------------------------------
+
+    def angles(self, q_mm: np.ndarray) -> np.ndarray:
+        return np.arctan(np.array([q_mm[0] - q_mm[2], q_mm[1] - q_mm[3]]) / self.h_mm)
+
+    def _gimbal_angles(self, q_mm: np.ndarray) -> tuple[float, float]:
+        """Pinocchio gimbal angles (about -y, then about the rotated x)."""
+        theta1, theta2 = self.angles(q_mm)
+        phi_b = np.arctan(np.tan(theta2) * np.cos(theta1))
+        return float(theta1), float(phi_b)
+
+    def pinocchio_configuration(self, q_mm: np.ndarray) -> np.ndarray:
+        """Pinocchio's q (metres, radians) for joint vector q_mm."""
+        phi_a, phi_b = self._gimbal_angles(q_mm)
+        cfg = np.zeros(self.model.nq)
+        cfg[self._i.lower_x] = q_mm[0] / MM_PER_M
+        cfg[self._i.lower_y] = q_mm[1] / MM_PER_M
+        cfg[self._i.theta1] = phi_a
+        cfg[self._i.theta2] = phi_b
+        cfg[self._i.insertion] = q_mm[4] / MM_PER_M
+        cfg[self._i.upper_x] = q_mm[2] / MM_PER_M
+        cfg[self._i.upper_y] = q_mm[3] / MM_PER_M
+        return cfg
+
+    def urdf_configuration(self, q_mm: np.ndarray) -> np.ndarray:
+        return self.pinocchio_configuration(q_mm)
+
+    def joints_from_pose(self, a_mm: np.ndarray, theta_rad: np.ndarray,
+                         insertion_mm: float) -> np.ndarray:
+        """Inverse map: lower gimbal position (x, y), RCM angles and q5 to q (mm)."""
+        tan_t = np.tan(theta_rad)
+        return np.array([a_mm[0], a_mm[1], a_mm[0] - self.h_mm * tan_t[0],
+                         a_mm[1] - self.h_mm * tan_t[1], insertion_mm])
+
+    # ---- forward kinematics ------------------------------------------------------
+
+    def tool_axis(self, q_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pin.framesForwardKinematics(self.model, self.data, self.pinocchio_configuration(q_mm))
+        placement = self.data.oMf[self._needle_frame]
+        axis = -placement.rotation[:, 2]
+        # The needle frame sits q5 below A along the axis.
+        gimbal_a = placement.translation * MM_PER_M - q_mm[4] * axis
+        return gimbal_a, axis
+
+    def point_on_axis(self, q_mm: np.ndarray, depth_mm: float) -> np.ndarray:
+        """The axis point depth_mm below A (mm, base frame)."""
+        gimbal_a, axis = self.tool_axis(q_mm)
+        return gimbal_a + depth_mm * axis
+
+    def tip(self, q_mm: np.ndarray) -> np.ndarray:
+        return self.point_on_axis(q_mm, self.d0_mm + q_mm[4])
+
+    def axis_rates(self, q_mm: np.ndarray,
+                   qdot_mm_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        gimbal_a = np.array([q_mm[0], q_mm[1], 0.0])
+        gimbal_b = np.array([q_mm[2], q_mm[3], self.h_mm])
+        length = float(np.linalg.norm(gimbal_a - gimbal_b))
+        axis = (gimbal_a - gimbal_b) / length
+        a_rate = np.array([qdot_mm_s[0], qdot_mm_s[1], 0.0])
+        relative = a_rate - np.array([qdot_mm_s[2], qdot_mm_s[3], 0.0])
+        return a_rate, (relative - float(relative @ axis) * axis) / length
+
+    # ---- Jacobian ----------------------------------------------------------------
+
+    def _chain_derivative(self, q_mm: np.ndarray) -> np.ndarray:
+        """d(chain coordinates)/dq: rows lower_x, lower_y, phi_a, phi_b, insertion.
+
+        Prismatic rows are in m/mm, angle rows in rad/mm.
+        """
+        h = self.h_mm
+        u = (q_mm[0] - q_mm[2]) / h
+        v = (q_mm[1] - q_mm[3]) / h
+        phi_a = np.arctan(u)
+        d_phi_a = np.array([1.0, 0.0, -1.0, 0.0, 0.0]) / (h * (1.0 + u * u))
+        d_v = np.array([0.0, 1.0, 0.0, -1.0, 0.0]) / h
+        w = v * np.cos(phi_a)
+        d_phi_b = (d_v * np.cos(phi_a) - v * np.sin(phi_a) * d_phi_a) / (1.0 + w * w)
+        rows = np.zeros((5, 5))
+        rows[0, 0] = 1.0 / MM_PER_M
+        rows[1, 1] = 1.0 / MM_PER_M
+        rows[2] = d_phi_a
+        rows[3] = d_phi_b
+        rows[4, 4] = 1.0 / MM_PER_M
+        return rows
+
+    def jacobian(self, q_mm: np.ndarray, rcm_depth_mm: float) -> np.ndarray:
+        cfg = self.pinocchio_configuration(q_mm)
+        pin.computeJointJacobians(self.model, self.data, cfg)
+        pin.updateFramePlacements(self.model, self.data)
+        frame_jac = pin.getFrameJacobian(self.model, self.data, self._needle_frame,
+                                         pin.LOCAL_WORLD_ALIGNED)
+        placement = self.data.oMf[self._needle_frame]
+        axis = -placement.rotation[:, 2]
+        # The material point at depth a below A is (a - q5) further along the axis than
+        # the needle frame origin: v_p = v_o + omega x (p - o).
+        offset_m = (rcm_depth_mm - q_mm[4]) / MM_PER_M * axis
+        chain_cols = [self._i.lower_x, self._i.lower_y, self._i.theta1, self._i.theta2,
+                      self._i.insertion]
+        lin = frame_jac[:3, chain_cols]
+        ang = frame_jac[3:, chain_cols]
+        point_lin = lin - np.cross(offset_m, ang, axisa=0, axisb=0, axisc=0)
+        jac = np.empty((5, 5))
+        jac[:3] = point_lin @ self._chain_derivative(q_mm) * MM_PER_M
+        h = self.h_mm
+        u = (q_mm[0] - q_mm[2]) / h
+        v = (q_mm[1] - q_mm[3]) / h
+        jac[3] = np.array([1.0, 0.0, -1.0, 0.0, 0.0]) / (h * (1.0 + u * u))
+        jac[4] = np.array([0.0, 1.0, 0.0, -1.0, 0.0]) / (h * (1.0 + v * v))
+        return jac

@@ -1,0 +1,79 @@
+"""The RBF approximator kappa(q) of the paper (Eq. 12, 24, 25).
+
+kappa(q) = W S(q) + b is a 5x2 matrix (mm/rad) added to the two angle columns of the
+inverse RCM Jacobian. S_k(q) = exp(-||q - delta_k||^2 / sigma^2) with centres delta_k on
+a p^5 grid over the joint ranges (Eq. 24). q is in mm, the unit of the paper's centres
+and bandwidth.
+
+Because the centres form a full grid, S(q) factorises: exp(-sum_j (q_j - c_j)^2 / s^2)
+is the outer product over joints of 1-D Gaussians. We compute it that way (5 x p
+exponentials instead of p^5); the result is the same number.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def grid_axes(lower_mm: np.ndarray, upper_mm: np.ndarray, p: int) -> list[np.ndarray]:
+    """Per-joint centre coordinates of Eq. 24: p evenly spaced values from min to max."""
+    if p < 2:
+        raise ValueError(f"rbf p must be at least 2, got {p}")
+    return [np.linspace(lo, hi, p) for lo, hi in zip(lower_mm, upper_mm, strict=True)]
+
+
+def bandwidth_eq25(lower_mm: np.ndarray, upper_mm: np.ndarray, p: int) -> float:
+    """sigma of Eq. 25 with n = number of joints (10.7 mm for five +-12 mm joints, p = 5).
+
+    The paper reports 15.2 mm, which Eq. 25 gives only with n = 10; the default
+    configuration uses the paper's 15.2 (see RbfConfig).
+    """
+    return float(np.sqrt(np.sum(((upper_mm - lower_mm) / p) ** 2)))
+
+
+@dataclass(frozen=True)
+class RbfApproximator:
+    """Gaussian RBF features on a full grid of centres.
+
+    axes_mm: one array of p centre coordinates per joint (mm).
+    sigma_mm: shared bandwidth (mm).
+    """
+
+    axes_mm: tuple[np.ndarray, ...]
+    sigma_mm: float
+
+    @classmethod
+    def on_grid(cls, lower_mm: np.ndarray, upper_mm: np.ndarray, p: int,
+                sigma_mm: float) -> RbfApproximator:
+        if not sigma_mm > 0:
+            raise ValueError(f"rbf sigma must be positive, got {sigma_mm}")
+        return cls(tuple(grid_axes(lower_mm, upper_mm, p)), float(sigma_mm))
+
+    @property
+    def n_centres(self) -> int:
+        """k, the number of neurons (p^5 for the paper's grid)."""
+        return int(np.prod([len(a) for a in self.axes_mm]))
+
+    def centres(self) -> np.ndarray:
+        """All centres delta_k, shape (k, 5), in the order features() uses."""
+        mesh = np.meshgrid(*self.axes_mm, indexing="ij")
+        return np.stack([m.ravel() for m in mesh], axis=1)
+
+    def features(self, q_mm: np.ndarray) -> np.ndarray:
+        """S(q), shape (k,)."""
+        inv_s2 = 1.0 / (self.sigma_mm * self.sigma_mm)
+        out = np.ones(1)
+        for axis, qj in zip(self.axes_mm, q_mm, strict=True):
+            factor = np.exp(-((qj - axis) ** 2) * inv_s2)
+            out = np.multiply.outer(out, factor).ravel()
+        return out
+
+
+def kappa(weights: np.ndarray, bias: np.ndarray, features: np.ndarray) -> np.ndarray:
+    """kappa(q) = W S(q) + b, shape (5, 2), mm/rad.
+
+    weights: (5, 2, k); bias: (5, 2); features: S(q), (k,).
+    """
+    return weights @ features + bias

@@ -1,0 +1,209 @@
+"""The digital twin in closed loop: plant, sensor, operator and controller, one step at
+a time. `Simulation` holds the small mutable state the live console needs; `run_scenario`
+runs a scripted scenario headless and returns its trace.
+
+Order within a step k (t = k * step_s): solve the trocar contact and read the sensor at
+the current joints, let the controller compute qdot, integrate the joints. The sample of
+step k records the state *before* the integration plus the command computed from it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.kinematics import HpsmKinematics
+from controller.master import Feedback, MasterScript, SweepOperator
+from controller.params import ControllerParams
+from controller.rbf import RbfApproximator, bandwidth_eq25
+from controller.scenario import Scenario
+from controller.step import LearningState, OperatorCommand, controller_step
+from controller.twin.plant import EyeRotation, PlantState, advance, observe
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One loop sample. Units in the names; frames: base unless `abc` (sensor)."""
+
+    step: int
+    t_s: float
+    q_mm: np.ndarray
+    qdot_cmd_mm_s: np.ndarray
+    tau_abc_mN: np.ndarray
+    tau_xyz_mN: np.ndarray
+    tau_norm_mN: float
+    true_force_mN: np.ndarray
+    theta_rad: np.ndarray
+    theta_rate_rad_s: np.ndarray
+    rcm_point_mm: np.ndarray
+    pivot_mm: np.ndarray | None
+    trocar_mm: np.ndarray
+    tip_mm: np.ndarray
+    gimbal_a_mm: np.ndarray
+    tool_axis: np.ndarray
+    rcm_error_mm: float
+    eye_rotation: np.ndarray
+    master: OperatorCommand
+    strategy: str
+    module: str
+    learning: bool
+    kappa_norm: float
+    at_limit: np.ndarray
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary (lists of floats)."""
+        tau_abc, tau_xyz = self.tau_abc_mN, self.tau_xyz_mN
+        return {
+            "step": self.step,
+            "t_s": self.t_s,
+            "q_mm": self.q_mm.tolist(),
+            "qdot_cmd_mm_s": self.qdot_cmd_mm_s.tolist(),
+            "force_mN": {"a": tau_abc[0], "b": tau_abc[1], "c": tau_abc[2],
+                         "x": tau_xyz[0], "y": tau_xyz[1], "z": tau_xyz[2],
+                         "norm": self.tau_norm_mN},
+            "true_force_mN": self.true_force_mN.tolist(),
+            "theta_rad": self.theta_rad.tolist(),
+            "theta_rate_rad_s": self.theta_rate_rad_s.tolist(),
+            "rcm_point_mm": self.rcm_point_mm.tolist(),
+            "pivot_mm": None if self.pivot_mm is None else self.pivot_mm.tolist(),
+            "trocar_mm": self.trocar_mm.tolist(),
+            "tip_mm": self.tip_mm.tolist(),
+            "gimbal_a_mm": self.gimbal_a_mm.tolist(),
+            "tool_axis": self.tool_axis.tolist(),
+            "rcm_error_mm": self.rcm_error_mm,
+            "eye_rotation": self.eye_rotation.tolist(),
+            "master": {"theta1_rad_s": float(self.master.theta_rad_s[0]),
+                       "theta2_rad_s": float(self.master.theta_rad_s[1]),
+                       "insertion_mm_s": float(self.master.insertion_mm_s)},
+            "strategy": self.strategy,
+            "module": self.module,
+            "learning": self.learning,
+            "kappa_norm": self.kappa_norm,
+            "at_limit": self.at_limit.tolist(),
+        }
+
+
+def pivot_point(gimbal_a_mm: np.ndarray, axis: np.ndarray, gimbal_a_rate: np.ndarray,
+                axis_rate: np.ndarray) -> np.ndarray | None:
+    """The effective pivot: the axis point whose lateral velocity is smallest.
+
+    A point at depth s moves laterally by P(A_dot) + s t_dot (t_dot is already lateral);
+    the least-squares s is -(t_dot . P(A_dot)) / |t_dot|^2. None when the axis does not
+    rotate (no pivot is defined).
+    """
+    rate_sq = float(axis_rate @ axis_rate)
+    if rate_sq < 1e-18:
+        return None
+    lateral = gimbal_a_rate - float(gimbal_a_rate @ axis) * axis
+    depth = -float(axis_rate @ lateral) / rate_sq
+    return gimbal_a_mm + depth * axis
+
+
+@dataclass
+class Simulation:
+    """The twin in closed loop with a controller, stepped by its owner.
+
+    The owner (the headless runner or the console's control thread) calls step() with
+    the operator's command; set_params(), rotate_eye(), reset() and reset_learning()
+    change the run between steps.
+    """
+
+    scenario: Scenario
+    params: ControllerParams
+    seed: int
+    robot: HpsmKinematics = field(init=False)
+    approximator: RbfApproximator = field(init=False)
+
+    def __post_init__(self) -> None:
+        self.robot = HpsmKinematics(Path(self.scenario.urdf) if self.scenario.urdf else None)
+        sigma = self.scenario.rbf.sigma_mm or bandwidth_eq25(
+            self.robot.joint_lower_mm, self.robot.joint_upper_mm, self.scenario.rbf.p)
+        self.approximator = RbfApproximator.on_grid(
+            self.robot.joint_lower_mm, self.robot.joint_upper_mm, self.scenario.rbf.p, sigma)
+        self.reset()
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario, strategy: str | None = None,
+                      seed: int | None = None) -> Simulation:
+        params = scenario.controller if strategy is None else \
+            scenario.controller.updated(strategy=strategy)
+        return cls(scenario, params, scenario.seed if seed is None else seed)
+
+    @property
+    def step_s(self) -> float:
+        return self.scenario.step_s
+
+    def reset(self) -> None:
+        """Back to the scenario's initial state, learning cleared, noise reseeded."""
+        self.rng = np.random.default_rng(self.seed)
+        self.plant_state = PlantState.initial(self.scenario.initial_q_mm)
+        self.events: list[EyeRotation] = list(self.scenario.events)
+        self.learning = LearningState.zeros(self.approximator.n_centres)
+        self.step_index = 0
+
+    def reset_learning(self) -> None:
+        """W and b back to zero."""
+        self.learning = LearningState.zeros(self.approximator.n_centres)
+
+    def set_params(self, **changes: Any) -> ControllerParams:
+        """Apply a partial parameter change (validated; nothing changes on error)."""
+        self.params = self.params.updated(**changes)
+        return self.params
+
+    def rotate_eye(self, angle_rad: float, axis: tuple[float, float, float],
+                   duration_s: float) -> EyeRotation:
+        """Start an eye rotation now (the surgeon turning the eye)."""
+        event = EyeRotation(self.plant_state.t_s, duration_s, angle_rad, axis)
+        self.events.append(event)
+        return event
+
+    def step(self, command: OperatorCommand) -> Sample:
+        state = self.plant_state
+        contact, reading = observe(self.scenario.plant, self.robot, state, self.events,
+                                   self.step_s, self.rng)
+        out = controller_step(self.params, self.robot, self.approximator, self.learning,
+                              state.q_mm, reading, command, self.step_s)
+        self.learning = out.state
+        next_state = advance(self.scenario.plant, self.robot, state, contact, out.qdot_mm_s,
+                             self.step_s)
+
+        gimbal_a, axis = self.robot.tool_axis(state.q_mm)
+        gimbal_a_rate, axis_rate = self.robot.axis_rates(state.q_mm, out.qdot_mm_s)
+        sample = Sample(
+            step=self.step_index, t_s=state.t_s, q_mm=state.q_mm,
+            qdot_cmd_mm_s=out.qdot_mm_s, tau_abc_mN=reading, tau_xyz_mN=out.tau_xyz_mN,
+            tau_norm_mN=out.tau_norm_mN, true_force_mN=contact.force_mN,
+            theta_rad=self.robot.angles(state.q_mm), theta_rate_rad_s=out.theta_rate_rad_s,
+            rcm_point_mm=gimbal_a + self.params.rcm_depth_mm * axis,
+            pivot_mm=pivot_point(gimbal_a, axis, gimbal_a_rate, axis_rate),
+            trocar_mm=contact.trocar_mm, tip_mm=gimbal_a + (self.robot.d0_mm + state.q_mm[4])
+            * axis, gimbal_a_mm=gimbal_a, tool_axis=axis, rcm_error_mm=contact.offset_mm,
+            eye_rotation=contact.eye_rotation, master=command, strategy=self.params.strategy,
+            module=out.module, learning=out.learning, kappa_norm=out.kappa_norm,
+            at_limit=next_state.at_limit,
+        )
+        self.plant_state = next_state
+        self.step_index += 1
+        return sample
+
+
+def run_scenario(scenario: Scenario, strategy: str | None = None,
+                 seed: int | None = None) -> list[Sample]:
+    """Run a scripted scenario to its end and return every sample."""
+    sim = Simulation.from_scenario(scenario, strategy, seed)
+    samples: list[Sample] = []
+    master = scenario.master
+    if master.kind == "script":
+        script = MasterScript(list(master.segments))
+        while not script.done(sim.step_index):
+            samples.append(sim.step(script.command(sim.step_index)))
+    else:
+        sweep = SweepOperator(master.theta_rad_s, master.legs)
+        while not sweep.done() and sim.step_index < master.max_steps:
+            sample = sim.step(sweep.command())
+            samples.append(sample)
+            sweep.observe(Feedback(sample.at_limit, sample.theta_rate_rad_s))
+    return samples

@@ -1,0 +1,137 @@
+"""One control step: measured joints and force plus the operator command in, joint
+velocities and diagnostics out. Pure: no I/O, no clocks, no hidden state; the learning
+state goes in and a new one comes out.
+
+The three strategies share the same RCM rotation qdot = (Jinv[:, 3:5] + kappa) thetadot
+(+ insertion along the tool axis):
+- fixed: kappa = 0 and thetadot = the operator's command (traditional software RCM);
+- adaptive: the paper's method. Robot-caused module: a rotation command is present and
+  |tau| > beta; learn with the operator's thetadot. Human-caused module: no rotation
+  command and |tau| > beta + c; rotate with the Eq. 3 rates and learn with them;
+- airs: kappa = 0 and thetadot_0 = thetadot + V (Eq. 26-27) while |tau| > beta.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.forces import human_caused_rates, sensor_to_base
+from controller.kinematics import RobotKinematics
+from controller.params import ControllerParams
+from controller.rbf import RbfApproximator, kappa
+from controller.update_law import weight_bias_update
+
+MODULES = ("idle", "robot-caused", "human-caused", "airs")
+
+# Eq. 27's fixed magnitude: 0.005 rad/s per unit of C.
+AIRS_LITERAL_RATE_RAD_S = 0.005
+
+
+@dataclass(frozen=True)
+class OperatorCommand:
+    """The master's command: RCM angle rates (rad/s) and insertion speed (mm/s)."""
+
+    theta_rad_s: np.ndarray
+    insertion_mm_s: float = 0.0
+
+    @classmethod
+    def zero(cls) -> OperatorCommand:
+        return cls(np.zeros(2), 0.0)
+
+
+@dataclass(frozen=True)
+class LearningState:
+    """The approximator's weights W (5, 2, k) and bias b (5, 2), in mm/rad."""
+
+    weights: np.ndarray
+    bias: np.ndarray
+
+    @classmethod
+    def zeros(cls, n_centres: int) -> LearningState:
+        return cls(np.zeros((5, 2, n_centres)), np.zeros((5, 2)))
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """What one step returns.
+
+    qdot_mm_s: joint velocity command (mm/s).
+    state: the learning state after this step's update.
+    module: one of MODULES.
+    learning: whether W and b were updated this step.
+    tau_xyz_mN, tau_norm_mN: the measured force in the base frame and its norm.
+    theta_rate_rad_s: the angle rates actually commanded (after AIRS or Eq. 3).
+    kappa_norm: Frobenius norm of kappa(q) used this step (mm/rad).
+    """
+
+    qdot_mm_s: np.ndarray
+    state: LearningState
+    module: str
+    learning: bool
+    tau_xyz_mN: np.ndarray
+    tau_norm_mN: float
+    theta_rate_rad_s: np.ndarray
+    kappa_norm: float
+
+
+def _bounded(d_weights: np.ndarray, d_bias: np.ndarray, features: np.ndarray,
+             limit: float) -> tuple[np.ndarray, np.ndarray]:
+    """Scale an update so that |Delta kappa| <= limit (the optional safeguard)."""
+    step_norm = float(np.linalg.norm(d_weights @ features + d_bias))
+    if limit <= 0 or step_norm <= limit:
+        return d_weights, d_bias
+    scale = limit / step_norm
+    return d_weights * scale, d_bias * scale
+
+
+def controller_step(params: ControllerParams, robot: RobotKinematics,
+                    approximator: RbfApproximator, state: LearningState, q_mm: np.ndarray,
+                    tau_abc_mN: np.ndarray, command: OperatorCommand,
+                    step_s: float) -> StepOutput:
+    """Compute the joint velocity command for one step of length step_s (s)."""
+    theta = robot.angles(q_mm)
+    tau_xyz = sensor_to_base(tau_abc_mN, theta)
+    tau_norm = float(np.linalg.norm(tau_abc_mN))
+    jac = robot.jacobian(q_mm, params.rcm_depth_mm)
+    jac_inv = np.linalg.inv(jac)
+    rotation_columns = jac_inv[:, 3:5]
+
+    operator_rate = np.asarray(command.theta_rad_s, dtype=float)
+    rotating = float(np.linalg.norm(operator_rate)) > params.rotation_deadband_rad_s
+    rate = operator_rate
+    module = "idle"
+    learning = False
+    new_state = state
+    kappa_now = np.zeros((5, 2))
+
+    if params.strategy == "adaptive":
+        features = approximator.features(q_mm)
+        if rotating and tau_norm > params.beta_mN:
+            module = "robot-caused"
+        elif not rotating and tau_norm > params.beta_mN + params.c_mN:
+            module = "human-caused"
+            rate = human_caused_rates(tau_xyz, params.thetadot_max_rad_s)
+        if module != "idle":
+            d_weights, d_bias = weight_bias_update(tau_xyz, jac[:3], features, rate, step_s,
+                                                   params.learning_gain)
+            d_weights, d_bias = _bounded(d_weights, d_bias, features,
+                                         params.max_kappa_step_mm_per_rad)
+            new_state = LearningState(state.weights + d_weights, state.bias + d_bias)
+            learning = True
+        kappa_now = kappa(new_state.weights, new_state.bias, features)
+    elif params.strategy == "airs" and tau_norm > params.beta_mN:
+        module = "airs"
+        if params.airs_variant == "literal":
+            magnitude = np.full(2, AIRS_LITERAL_RATE_RAD_S)
+        else:
+            magnitude = np.abs(operator_rate)
+        rate = operator_rate + params.airs_C * magnitude * np.sign(tau_xyz[:2])
+
+    qdot = (rotation_columns + kappa_now) @ rate
+    # Insertion: the joint motion that moves the tool point at the RCM along the axis
+    # only, Jinv [t; 0; 0] = e5 for this Jacobian's structure.
+    qdot = qdot + jac_inv[:, :3] @ (jac[:3, 4] * command.insertion_mm_s)
+    return StepOutput(qdot, new_state, module, learning, tau_xyz, tau_norm, rate,
+                      float(np.linalg.norm(kappa_now)))

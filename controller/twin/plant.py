@@ -1,0 +1,108 @@
+"""The digital twin plant: joints, eye, trocar and sensor, advanced one step at a time.
+
+Joint tracking is ideal velocity integration clipped at the joint limits (the paper
+ignores PID errors), with an optional first-order lag. Eye-rotation disturbances ramp
+the eye's rest orientation linearly over their duration.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controller.kinematics import RobotKinematics
+from controller.twin.eye import Contact, EyeParams, EyeState, solve_contact
+from controller.twin.sensor import SensorParams, read_sensor
+
+
+@dataclass(frozen=True)
+class EyeRotation:
+    """Turn the eye's rest orientation by angle_rad about axis (base frame, through the
+    eye centre), linearly from start_s over duration_s."""
+
+    start_s: float
+    duration_s: float
+    angle_rad: float
+    axis: tuple[float, float, float] = (0.0, -1.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if not np.isfinite([self.start_s, self.duration_s, self.angle_rad]).all():
+            raise ValueError("eye rotation values must be finite")
+        if self.duration_s < 0:
+            raise ValueError(f"eye rotation duration_s must be >= 0, got {self.duration_s}")
+        if abs(self.angle_rad) > np.pi / 2:
+            raise ValueError(f"eye rotation angle_rad must be within +-pi/2, got "
+                             f"{self.angle_rad}")
+        if not np.linalg.norm(self.axis) > 0:
+            raise ValueError("eye rotation axis must be a non-zero vector")
+
+    def rotvec_at(self, t_s: float) -> np.ndarray:
+        if self.duration_s == 0:
+            progress = 1.0 if t_s >= self.start_s else 0.0
+        else:
+            progress = float(np.clip((t_s - self.start_s) / self.duration_s, 0.0, 1.0))
+        unit = np.asarray(self.axis, dtype=float) / np.linalg.norm(self.axis)
+        return progress * self.angle_rad * unit
+
+
+@dataclass(frozen=True)
+class PlantParams:
+    """eye, sensor: see their modules. joint_lag_s: first-order lag time constant of the
+    joint velocity tracking (0 = ideal)."""
+
+    eye: EyeParams = field(default_factory=EyeParams)
+    sensor: SensorParams = field(default_factory=SensorParams)
+    joint_lag_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class PlantState:
+    """step: steps taken; t_s: twin time; q_mm: joints; qdot_mm_s: actual joint velocity
+    (for the lag); eye: eye orientation state; at_limit: joints clamped in the last step."""
+
+    step: int
+    t_s: float
+    q_mm: np.ndarray
+    qdot_mm_s: np.ndarray
+    eye: EyeState
+    at_limit: np.ndarray
+
+    @classmethod
+    def initial(cls, q_mm: np.ndarray) -> PlantState:
+        return cls(0, 0.0, np.asarray(q_mm, dtype=float).copy(), np.zeros(5), EyeState.rest(),
+                   np.zeros(5, dtype=bool))
+
+
+def eye_disturbance(events: list[EyeRotation], t_s: float) -> np.ndarray:
+    """Sum of the disturbance rotation vectors active at t_s (rad)."""
+    total = np.zeros(3)
+    for event in events:
+        total = total + event.rotvec_at(t_s)
+    return total
+
+
+def observe(plant: PlantParams, robot: RobotKinematics, state: PlantState,
+            events: list[EyeRotation], step_s: float,
+            rng: np.random.Generator) -> tuple[Contact, np.ndarray]:
+    """Solve the trocar contact at the current state; return it and the sensor reading."""
+    eye_state = EyeState(eye_disturbance(events, state.t_s), state.eye.slip_rotvec)
+    gimbal_a, axis = robot.tool_axis(state.q_mm)
+    contact = solve_contact(plant.eye, eye_state, gimbal_a, axis, step_s)
+    reading = read_sensor(plant.sensor, contact.force_mN, robot.angles(state.q_mm), rng)
+    return contact, reading
+
+
+def advance(plant: PlantParams, robot: RobotKinematics, state: PlantState, contact: Contact,
+            qdot_cmd_mm_s: np.ndarray, step_s: float) -> PlantState:
+    """Integrate the joints over one step and carry the eye's slip forward."""
+    if plant.joint_lag_s > 0:
+        alpha = min(1.0, step_s / plant.joint_lag_s)
+        qdot = state.qdot_mm_s + alpha * (qdot_cmd_mm_s - state.qdot_mm_s)
+    else:
+        qdot = np.asarray(qdot_cmd_mm_s, dtype=float)
+    unclipped = state.q_mm + qdot * step_s
+    q_next = np.clip(unclipped, robot.joint_lower_mm, robot.joint_upper_mm)
+    at_limit = unclipped != q_next
+    # Time from the step count, so that long runs do not accumulate rounding.
+    return PlantState(state.step + 1, (state.step + 1) * step_s, q_next, qdot, contact.state, at_limit)

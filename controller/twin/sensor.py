@@ -1,0 +1,28 @@
+"""The 3D force sensor on the tool holder: tau_abc = R tau_xyz + noise, quantised."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.forces import base_to_sensor
+
+
+@dataclass(frozen=True)
+class SensorParams:
+    """noise_mN: standard deviation of white Gaussian noise per axis.
+    resolution_mN: quantisation step (10 mN for the paper's ATI K3D40; 0 = none).
+    """
+
+    noise_mN: float = 2.0
+    resolution_mN: float = 10.0
+
+
+def read_sensor(sensor: SensorParams, tau_xyz_mN: np.ndarray, theta_rad: np.ndarray,
+                rng: np.random.Generator) -> np.ndarray:
+    """The sensor-frame reading tau_abc (mN) for the true base-frame force."""
+    reading = base_to_sensor(tau_xyz_mN, theta_rad) + sensor.noise_mN * rng.standard_normal(3)
+    if sensor.resolution_mN > 0.0:
+        reading = np.round(reading / sensor.resolution_mN) * sensor.resolution_mN
+    return reading

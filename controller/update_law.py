@@ -1,0 +1,39 @@
+"""The weight and bias update of Eq. 21-23.
+
+Delta W_ij = l_r * step * tau^T R J_(1:3, j) S(q) thetadot_i
+Delta b_ij = l_r * step * tau^T R J_(1:3, j) thetadot_i
+
+Since tau (sensor frame) = R tau_xyz, tau^T R = tau_xyz^T, so the term is the base-frame
+force projected on column j of the translation rows of the Jacobian at the RCM point in
+use. With the force convention of controller.forces (trocar on tool, restoring), a
+change d_kappa of the approximator changes the next force by
+-lambda * step * J_t d_kappa thetadot, so this update equals
+-(l_r / lambda) * d g / d(W, b): gradient descent on g = |tau|^2 / 2 (Eq. 13) with the
+stiffness lambda merged into the learning rate, as the paper does.
+
+Units: tau in mN, J in mm/mm, thetadot in rad/s, step in s; the gain therefore carries
+mm / (mN rad^2) so that kappa is in mm/rad.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def update_direction(tau_xyz_mN: np.ndarray, jac_translation: np.ndarray,
+                     thetadot_rad_s: np.ndarray) -> np.ndarray:
+    """G_ji = (tau_xyz^T J_t)_j thetadot_i, shape (5, 2): the common factor of Eq. 23."""
+    return np.outer(tau_xyz_mN @ jac_translation, thetadot_rad_s)
+
+
+def weight_bias_update(tau_xyz_mN: np.ndarray, jac_translation: np.ndarray,
+                       features: np.ndarray, thetadot_rad_s: np.ndarray, step_s: float,
+                       gain_mm_per_mN_rad2: float) -> tuple[np.ndarray, np.ndarray]:
+    """(Delta W (5, 2, k), Delta b (5, 2)) of Eq. 23.
+
+    gain_mm_per_mN_rad2 is the paper's l_r times the twin's unit scale
+    (ControllerParams.learning_gain).
+    """
+    common = (gain_mm_per_mN_rad2 * step_s) * update_direction(
+        tau_xyz_mN, jac_translation, thetadot_rad_s)
+    return common[:, :, None] * features, common
