@@ -13,7 +13,7 @@ AIRS_VARIANTS = ("stall", "literal")
 # l_r in physical units, mm / (mN rad^2); this is what one unit of the paper's l_r is
 # worth. Chosen so that l_r = 1..4 sit in the low-gain regime where the paper's trends
 # appear on the phantom (DESIGN.md section 7; calibration in docs/assumptions.md).
-DEFAULT_LR_UNIT = 0.1
+DEFAULT_LR_UNIT = 0.001
 
 
 @dataclass(frozen=True)
