@@ -21,7 +21,9 @@ class ControllerParams:
     """Tunable parameters of the three strategies.
 
     strategy: "fixed" (kappa = 0), "adaptive" (the paper's method), "airs" (Eq. 26-27).
-    rcm_depth_mm: the RCM point in use, as a depth below the lower gimbal on the axis.
+    rcm_depth_mm: where the RCM point in use is set: this far below the lower gimbal A
+        on the tool axis, at the pose the run (or a change of this value) starts from;
+        from then on it is a fixed point in the base frame.
     beta_mN, c_mN: force thresholds (robot-caused above beta, human-caused above beta + c).
     l_r: the paper's learning rate (dimensionless; stiffness merged in).
     lr_unit_mm_per_mN_rad2: the twin's value of one unit of l_r.

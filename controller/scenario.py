@@ -134,8 +134,8 @@ def _coerce(key: str, old: Any, new: Any) -> Any:
     elif isinstance(old, int | float) and isinstance(new, int | float) \
             and not isinstance(new, bool):
         return float(new) if isinstance(old, float) else new
-    elif isinstance(old, str) and isinstance(new, str) or isinstance(old, list) \
-            and isinstance(new, list):
+    elif (isinstance(old, str) and isinstance(new, str)) or (
+            isinstance(old, list) and isinstance(new, list)):
         return new
     raise ScenarioError(f"invalid value for {key}: expected {type(old).__name__}, "
                         f"got {new!r}")
@@ -199,7 +199,7 @@ def build_scenario(raw: dict[str, Any]) -> Scenario:
                  "rotational_stiffness_mNmm_per_rad"):
         if not getattr(eye, name) > 0:
             raise ScenarioError(f"eye.{name} must be > 0, got {getattr(eye, name)}")
-    for name in ("clearance_mm", "slip_force_mN", "creep_per_s"):
+    for name in ("clearance_mm", "slip_force_mN", "creep_per_s", "damping_mNs_per_mm"):
         if getattr(eye, name) < 0:
             raise ScenarioError(f"eye.{name} must be >= 0, got {getattr(eye, name)}")
     sensor = _construct(SensorParams, _section(raw, "sensor"), "sensor")

@@ -143,14 +143,22 @@ class Simulation:
         self.events: list[EyeRotation] = list(self.scenario.events)
         self.learning = LearningState.zeros(self.approximator.n_centres)
         self.step_index = 0
+        self.rcm_point_mm = self.robot.point_on_axis(self.plant_state.q_mm,
+                                                     self.params.rcm_depth_mm)
 
     def reset_learning(self) -> None:
         """W and b back to zero."""
         self.learning = LearningState.zeros(self.approximator.n_centres)
 
     def set_params(self, **changes: Any) -> ControllerParams:
-        """Apply a partial parameter change (validated; nothing changes on error)."""
+        """Apply a partial parameter change (validated; nothing changes on error).
+
+        A new rcm_depth_mm sets the RCM point in use on the axis at the current pose.
+        """
         self.params = self.params.updated(**changes)
+        if "rcm_depth_mm" in changes:
+            self.rcm_point_mm = self.robot.point_on_axis(self.plant_state.q_mm,
+                                                         self.params.rcm_depth_mm)
         return self.params
 
     def rotate_eye(self, angle_rad: float, axis: tuple[float, float, float],
@@ -165,7 +173,7 @@ class Simulation:
         contact, reading = observe(self.scenario.plant, self.robot, state, self.events,
                                    self.step_s, self.rng)
         out = controller_step(self.params, self.robot, self.approximator, self.learning,
-                              state.q_mm, reading, command, self.step_s)
+                              state.q_mm, reading, command, self.step_s, self.rcm_point_mm)
         self.learning = out.state
         next_state = advance(self.scenario.plant, self.robot, state, contact, out.qdot_mm_s,
                              self.step_s)
@@ -177,7 +185,7 @@ class Simulation:
             qdot_cmd_mm_s=out.qdot_mm_s, tau_abc_mN=reading, tau_xyz_mN=out.tau_xyz_mN,
             tau_norm_mN=out.tau_norm_mN, true_force_mN=contact.force_mN,
             theta_rad=self.robot.angles(state.q_mm), theta_rate_rad_s=out.theta_rate_rad_s,
-            rcm_point_mm=gimbal_a + self.params.rcm_depth_mm * axis,
+            rcm_point_mm=self.rcm_point_mm,
             pivot_mm=pivot_point(gimbal_a, axis, gimbal_a_rate, axis_rate),
             trocar_mm=contact.trocar_mm, tip_mm=gimbal_a + (self.robot.d0_mm + state.q_mm[4])
             * axis, gimbal_a_mm=gimbal_a, tool_axis=axis, rcm_error_mm=contact.offset_mm,

@@ -86,15 +86,26 @@ def _bounded(d_weights: np.ndarray, d_bias: np.ndarray, features: np.ndarray,
     return d_weights * scale, d_bias * scale
 
 
+def rcm_depth(robot: RobotKinematics, q_mm: np.ndarray, rcm_point_mm: np.ndarray) -> float:
+    """Depth (mm) below A, along the tool axis, of the axis point nearest the RCM point."""
+    gimbal_a, axis = robot.tool_axis(q_mm)
+    return float((rcm_point_mm - gimbal_a) @ axis)
+
+
 def controller_step(params: ControllerParams, robot: RobotKinematics,
                     approximator: RbfApproximator, state: LearningState, q_mm: np.ndarray,
-                    tau_abc_mN: np.ndarray, command: OperatorCommand,
-                    step_s: float) -> StepOutput:
-    """Compute the joint velocity command for one step of length step_s (s)."""
+                    tau_abc_mN: np.ndarray, command: OperatorCommand, step_s: float,
+                    rcm_point_mm: np.ndarray) -> StepOutput:
+    """Compute the joint velocity command for one step of length step_s (s).
+
+    rcm_point_mm: the RCM point in use (gamma hat), fixed in the base frame. Its depth
+    below A changes as the tool tilts (A stays in its stage's plane), so the Jacobian is
+    taken at the depth it has now.
+    """
     theta = robot.angles(q_mm)
     tau_xyz = sensor_to_base(tau_abc_mN, theta)
     tau_norm = float(np.linalg.norm(tau_abc_mN))
-    jac = robot.jacobian(q_mm, params.rcm_depth_mm)
+    jac = robot.jacobian(q_mm, rcm_depth(robot, q_mm, rcm_point_mm))
     jac_inv = np.linalg.inv(jac)
     rotation_columns = jac_inv[:, 3:5]
 

@@ -44,6 +44,7 @@ class EyeParams:
     rotational_stiffness_mNmm_per_rad: float = 338000.0
     slip_force_mN: float = 0.0
     creep_per_s: float = 0.0
+    damping_mNs_per_mm: float = 0.0
 
     @property
     def centre_mm(self) -> np.ndarray:
@@ -70,10 +71,11 @@ class EyeState:
 
     disturbance_rotvec: np.ndarray
     slip_rotvec: np.ndarray
+    excess_mm: float = 0.0
 
     @classmethod
     def rest(cls) -> EyeState:
-        return cls(np.zeros(3), np.zeros(3))
+        return cls(np.zeros(3), np.zeros(3), 0.0)
 
     def rest_rotation(self) -> np.ndarray:
         return pin.exp3(self.slip_rotvec) @ pin.exp3(self.disturbance_rotvec)
@@ -116,11 +118,13 @@ def solve_contact(eye: EyeParams, state: EyeState, gimbal_a_mm: np.ndarray,
     distance = float(np.linalg.norm(offset))
     excess = distance - eye.clearance_mm
     if excess <= 0.0:
-        return Contact(np.zeros(3), trocar_rest, distance, rest_rotation, state)
+        return Contact(np.zeros(3), trocar_rest, distance, rest_rotation,
+                       EyeState(state.disturbance_rotvec, state.slip_rotvec, 0.0))
 
     direction = offset / distance
     k_series = eye.series_stiffness_mN_per_mm
-    force_norm = k_series * excess
+    excess_rate = (excess - state.excess_mm) / step_s
+    force_norm = max(k_series * excess + eye.damping_mNs_per_mm * excess_rate, 0.0)
     slip_rotvec = state.slip_rotvec
     radius_vec = trocar_rest - centre
     if eye.slip_force_mN > 0.0 and force_norm > eye.slip_force_mN:
@@ -138,4 +142,4 @@ def solve_contact(eye: EyeParams, state: EyeState, gimbal_a_mm: np.ndarray,
         pin.exp3(slip_rotvec) @ pin.exp3(state.disturbance_rotvec))
     offset_after = float(np.linalg.norm(_lateral(trocar - gimbal_a_mm, axis)))
     return Contact(force, trocar, offset_after, eye_rotation,
-                   EyeState(state.disturbance_rotvec, slip_rotvec))
+                   EyeState(state.disturbance_rotvec, slip_rotvec, excess))

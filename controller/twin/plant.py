@@ -86,7 +86,8 @@ def observe(plant: PlantParams, robot: RobotKinematics, state: PlantState,
             events: list[EyeRotation], step_s: float,
             rng: np.random.Generator) -> tuple[Contact, np.ndarray]:
     """Solve the trocar contact at the current state; return it and the sensor reading."""
-    eye_state = EyeState(eye_disturbance(events, state.t_s), state.eye.slip_rotvec)
+    eye_state = EyeState(eye_disturbance(events, state.t_s), state.eye.slip_rotvec,
+                         state.eye.excess_mm)
     gimbal_a, axis = robot.tool_axis(state.q_mm)
     contact = solve_contact(plant.eye, eye_state, gimbal_a, axis, step_s)
     reading = read_sensor(plant.sensor, contact.force_mN, robot.angles(state.q_mm), rng)
@@ -105,4 +106,5 @@ def advance(plant: PlantParams, robot: RobotKinematics, state: PlantState, conta
     q_next = np.clip(unclipped, robot.joint_lower_mm, robot.joint_upper_mm)
     at_limit = unclipped != q_next
     # Time from the step count, so that long runs do not accumulate rounding.
-    return PlantState(state.step + 1, (state.step + 1) * step_s, q_next, qdot, contact.state, at_limit)
+    return PlantState(state.step + 1, (state.step + 1) * step_s, q_next, qdot, contact.state,
+                      at_limit)

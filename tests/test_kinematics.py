@@ -1,0 +1,104 @@
+"""HPSM kinematics: forward kinematics against the design's closed form, the RCM Jacobian
+against finite differences, and the RCM constraint."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from controller.forces import base_to_sensor, sensor_rotation, sensor_to_base
+from controller.kinematics import HpsmKinematics
+
+
+@pytest.fixture(scope="module")
+def robot() -> HpsmKinematics:
+    return HpsmKinematics()
+
+
+def random_joints(rng: np.random.Generator, n: int) -> list[np.ndarray]:
+    return [rng.uniform(-10.0, 10.0, 5) for _ in range(n)]
+
+
+def test_geometry_constants_come_from_the_urdf(robot: HpsmKinematics) -> None:
+    assert robot.h_mm == pytest.approx(20.0)
+    assert robot.d0_mm == pytest.approx(27.0)
+    assert np.allclose(robot.joint_lower_mm, -12.0)
+    assert np.allclose(robot.joint_upper_mm, 12.0)
+
+
+def test_tool_axis_matches_the_two_gimbal_closed_form(robot: HpsmKinematics) -> None:
+    for q in random_joints(np.random.default_rng(1), 20):
+        gimbal_a = np.array([q[0], q[1], 0.0])
+        gimbal_b = np.array([q[2], q[3], robot.h_mm])
+        axis = (gimbal_a - gimbal_b) / np.linalg.norm(gimbal_a - gimbal_b)
+        a_mm, t = robot.tool_axis(q)
+        assert np.allclose(a_mm, gimbal_a, atol=1e-12)
+        assert np.allclose(t, axis, atol=1e-12)
+        assert np.allclose(robot.tip(q), gimbal_a + (robot.d0_mm + q[4]) * axis)
+        theta = robot.angles(q)
+        assert np.allclose(np.tan(theta), [(q[0] - q[2]) / robot.h_mm, (q[1] - q[3]) / robot.h_mm])
+
+
+def test_joints_from_pose_inverts_the_angles(robot: HpsmKinematics) -> None:
+    q = robot.joints_from_pose(np.array([1.0, -2.0]), np.array([0.1, -0.2]), 3.0)
+    assert np.allclose(robot.angles(q), [0.1, -0.2])
+    assert np.allclose(q[[0, 1, 4]], [1.0, -2.0, 3.0])
+
+
+def material_point(robot: HpsmKinematics, q: np.ndarray, q_ref: np.ndarray,
+                   depth_mm: float) -> np.ndarray:
+    """The tool's material point that sits depth_mm below A at q_ref, seen at q."""
+    a_mm, t = robot.tool_axis(q)
+    return a_mm + (depth_mm + q[4] - q_ref[4]) * t
+
+
+@pytest.mark.parametrize("depth_mm", [0.0, 15.0, 16.0, 30.0])
+def test_jacobian_matches_finite_differences(robot: HpsmKinematics, depth_mm: float) -> None:
+    eps = 1e-6
+    for q in random_joints(np.random.default_rng(2), 15):
+        jac = robot.jacobian(q, depth_mm)
+        numeric = np.zeros((5, 5))
+        for j in range(5):
+            dq = np.zeros(5)
+            dq[j] = eps
+            numeric[:3, j] = (material_point(robot, q + dq, q, depth_mm)
+                              - material_point(robot, q - dq, q, depth_mm)) / (2 * eps)
+            numeric[3:, j] = (robot.angles(q + dq) - robot.angles(q - dq)) / (2 * eps)
+        assert np.allclose(jac, numeric, atol=1e-7), np.abs(jac - numeric).max()
+
+
+def test_rotation_columns_keep_the_rcm_point_still(robot: HpsmKinematics) -> None:
+    """qdot = Jinv[:, 3:5] thetadot moves the axis point at the RCM depth by nothing and
+    turns the angles by exactly thetadot."""
+    for q in random_joints(np.random.default_rng(3), 10):
+        jac = robot.jacobian(q, 15.0)
+        rotation_columns = np.linalg.inv(jac)[:, 3:5]
+        thetadot = np.array([0.03, -0.02])
+        twist = jac @ (rotation_columns @ thetadot)
+        assert np.allclose(twist[:3], 0.0, atol=1e-12)
+        assert np.allclose(twist[3:], thetadot, atol=1e-12)
+
+
+def test_axis_rates_match_finite_differences(robot: HpsmKinematics) -> None:
+    rng = np.random.default_rng(4)
+    for q in random_joints(rng, 10):
+        qdot = rng.normal(size=5)
+        eps = 1e-6
+        a_rate, t_rate = robot.axis_rates(q, qdot)
+        a_plus, t_plus = robot.tool_axis(q + eps * qdot)
+        a_minus, t_minus = robot.tool_axis(q - eps * qdot)
+        assert np.allclose(a_rate, (a_plus - a_minus) / (2 * eps), atol=1e-6)
+        assert np.allclose(t_rate, (t_plus - t_minus) / (2 * eps), atol=1e-6)
+
+
+def test_sensor_rotation_is_eq2_and_round_trips() -> None:
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        theta = rng.uniform(-0.5, 0.5, 2)
+        rot = sensor_rotation(theta)
+        expected = pin.exp3(np.array([0.0, theta[0], 0.0])) @ pin.exp3(
+            np.array([theta[1], 0.0, 0.0]))
+        assert np.allclose(rot, expected)
+        assert np.allclose(rot.T @ rot, np.eye(3))
+        assert np.linalg.det(rot) == pytest.approx(1.0)
+        tau_xyz = rng.normal(size=3) * 100
+        assert np.allclose(sensor_to_base(base_to_sensor(tau_xyz, theta), theta), tau_xyz)
