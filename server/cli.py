@@ -18,15 +18,8 @@ from server.cli_common import ArgumentParser
 # Modules that register commands, in the order `--help` lists them.
 COMMAND_MODULES = (
     "server.cli_run",
+    "server.cli_reproduce",
 )
-
-
-class ArgumentParser(argparse.ArgumentParser):
-    """argparse that prints one line and exits 2 on a usage error."""
-
-    def error(self, message: str) -> None:  # type: ignore[override]
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
-        raise SystemExit(2)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args_list = list(sys.argv[1:] if argv is None else argv)
     parser = build_parser()
-    if not args_list or args_list[0].startswith("-") and args_list[0] not in ("-h", "--help"):
+    if not args_list or (args_list[0].startswith("-") and args_list[0] not in ("-h", "--help")):
         args_list = ["serve", *args_list]
     args = parser.parse_args(args_list)
     if getattr(args, "handler", None) is None:
