@@ -1,0 +1,420 @@
+"""The paper's experiments as a grid of independent twin runs, run over the cores and
+aggregated into one JSON-ready results object.
+
+Experiments (scenario names are the built-ins in controller/scenarios/):
+- Fig. 4-5: `phantom-master-slave`, fixed vs adaptive, N repeats; traces kept.
+- Fig. 6: `phantom-sweep`, adaptive over l_r x beta, N repeats each, plus N fixed runs
+  as the reference; metrics only.
+- Fig. 7 and Table I: `porcine-sweep`, fixed, adaptive (l_r = 3, beta = 100 mN), AIRS
+  (C = 100 %, the "stall" reading of Eq. 27) and AIRS read literally, N repeats; traces
+  kept.
+
+Seeds: repeat r of every configuration uses noise seed r, so the same command gives the
+same numbers, and relative metrics compare a strategy's run with the fixed run of the
+same scenario and seed. Repeats differ only in the sensor noise (the twin has no other
+randomness).
+
+Units: forces in mN, joints in mm, angles in rad, steps numbered from 1 as in the paper.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+
+from controller.metrics import relative_metrics, run_metrics
+from controller.scenario import Scenario, load_scenario
+from controller.simulation import Sample, run_scenario
+from server.reproduce.claims import evaluate_claims, paper_values
+
+FIG4_SCENARIO = "phantom-master-slave"
+FIG6_SCENARIO = "phantom-sweep"
+TABLE1_SCENARIO = "porcine-sweep"
+
+FIG6_LR_VALUES = (1.0, 2.0, 3.0, 4.0)
+FIG6_BETA_VALUES_MN = (0.0, 50.0, 100.0, 150.0, 200.0)
+
+
+@dataclass(frozen=True)
+class Table1Config:
+    """One compared configuration of Table I: a row label, a strategy and overrides."""
+
+    label: str
+    strategy: str
+    overrides: tuple[str, ...]
+    description: str
+
+
+# Table I of the paper: l_r = 3, beta = 100 mN, C = 100 %. The literal reading of Eq. 27
+# (V = 0.005 C rad/s whatever the motion) is reported beside AIRS (DESIGN.md section 7).
+TABLE1_CONFIGS = (
+    Table1Config("adaptive", "adaptive", ("l_r=3", "beta_mN=100"),
+                 "online RCM adjusting (ours), l_r = 3, beta = 100 mN"),
+    Table1Config("airs", "airs", ("airs_C=1.0", "airs_variant=stall", "beta_mN=100"),
+                 "AIRS, C = 100 %, motion into force above beta stops (stall reading)"),
+    Table1Config("airs-literal", "airs", ("airs_C=1.0", "airs_variant=literal", "beta_mN=100"),
+                 "AIRS, C = 100 %, Eq. 27 read literally (V = 0.005 C rad/s)"),
+)
+
+ProgressCallback = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One twin run of the grid.
+
+    experiment: "fig4", "fig6" or "table1"; config: the configuration's label within
+    the experiment ("fixed", "adaptive", "l_r=2,beta_mN=50", ...).
+    """
+
+    experiment: str
+    config: str
+    scenario: str
+    overrides: tuple[str, ...]
+    strategy: str
+    seed: int
+    keep_trace: bool
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """What a worker sends back: the run's metrics and, if asked for, its traces.
+
+    trace arrays have one row per step: force_norm_mN (n), force_abc_mN (n, 3, sensor
+    frame), q_mm (n, 5), theta_rad (n, 2), master (n, 3: theta1, theta2 in rad/s,
+    insertion in mm/s).
+    """
+
+    spec: RunSpec
+    metrics: dict[str, Any]
+    trace: dict[str, np.ndarray] | None
+
+
+def build_grid(repeats: int) -> list[RunSpec]:
+    """Every run of the reproduction, N repeats (seeds 0..N-1) of each configuration."""
+    if repeats < 1:
+        raise ValueError(f"repeats must be >= 1, got {repeats}")
+    specs: list[RunSpec] = []
+    for seed in range(repeats):
+        for strategy in ("fixed", "adaptive"):
+            specs.append(RunSpec("fig4", strategy, FIG4_SCENARIO, (), strategy, seed, True))
+        specs.append(RunSpec("fig6", "fixed", FIG6_SCENARIO, (), "fixed", seed, False))
+        for l_r in FIG6_LR_VALUES:
+            for beta in FIG6_BETA_VALUES_MN:
+                overrides = (f"l_r={l_r}", f"beta_mN={beta}")
+                specs.append(RunSpec("fig6", ",".join(overrides), FIG6_SCENARIO, overrides,
+                                     "adaptive", seed, False))
+        specs.append(RunSpec("table1", "fixed", TABLE1_SCENARIO, (), "fixed", seed, True))
+        for config in TABLE1_CONFIGS:
+            specs.append(RunSpec("table1", config.label, TABLE1_SCENARIO, config.overrides,
+                                 config.strategy, seed, True))
+    return specs
+
+
+@lru_cache(maxsize=64)
+def _scenario(name: str, overrides: tuple[str, ...]) -> Scenario:
+    # Each worker process loads a configuration once, not once per repeat.
+    return load_scenario(name, list(overrides))
+
+
+def _trace(samples: Sequence[Sample]) -> dict[str, np.ndarray]:
+    return {
+        "force_norm_mN": np.array([s.tau_norm_mN for s in samples]),
+        "force_abc_mN": np.array([s.tau_abc_mN for s in samples]),
+        "q_mm": np.array([s.q_mm for s in samples]),
+        "theta_rad": np.array([s.theta_rad for s in samples]),
+        "master": np.array([[*s.master.theta_rad_s, s.master.insertion_mm_s]
+                            for s in samples]),
+    }
+
+
+def execute(spec: RunSpec) -> RunOutcome:
+    """Run one spec (in a worker process) and keep what the aggregation needs."""
+    scenario = _scenario(spec.scenario, spec.overrides)
+    samples = run_scenario(scenario, spec.strategy, spec.seed)
+    return RunOutcome(spec, run_metrics(samples),
+                      _trace(samples) if spec.keep_trace else None)
+
+
+def run_all(specs: Sequence[RunSpec], jobs: int,
+            progress: ProgressCallback | None = None) -> list[RunOutcome]:
+    """Run every spec, on `jobs` processes (1: in this process); outcomes in spec order.
+
+    progress(done, total) is called after each finished run.
+    """
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    total = len(specs)
+    outcomes: list[RunOutcome | None] = [None] * total
+    report = progress or (lambda done, total: None)
+    if jobs == 1:
+        for index, spec in enumerate(specs):
+            outcomes[index] = execute(spec)
+            report(index + 1, total)
+    else:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            futures = {pool.submit(execute, spec): index for index, spec in enumerate(specs)}
+            try:
+                for done, future in enumerate(as_completed(futures), start=1):
+                    outcomes[futures[future]] = future.result()
+                    report(done, total)
+            except BaseException:
+                # Ctrl-C or a failed run: do not start the queued runs.
+                pool.shutdown(wait=True, cancel_futures=True)
+                raise
+    return [outcome for outcome in outcomes if outcome is not None]
+
+
+# --- aggregation -------------------------------------------------------------------
+
+
+def spread(values: Sequence[float]) -> dict[str, Any]:
+    """Mean, min, max and standard deviation over repeats, plus the values (seed order)."""
+    array = np.asarray(values, dtype=float)
+    return {"mean": float(array.mean()), "min": float(array.min()),
+            "max": float(array.max()), "std": float(array.std()),
+            "values": [float(v) for v in array]}
+
+
+def band(series: Sequence[np.ndarray]) -> dict[str, list[float]]:
+    """Per-step mean, min and max over repeats of one signal.
+
+    Runs of different lengths (a sweep may end a step earlier in one repeat) are
+    padded; each step's statistics use the repeats that reached that step.
+    """
+    length = max(len(s) for s in series)
+    stacked = np.full((len(series), length), np.nan)
+    for row, values in enumerate(series):
+        stacked[row, :len(values)] = values
+    return {"mean": np.nanmean(stacked, axis=0).tolist(),
+            "min": np.nanmin(stacked, axis=0).tolist(),
+            "max": np.nanmax(stacked, axis=0).tolist()}
+
+
+def _select(outcomes: Sequence[RunOutcome], experiment: str,
+            config: str) -> list[RunOutcome]:
+    chosen = [o for o in outcomes if o.spec.experiment == experiment and o.spec.config == config]
+    return sorted(chosen, key=lambda o: o.spec.seed)
+
+
+def _relative_per_seed(runs: Sequence[RunOutcome],
+                       fixed: Sequence[RunOutcome]) -> list[dict[str, float]]:
+    fixed_by_seed = {o.spec.seed: o.metrics for o in fixed}
+    return [relative_metrics(o.metrics, fixed_by_seed[o.spec.seed]) for o in runs]
+
+
+def rotation_window(scenario: Scenario) -> tuple[int, int]:
+    """The samples the scenario's first eye rotation shows in, as 0-based indices
+    [first, end): from the first sample that sees the eye partly turned to the first
+    sample that sees it fully turned, inclusive. Sample k is taken at t = k * step_s.
+    """
+    if not scenario.events:
+        raise ValueError(f"scenario {scenario.name} has no eye rotation; Fig. 4 needs one")
+    event = scenario.events[0]
+
+    def progress(index: int) -> float:
+        if event.duration_s == 0:
+            return 1.0 if index * scenario.step_s >= event.start_s - 1e-9 else 0.0
+        return (index * scenario.step_s - event.start_s) / event.duration_s
+
+    first = math.floor(event.start_s / scenario.step_s)
+    while progress(first) <= 1e-9:
+        first += 1
+    complete = first
+    while progress(complete) < 1.0 - 1e-9:
+        complete += 1
+    return first, complete + 1
+
+
+def _fig4_summary(force_norm: np.ndarray, first: int, end: int) -> dict[str, float]:
+    """The numbers the paper quotes from Fig. 4, for one run (forces in mN)."""
+    return {
+        "peak_before_rotation_mN": float(force_norm[:first].max()),
+        "mean_before_rotation_mN": float(force_norm[:first].mean()),
+        "force_at_rotation_end_mN": float(force_norm[min(end, len(force_norm) - 1)]),
+        "peak_after_rotation_mN": float(force_norm[end:].max()) if end < len(force_norm)
+        else float("nan"),
+        "mean_force_mN": float(force_norm.mean()),
+    }
+
+
+def aggregate_fig4_5(outcomes: Sequence[RunOutcome]) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Fig. 4 (forces) and Fig. 5 (joints, angles, master signal) blocks."""
+    scenario = _scenario(FIG4_SCENARIO, ())
+    first, end = rotation_window(scenario)
+    fig4_strategies: dict[str, Any] = {}
+    fig5_strategies: dict[str, Any] = {}
+    summary: dict[str, Any] = {}
+    for strategy in ("fixed", "adaptive"):
+        runs = _select(outcomes, "fig4", strategy)
+        traces = [o.trace for o in runs if o.trace is not None]
+        force = {"force_norm_mN": band([t["force_norm_mN"] for t in traces])}
+        for column, axis in enumerate("abc"):
+            force[f"force_{axis}_mN"] = band([t["force_abc_mN"][:, column] for t in traces])
+        fig4_strategies[strategy] = force
+        joints = {f"q{j + 1}_mm": band([t["q_mm"][:, j] for t in traces]) for j in range(5)}
+        for j in range(2):
+            joints[f"theta{j + 1}_rad"] = band([t["theta_rad"][:, j] for t in traces])
+        fig5_strategies[strategy] = joints
+        per_run = [_fig4_summary(t["force_norm_mN"], first, end) for t in traces]
+        summary[strategy] = {key: spread([r[key] for r in per_run]) for key in per_run[0]}
+    master = _select(outcomes, "fig4", "fixed")[0].trace
+    assert master is not None  # fig4 runs keep their traces
+    event = scenario.events[0]
+    fig4 = {
+        "scenario": scenario.name,
+        "step_s": scenario.step_s,
+        "eye_rotation": {"first_step": first + 1, "last_step": end,
+                         "angle_rad": event.angle_rad, "duration_s": event.duration_s},
+        "strategies": fig4_strategies,
+        "summary": summary,
+    }
+    fig5 = {
+        "scenario": scenario.name,
+        "step_s": scenario.step_s,
+        "strategies": fig5_strategies,
+        "master": {"theta1_rad_s": master["master"][:, 0].tolist(),
+                   "theta2_rad_s": master["master"][:, 1].tolist(),
+                   "insertion_mm_s": master["master"][:, 2].tolist()},
+    }
+    return fig4, fig5
+
+
+def aggregate_fig6(outcomes: Sequence[RunOutcome]) -> tuple[list[dict[str, Any]],
+                                                            dict[str, Any]]:
+    """Fig. 6 rows (one per l_r, beta) and the fixed reference on the same sweep."""
+    fixed = _select(outcomes, "fig6", "fixed")
+    rows = []
+    for l_r in FIG6_LR_VALUES:
+        for beta in FIG6_BETA_VALUES_MN:
+            runs = _select(outcomes, "fig6", f"l_r={l_r},beta_mN={beta}")
+            force = spread([o.metrics["mean_force_mN"] for o in runs])
+            relative = _relative_per_seed(runs, fixed)
+            rows.append({
+                "l_r": l_r, "beta_mN": beta,
+                "mean_force_mN": force["mean"], "min_force_mN": force["min"],
+                "max_force_mN": force["max"], "std_force_mN": force["std"],
+                "force_per_repeat_mN": force["values"],
+                "force_reduction_pct": float(np.mean([r["force_reduction_pct"]
+                                                      for r in relative])),
+                "angle_range_pct": float(np.mean([r["angle_range_pct"] for r in relative])),
+                "steps": float(np.mean([o.metrics["steps"] for o in runs])),
+                "repeats": len(runs),
+            })
+    fixed_force = spread([o.metrics["mean_force_mN"] for o in fixed])
+    reference = {"mean_force_mN": fixed_force["mean"], "min_force_mN": fixed_force["min"],
+                 "max_force_mN": fixed_force["max"],
+                 "steps": float(np.mean([o.metrics["steps"] for o in fixed])),
+                 "repeats": len(fixed)}
+    return rows, reference
+
+
+def aggregate_table1(outcomes: Sequence[RunOutcome]) -> tuple[list[dict[str, Any]],
+                                                              dict[str, Any], dict[str, Any]]:
+    """Table I rows, the fixed baseline's metrics and the Fig. 7 force bands."""
+    fixed = _select(outcomes, "table1", "fixed")
+    rows = []
+    fig7: dict[str, Any] = {"scenario": TABLE1_SCENARIO,
+                            "step_s": _scenario(TABLE1_SCENARIO, ()).step_s,
+                            "strategies": {}}
+    for config in (None, *TABLE1_CONFIGS):
+        label = "fixed" if config is None else config.label
+        runs = _select(outcomes, "table1", label)
+        fig7["strategies"][label] = {
+            "force_norm_mN": band([o.trace["force_norm_mN"] for o in runs
+                                   if o.trace is not None]),
+            "steps": spread([o.metrics["steps"] for o in runs]),
+        }
+        if config is None:
+            continue
+        relative = _relative_per_seed(runs, fixed)
+        reduction = spread([r["force_reduction_pct"] for r in relative])
+        angle = spread([r["angle_range_pct"] for r in relative])
+        scenario = _scenario(TABLE1_SCENARIO, config.overrides)
+        rows.append({
+            "strategy": config.label,
+            "description": config.description,
+            "l_r": scenario.controller.l_r if config.strategy == "adaptive" else None,
+            "beta_mN": scenario.controller.beta_mN,
+            "airs_C": scenario.controller.airs_C if config.strategy == "airs" else None,
+            "airs_variant": scenario.controller.airs_variant
+            if config.strategy == "airs" else None,
+            "force_reduction_pct": reduction["mean"],
+            "force_reduction_min_pct": reduction["min"],
+            "force_reduction_max_pct": reduction["max"],
+            "angle_range_pct": angle["mean"],
+            "angle_range_min_pct": angle["min"],
+            "angle_range_max_pct": angle["max"],
+            "mean_force_mN": float(np.mean([o.metrics["mean_force_mN"] for o in runs])),
+            "steps": float(np.mean([o.metrics["steps"] for o in runs])),
+            "repeats": len(runs),
+        })
+    baseline = {
+        "mean_force_mN": float(np.mean([o.metrics["mean_force_mN"] for o in fixed])),
+        "steps": float(np.mean([o.metrics["steps"] for o in fixed])),
+        "theta1_range_rad": float(np.mean([o.metrics["theta1_range_rad"] for o in fixed])),
+        "theta2_range_rad": float(np.mean([o.metrics["theta2_range_rad"] for o in fixed])),
+        "repeats": len(fixed),
+    }
+    return rows, baseline, fig7
+
+
+def scenario_summary(name: str) -> dict[str, Any]:
+    """The constants of a built-in scenario that shape the results (for the report)."""
+    scenario = _scenario(name, ())
+    return {
+        "description": scenario.description,
+        "step_s": scenario.step_s,
+        "controller": scenario.controller.to_dict(),
+        "plant": asdict(scenario.plant),
+        "master": asdict(scenario.master),
+        "rbf": asdict(scenario.rbf),
+    }
+
+
+def aggregate(outcomes: Sequence[RunOutcome], repeats: int, jobs: int,
+              elapsed_s: float) -> dict[str, Any]:
+    """The results object (see report.py for how each block is presented)."""
+    fig4, fig5 = aggregate_fig4_5(outcomes)
+    fig6, fig6_fixed = aggregate_fig6(outcomes)
+    table1, table1_fixed, fig7 = aggregate_table1(outcomes)
+    return {
+        "meta": {
+            "repeats": repeats, "seeds": list(range(repeats)), "jobs": jobs,
+            "runs": len(outcomes), "elapsed_s": elapsed_s,
+            "scenarios": {name: scenario_summary(name)
+                          for name in (FIG4_SCENARIO, FIG6_SCENARIO, TABLE1_SCENARIO)},
+        },
+        "fig4": fig4,
+        "fig5": fig5,
+        "fig6": fig6,
+        "fig6_fixed": fig6_fixed,
+        "fig7": fig7,
+        "table1": table1,
+        "table1_fixed": table1_fixed,
+    }
+
+
+def reproduce(repeats: int, jobs: int, progress: ProgressCallback | None = None
+              ) -> dict[str, Any]:
+    """Run the whole reproduction and return the results object, claims included.
+
+    Raises ScenarioError (before running anything) if a built-in scenario does not load.
+    """
+    specs = build_grid(repeats)
+    # Load every configuration here first: a broken scenario fails before any run starts.
+    for scenario, overrides in dict.fromkeys((s.scenario, s.overrides) for s in specs):
+        _scenario(scenario, overrides)
+    start = time.monotonic()
+    outcomes = run_all(specs, jobs, progress)
+    results = aggregate(outcomes, repeats, jobs, time.monotonic() - start)
+    results["paper"] = paper_values()
+    results["claims"] = evaluate_claims(results)
+    return results
