@@ -94,17 +94,41 @@ def observe(plant: PlantParams, robot: RobotKinematics, state: PlantState,
     return contact, reading
 
 
+def limit_scale(q_mm: np.ndarray, dq_mm: np.ndarray, lower_mm: np.ndarray,
+                upper_mm: np.ndarray) -> float:
+    """The largest factor in [0, 1] by which the joint step dq can be scaled so that no
+    joint leaves its range.
+
+    Scaling the whole step, rather than clipping joints one by one, keeps the motion's
+    direction: an RCM rotation that reaches a bound stops there and stays an RCM
+    rotation instead of translating the tool in the trocar.
+    """
+    scale = 1.0
+    for q, dq, lo, hi in zip(q_mm, dq_mm, lower_mm, upper_mm, strict=True):
+        room = (hi - q) if dq > 0 else (lo - q) if dq < 0 else None
+        if room is not None:
+            scale = min(scale, max(room / dq, 0.0))
+    return scale
+
+
 def advance(plant: PlantParams, robot: RobotKinematics, state: PlantState, contact: Contact,
             qdot_cmd_mm_s: np.ndarray, step_s: float) -> PlantState:
-    """Integrate the joints over one step and carry the eye's slip forward."""
+    """Integrate the joints over one step and carry the eye's slip forward.
+
+    A step that would cross a joint bound is shortened as a whole (limit_scale); the
+    joints that reach a bound moving outward are flagged in at_limit.
+    """
     if plant.joint_lag_s > 0:
         alpha = min(1.0, step_s / plant.joint_lag_s)
         qdot = state.qdot_mm_s + alpha * (qdot_cmd_mm_s - state.qdot_mm_s)
     else:
         qdot = np.asarray(qdot_cmd_mm_s, dtype=float)
-    unclipped = state.q_mm + qdot * step_s
-    q_next = np.clip(unclipped, robot.joint_lower_mm, robot.joint_upper_mm)
-    at_limit = unclipped != q_next
+    requested = qdot
+    qdot = requested * limit_scale(state.q_mm, requested * step_s, robot.joint_lower_mm,
+                                   robot.joint_upper_mm)
+    q_next = np.clip(state.q_mm + qdot * step_s, robot.joint_lower_mm, robot.joint_upper_mm)
+    at_limit = ((q_next <= robot.joint_lower_mm) & (requested < 0)) | (
+        (q_next >= robot.joint_upper_mm) & (requested > 0))
     # Time from the step count, so that long runs do not accumulate rounding.
     return PlantState(state.step + 1, (state.step + 1) * step_s, q_next, qdot, contact.state,
                       at_limit)
