@@ -16,8 +16,8 @@ from controller.simulation import Sample
 
 
 def run_metrics(samples: Sequence[Sample], after_s: float | None = None) -> dict[str, Any]:
-    """Absolute metrics of one run. after_s: also report the peak force after that time
-    (for example the end of an eye rotation)."""
+    """Absolute metrics of one run. after_s: also report the peak force strictly after
+    that time (for example the end of an eye rotation)."""
     if not samples:
         raise ValueError("a run with no samples has no metrics")
     force = np.array([s.tau_norm_mN for s in samples])
@@ -38,7 +38,7 @@ def run_metrics(samples: Sequence[Sample], after_s: float | None = None) -> dict
         "human_caused_steps": int(sum(s.module == "human-caused" for s in samples)),
     }
     if after_s is not None:
-        late = [s.tau_norm_mN for s in samples if s.t_s >= after_s]
+        late = [s.tau_norm_mN for s in samples if s.t_s > after_s + 1e-9]
         out["peak_force_after_mN"] = float(max(late)) if late else 0.0
     return out
 
