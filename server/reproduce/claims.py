@@ -29,6 +29,10 @@ PAPER_TABLE1 = {
 # Fig. 7(a)'s text gives another figure for the same comparison (one test).
 PAPER_FIG7_ADAPTIVE_REDUCTION_PCT = 49.0
 
+# The stated master rotation rate of Fig. 4-5 and the sweep rate of Fig. 6-7, rad/s.
+PAPER_MASTER_RATE_RAD_S = 0.005
+PAPER_SWEEP_RATE_RAD_S = 0.0085
+
 # The issue's acceptance thresholds for Table I.
 ADAPTIVE_MIN_REDUCTION_PCT = 40.0
 AIRS_MAX_ANGLE_RANGE_PCT = 50.0

@@ -13,7 +13,13 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from server.reproduce.claims import PAPER_FIG4, PAPER_FIG7_ADAPTIVE_REDUCTION_PCT, PAPER_TABLE1
+from server.reproduce.claims import (
+    PAPER_FIG4,
+    PAPER_FIG7_ADAPTIVE_REDUCTION_PCT,
+    PAPER_MASTER_RATE_RAD_S,
+    PAPER_SWEEP_RATE_RAD_S,
+    PAPER_TABLE1,
+)
 
 TABLE1_COLUMNS = (
     "strategy", "description", "force_reduction_pct", "force_reduction_min_pct",
@@ -213,13 +219,53 @@ def _table1_section(results: dict[str, Any]) -> list[str]:
     ]
 
 
+def _across(scenarios: dict[str, dict[str, Any]], section: str, key: str,
+            unit: str) -> str:
+    """One constant across the scenarios: 'X unit' if they agree, else per scenario."""
+    values = {name: s["plant"][section].get(key, 0.0) if section in s["plant"]
+              else s[section][key] for name, s in scenarios.items()}
+    groups: dict[float, list[str]] = {}
+    for name, value in values.items():
+        groups.setdefault(value, []).append(name)
+    if len(groups) == 1:
+        return f"{next(iter(groups)):g} {unit}"
+    return ", ".join(f"{value:g} {unit} in {' and '.join(names)}"
+                     for value, names in groups.items())
+
+
+def _eye_model_text(scenarios: dict[str, dict[str, Any]]) -> str:
+    """The eye and trocar model in one bullet, with the scenarios' constants."""
+
+    def eye(key: str, unit: str) -> str:
+        return _across(scenarios, "eye", key, unit)
+
+    def any_set(key: str) -> bool:
+        return any(s["plant"]["eye"].get(key, 0.0) > 0 for s in scenarios.values())
+
+    text = ("- **Eye and trocar model.** The eye is a rigid sphere (radius "
+            f"{eye('radius_mm', 'mm')}) turning about its centre; the trocar pushes the "
+            f"needle with a spring ({eye('contact_stiffness_mN_per_mm', 'mN/mm')}) beyond a "
+            f"clearance ({eye('clearance_mm', 'mm')}), in series with the eye's rotational "
+            f"stiffness ({eye('rotational_stiffness_mNmm_per_rad', 'mN·mm/rad')}).")
+    if any_set("slip_force_mN"):
+        text += (f" Above a slip force ({eye('slip_force_mN', 'mN')}; 0 = never) the eye "
+                 "gives way, which bounds the force the twin can produce (sensor noise "
+                 "aside).")
+    if any_set("creep_per_s"):
+        text += f" The eye creeps toward where it is pushed ({eye('creep_per_s', '/s')})."
+    if any_set("damping_mNs_per_mm"):
+        text += f" A viscous term adds damping ({eye('damping_mNs_per_mm', 'mN·s/mm')})."
+    else:
+        text += " The response is quasi-static: no damping, no inertia."
+    return text + (" A real eye is neither rigid nor linear; axial friction is ignored, as "
+                   "in the paper.")
+
+
 def _differences_section(results: dict[str, Any], out_dir: Path) -> list[str]:
     """Where and why the twin differs: failed claims first, then the model's structure."""
     scenarios = results["meta"]["scenarios"]
     phantom = scenarios[results["fig4"]["scenario"]]
     sweep = scenarios[results["fig7"]["scenario"]]
-    eye_phantom, eye_porcine = phantom["plant"]["eye"], sweep["plant"]["eye"]
-    sensor = phantom["plant"]["sensor"]
     master_rate = max(abs(s["theta1_rad_s"]) for s in phantom["master"]["segments"])
     sweep_rate = max(abs(v) for v in sweep["master"]["theta_rad_s"])
     rows = {r["strategy"]: r for r in results["table1"]}
@@ -245,30 +291,27 @@ def _differences_section(results: dict[str, Any], out_dir: Path) -> list[str]:
         f"{assumptions_link(out_dir)} and kept in the scenario files "
         "(`rcm-console scenarios show NAME`). Its forces can only match the paper's "
         "ordering and rough size.",
-        "- **Quasi-static eye and trocar.** The eye is a rigid sphere of radius "
-        f"{eye_phantom['radius_mm']:g} mm; the trocar pushes the needle with a spring of "
-        f"{eye_phantom['contact_stiffness_mN_per_mm']:g} mN/mm beyond a clearance of "
-        f"{eye_phantom['clearance_mm']:g} mm, in series with the eye's rotational "
-        f"stiffness ({eye_phantom['rotational_stiffness_mNmm_per_rad']:g} mN·mm/rad on the "
-        f"phantom, {eye_porcine['rotational_stiffness_mNmm_per_rad']:g} on the porcine "
-        "eye). The eye gives way above a slip force "
-        f"({eye_phantom['slip_force_mN']:g} mN on the phantom, "
-        f"{eye_porcine['slip_force_mN']:g} mN on the porcine eye), which bounds the forces "
-        "the twin can produce (sensor noise aside); the porcine eye also creeps toward "
-        f"where it is pushed (creep_per_s = {eye_porcine['creep_per_s']:g}). A real eye is "
-        "neither linear nor quasi-static; axial friction is ignored, as in the paper.",
+        _eye_model_text(scenarios),
         f"- **Master speeds.** The twin's master signal turns at {master_rate:g} rad/s and "
-        f"the sweep at {sweep_rate:g} rad/s per axis, where the paper states 0.005 and "
-        "0.0085 rad/s; Fig. 5(a)'s amplitudes are not given (see the scenarios' comments).",
+        f"the sweep at {sweep_rate:g} rad/s per axis; the paper states "
+        f"{PAPER_MASTER_RATE_RAD_S:g} and {PAPER_SWEEP_RATE_RAD_S:g} rad/s"
+        + ("." if (master_rate, sweep_rate) == (PAPER_MASTER_RATE_RAD_S,
+                                                PAPER_SWEEP_RATE_RAD_S)
+           else " (the scenarios' comments say why they differ).")
+        + " Fig. 5(a)'s amplitudes are not given.",
         f"- **Learning rate.** The paper merges the unknown trocar stiffness into l_r; "
-        f"one unit of l_r is worth {phantom['controller']['lr_unit_mm_per_mN_rad2']:g} "
-        "mm/(mN·rad²) in the twin. The paper's trend with l_r (Fig. 6) appears only "
+        "one unit of l_r is worth "
+        f"{_across(scenarios, 'controller', 'lr_unit_mm_per_mN_rad2', 'mm/(mN·rad²)')} "
+        "in the twin. The paper's trend with l_r (Fig. 6) appears only "
         "while the loop stays in the low-gain regime; with too large a gain a higher l_r "
         "gives more force, not less (DESIGN.md section 7).",
         f"- **Repeats.** The twin's repeats differ only in the sensor noise "
-        f"({sensor['noise_mN']:g} mN, quantised to {sensor['resolution_mN']:g} mN), so its "
-        "spread is narrower than that of the paper's physical repeats. The paper's Table "
-        "I and Fig. 7 are one test each; the twin reports the mean of all repeats.",
+        f"({_across(scenarios, 'sensor', 'noise_mN', 'mN')}, quantised to "
+        f"{_across(scenarios, 'sensor', 'resolution_mN', 'mN')}), so its "
+        "spread shows how sensitive a run is to that noise, not the variation between "
+        "physical repeats (placement, tissue, operator) that the paper's bands show. The "
+        "paper's Table I and Fig. 7 are one test each; the twin reports the mean of all "
+        "repeats.",
         "- **Angle range.** The paper does not define it; the twin uses max − min of each "
         "angle in percent of the fixed run's. The twin's sweep ends every leg when a "
         "joint reaches its bound or the motion stalls, for every strategy, so online "
