@@ -1,0 +1,630 @@
+"""The real-time control loop: one thread that steps the twin at a fixed period.
+
+The loop owns one `controller.simulation.Simulation` and is the only code that touches
+it. Everything else talks to the loop through two narrow channels:
+
+- *Requests in*: thread-safe methods (`set_params`, `set_master`, `rotate_eye`, `estop`,
+  ...) put a change on a queue and return a `concurrent.futures.Future`. The loop applies
+  queued changes at the start of a tick, *between* steps, so every change takes effect at
+  a known step index; the future then holds a small result dict (with that `step`) or
+  the exception that rejected the change (`ValueError`: invalid value, nothing changed;
+  `CommandRejectedError`: not allowed now, e.g. motion while the emergency stop is latched).
+- *Samples and events out*: after each step the loop hands the `Sample` to every *sink*
+  (`sample(sample)`, must not block; see server/stream.py), and for every applied change
+  it calls every *event listener* as `listener(kind, step, t_s, data)` with kind one of
+  EVENT_KINDS, `step`/`t_s` the index and twin time of the first step that runs with the
+  change in effect. Both are called on the loop thread and must return at once.
+
+  A recorder plugs in with `loop.add_sink(recorder)` and
+  `loop.add_event_listener(recorder.event)`, and out again with the matching `remove_*`.
+
+Timing: absolute deadlines on the monotonic clock (deadline k = start + k * period), so
+jitter does not accumulate; a tick that finishes after the next deadline counts as an
+overrun and the loop skips the deadlines already missed rather than bursting to catch
+up (twin time then lags the wall clock). The loop never waits on a client.
+
+Emergency stop: latched. While set, each step commands zero joint velocity and does not
+learn (the twin keeps stepping so the traces stay live); the virtual master is zeroed
+and motion requests are rejected until `estop_reset()`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from dataclasses import dataclass, replace
+from typing import Any, Protocol
+
+import numpy as np
+
+from controller.master import Feedback, MasterScript, Segment, SweepOperator
+from controller.params import ControllerParams
+from controller.scenario import Scenario, load_scenario
+from controller.simulation import Sample, Simulation
+from controller.step import OperatorCommand
+from controller.twin.plant import EyeRotation
+from server.stream import SampleBuffer
+
+log = logging.getLogger(__name__)
+
+EVENT_KINDS = ("params", "strategy", "master", "eye-rotation", "estop", "estop-reset",
+               "reset", "reset-learning", "pause")
+
+# The virtual master's bounds: a browser slider or a script must not command more.
+MASTER_MAX_THETA_RAD_S = 0.5
+MASTER_MAX_INSERTION_MM_S = 5.0
+
+EventListener = Callable[[str, int, float, dict[str, Any]], None]
+
+
+class SampleSink(Protocol):
+    """Receives every sample on the loop thread; must return at once."""
+
+    def sample(self, sample: Sample) -> None: ...
+
+
+class CommandRejectedError(Exception):
+    """A request that is valid but not allowed in the loop's current state."""
+
+
+# ---- master presets ---------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ScriptPreset:
+    """A piecewise-constant master signal, its segments counted in steps of
+    segment_step_s (the scenario's own step), played by twin time whatever the loop's
+    period. events: eye rotations, start_s relative to the start of the preset."""
+
+    name: str
+    description: str
+    segments: tuple[Segment, ...]
+    segment_step_s: float
+    events: tuple[EyeRotation, ...] = ()
+
+    def start(self, t0_s: float) -> _ScriptRun:
+        return _ScriptRun(self, t0_s)
+
+
+@dataclass(frozen=True)
+class SweepPreset:
+    """Back and forth at theta_rad_s, reversing at a joint bound or a stall (Fig. 6-7),
+    for `legs` legs or max_duration_s of twin time."""
+
+    name: str
+    description: str
+    theta_rad_s: tuple[float, float]
+    legs: int
+    max_duration_s: float
+
+    def start(self, t0_s: float) -> _SweepRun:
+        return _SweepRun(self, t0_s)
+
+
+class _ScriptRun:
+    def __init__(self, preset: ScriptPreset, t0_s: float) -> None:
+        self.preset = preset
+        self.t0_s = t0_s
+        self.script = MasterScript(list(preset.segments))
+        self.pending_events = list(preset.events)
+
+    def _script_step(self, t_s: float) -> int:
+        # The small epsilon keeps t = k * step from landing in segment k - 1.
+        return math.floor((t_s - self.t0_s) / self.preset.segment_step_s + 1e-6)
+
+    def command(self, t_s: float) -> OperatorCommand:
+        return self.script.command(self._script_step(t_s))
+
+    def due_events(self, t_s: float) -> list[EyeRotation]:
+        due = [e for e in self.pending_events if t_s - self.t0_s >= e.start_s - 1e-9]
+        self.pending_events = [e for e in self.pending_events if e not in due]
+        return due
+
+    def observe(self, sample: Sample) -> None:
+        pass
+
+    def done(self, t_s: float) -> bool:
+        return self.script.done(self._script_step(t_s)) and not self.pending_events
+
+
+class _SweepRun:
+    def __init__(self, preset: SweepPreset, t0_s: float) -> None:
+        self.preset = preset
+        self.t0_s = t0_s
+        self.sweep = SweepOperator(preset.theta_rad_s, preset.legs)
+
+    def command(self, t_s: float) -> OperatorCommand:
+        return self.sweep.command()
+
+    def due_events(self, t_s: float) -> list[EyeRotation]:
+        return []
+
+    def observe(self, sample: Sample) -> None:
+        self.sweep.observe(Feedback(sample.at_limit, sample.theta_rate_rad_s))
+
+    def done(self, t_s: float) -> bool:
+        return self.sweep.done() or t_s - self.t0_s >= self.preset.max_duration_s
+
+
+Preset = ScriptPreset | SweepPreset
+
+
+def paper_presets(scenario: Scenario) -> dict[str, Preset]:
+    """The paper's master signal set (Fig. 4-5) and sweep (Fig. 6-7) as presets.
+
+    Each comes from the served scenario when its master is of that kind (so an edited
+    scenario file plays its own script), else from the built-in phantom scenario.
+    """
+    script_source = scenario if scenario.master.kind == "script" else \
+        load_scenario("phantom-master-slave")
+    sweep_source = scenario if scenario.master.kind == "sweep" else \
+        load_scenario("phantom-sweep")
+    signal_set = ScriptPreset(
+        name="signal-set",
+        description=f"master signal set of {script_source.name}, with its eye rotations",
+        segments=script_source.master.segments, segment_step_s=script_source.step_s,
+        events=script_source.events)
+    sweep_master = sweep_source.master
+    sweep = SweepPreset(
+        name="sweep", description=f"back-and-forth sweep of {sweep_source.name}",
+        theta_rad_s=sweep_master.theta_rad_s, legs=sweep_master.legs,
+        max_duration_s=sweep_master.max_steps * sweep_source.step_s)
+    return {signal_set.name: signal_set, sweep.name: sweep}
+
+
+# ---- status and statistics --------------------------------------------------------
+
+@dataclass(frozen=True)
+class LoopStatus:
+    """What the operator has set, as of the last tick (immutable; replaced on change)."""
+
+    params: ControllerParams
+    master: OperatorCommand
+    preset: str | None
+    estop: bool
+    paused: bool
+
+
+def command_dict(command: OperatorCommand) -> dict[str, float]:
+    return {"theta1_rad_s": float(command.theta_rad_s[0]),
+            "theta2_rad_s": float(command.theta_rad_s[1]),
+            "insertion_mm_s": float(command.insertion_mm_s)}
+
+
+class _Ring:
+    """Fixed-size ring of floats, written by one thread, read by others (copies)."""
+
+    def __init__(self, size: int) -> None:
+        self.values = np.full(size, np.nan)
+        self.count = 0
+
+    def push(self, value: float) -> None:
+        self.values[self.count % len(self.values)] = value
+        self.count += 1
+
+    def recent(self) -> np.ndarray:
+        values = self.values.copy()
+        return values[np.isfinite(values)]
+
+
+# ---- the loop ---------------------------------------------------------------------
+
+class ControlLoop:
+    """Steps `simulation` every `simulation.step_s` seconds on its own thread.
+
+    presets: named master presets the operator can play (see `paper_presets`).
+    Use `start()`/`stop()` for the real-time thread; tests may instead call `tick()`
+    directly, without the thread, for exact step-by-step control.
+    """
+
+    def __init__(self, simulation: Simulation,
+                 presets: dict[str, Preset] | None = None) -> None:
+        self.sim = simulation
+        self.period_s = float(simulation.step_s)
+        self.presets = dict(presets or {})
+        self._requests: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = \
+            queue.SimpleQueue()
+        self._sinks: tuple[SampleSink, ...] = ()
+        self._listeners: tuple[EventListener, ...] = ()
+        self._master = OperatorCommand.zero()
+        self._preset_run: _ScriptRun | _SweepRun | None = None
+        self._preset_name: str | None = None
+        self._estop = False
+        self._paused = False
+        self.status = self._make_status()
+        self.latest: Sample | None = None
+        # Statistics, written by the loop thread only.
+        self.ticks = 0
+        self.steps = 0
+        self.overruns = 0
+        self.sink_errors = 0
+        self._tick_starts = _Ring(512)
+        self._compute_s = _Ring(512)
+        self._last_tick_start: float | None = None
+        self._periods_s = _Ring(1000)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._closed = False
+
+    # ---- lifecycle -------------------------------------------------------------------
+
+    def start(self) -> None:
+        if self._thread is not None:
+            raise RuntimeError("control loop already started")
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="control-loop", daemon=True)
+        self._thread.start()
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._closed = True
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            self._thread = None
+        # Whoever is still waiting for a change learns that it will never be applied.
+        self._fail_pending(CommandRejectedError("the control loop has stopped"))
+
+    @property
+    def running(self) -> bool:
+        return self._thread is not None and self._thread.is_alive()
+
+    def _run(self) -> None:
+        deadline = time.monotonic()
+        while not self._stop.is_set():
+            delay = deadline - time.monotonic()
+            if delay > 0 and self._stop.wait(delay):
+                break
+            started = time.monotonic()
+            try:
+                self.tick(started)
+            except Exception:  # the loop must survive a bad tick
+                log.exception("control loop tick failed")
+            finished = time.monotonic()
+            self._compute_s.push(finished - started)
+            deadline += self.period_s
+            if finished > deadline:
+                self.overruns += 1
+                missed = math.floor((finished - deadline) / self.period_s) + 1
+                deadline += missed * self.period_s
+
+    # ---- one tick --------------------------------------------------------------------
+
+    def tick(self, now_s: float | None = None) -> Sample | None:
+        """Apply queued changes, then (unless paused) take one step and publish it."""
+        now_s = time.monotonic() if now_s is None else now_s
+        if self._last_tick_start is not None:
+            self._periods_s.push(now_s - self._last_tick_start)
+        self._last_tick_start = now_s
+        self._tick_starts.push(now_s)
+        self.ticks += 1
+        self._apply_requests()
+        if self._paused:
+            return None
+        command = self._next_command()
+        sample = self._hold_step() if self._estop else self.sim.step(command)
+        self.steps += 1
+        if self._preset_run is not None:
+            self._preset_run.observe(sample)
+            if self._preset_run.done(self.sim.plant_state.t_s):
+                self._end_preset("finished")
+        self.latest = sample
+        for sink in self._sinks:
+            try:
+                sink.sample(sample)
+            except Exception:  # one bad sink must not stop the others
+                self.sink_errors += 1
+                log.exception("sample sink %r failed", sink)
+        return sample
+
+    def _next_command(self) -> OperatorCommand:
+        run = self._preset_run
+        if run is None or self._estop:
+            return self._master
+        t_s = self.sim.plant_state.t_s
+        for event in run.due_events(t_s):
+            self._do_rotate_eye(event.angle_rad, event.axis, event.duration_s,
+                                f"preset:{self._preset_name}")
+        command = run.command(t_s)
+        if command_dict(command) != command_dict(self._master):
+            self._master = command
+            self.status = self._make_status()
+        return command
+
+    def _hold_step(self) -> Sample:
+        """One step with zero joint velocity and no learning (emergency stop).
+
+        The fixed strategy with a zero command gives qdot = 0 and never updates W, b;
+        the learned state is kept for when the stop is reset.
+        """
+        params = self.sim.params
+        self.sim.params = params.updated(strategy="fixed")
+        try:
+            sample = self.sim.step(OperatorCommand.zero())
+        finally:
+            self.sim.params = params
+        return replace(sample, strategy=params.strategy)
+
+    # ---- requests --------------------------------------------------------------------
+
+    def submit(self, change: Callable[[], Any]) -> Future[Any]:
+        """Queue `change` to run on the loop thread before the next step."""
+        future: Future[Any] = Future()
+        if self._closed:
+            future.set_exception(CommandRejectedError("the control loop has stopped"))
+        else:
+            self._requests.put((change, future))
+        return future
+
+    def _apply_requests(self) -> None:
+        while True:
+            try:
+                change, future = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            if not future.set_running_or_notify_cancel():
+                continue
+            try:
+                result = change()
+            except (ValueError, CommandRejectedError) as exc:
+                future.set_exception(exc)
+            except Exception as exc:  # report, keep the loop alive
+                log.exception("applying an operator change failed")
+                future.set_exception(exc)
+            else:
+                future.set_result(result)
+            self.status = self._make_status()
+
+    def _fail_pending(self, exc: Exception) -> None:
+        while True:
+            try:
+                _, future = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            if future.set_running_or_notify_cancel():
+                future.set_exception(exc)
+
+    def _make_status(self) -> LoopStatus:
+        return LoopStatus(self.sim.params, self._master, self._preset_name, self._estop,
+                          self._paused)
+
+    def _where(self) -> tuple[int, float]:
+        """(index, twin time) of the next step: where a change applied now takes effect."""
+        return self.sim.step_index, float(self.sim.plant_state.t_s)
+
+    def _emit(self, kind: str, data: dict[str, Any]) -> dict[str, Any]:
+        step, t_s = self._where()
+        for listener in self._listeners:
+            try:
+                listener(kind, step, t_s, data)
+            except Exception:  # a listener must not stop the loop
+                log.exception("event listener %r failed on %s", listener, kind)
+        return {"kind": kind, "step": step, "t_s": t_s, **data}
+
+    def _require_motion_allowed(self) -> None:
+        if self._estop:
+            raise CommandRejectedError("the emergency stop is latched; reset it first")
+
+    # Each public request below returns a Future; its `_do_*` body runs on the loop.
+
+    def set_params(self, changes: dict[str, Any], source: str = "api") -> Future[Any]:
+        """Partial controller parameter change (validated; nothing changes on error)."""
+        return self.submit(lambda: self._do_set_params(dict(changes), source))
+
+    def _do_set_params(self, changes: dict[str, Any], source: str) -> dict[str, Any]:
+        if not changes:
+            raise ValueError("no parameters given")
+        old = self.sim.params
+        new = self.sim.set_params(**changes)
+        if new.strategy != old.strategy:
+            self._emit("strategy", {"strategy": new.strategy, "previous": old.strategy,
+                                    "source": source})
+        others = {k: v for k, v in changes.items() if k != "strategy"}
+        result = {"params": new.to_dict()}
+        if others:
+            result = self._emit("params", {"changes": others, "params": new.to_dict(),
+                                           "source": source})
+        step, t_s = self._where()
+        return {**result, "step": step, "t_s": t_s}
+
+    def set_master(self, theta1_rad_s: float, theta2_rad_s: float, insertion_mm_s: float,
+                   source: str = "api") -> Future[Any]:
+        """Hold a virtual-master command (rad/s, rad/s, mm/s); ends any preset."""
+        return self.submit(lambda: self._do_set_master(
+            theta1_rad_s, theta2_rad_s, insertion_mm_s, source))
+
+    def _do_set_master(self, theta1: float, theta2: float, insertion: float,
+                       source: str) -> dict[str, Any]:
+        values = {"theta1_rad_s": theta1, "theta2_rad_s": theta2,
+                  "insertion_mm_s": insertion}
+        for name, value in values.items():
+            if isinstance(value, bool) or not isinstance(value, int | float) \
+                    or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+        for name in ("theta1_rad_s", "theta2_rad_s"):
+            if abs(values[name]) > MASTER_MAX_THETA_RAD_S:
+                raise ValueError(f"{name} must be within +-{MASTER_MAX_THETA_RAD_S} rad/s, "
+                                 f"got {values[name]!r}")
+        if abs(insertion) > MASTER_MAX_INSERTION_MM_S:
+            raise ValueError(f"insertion_mm_s must be within +-{MASTER_MAX_INSERTION_MM_S} "
+                             f"mm/s, got {insertion!r}")
+        moving = any(v != 0 for v in values.values())
+        if moving:
+            self._require_motion_allowed()
+        if self._preset_run is not None:
+            self._end_preset("replaced")
+        self._master = OperatorCommand(np.array([float(theta1), float(theta2)]),
+                                       float(insertion))
+        return self._emit("master", {**command_dict(self._master), "source": source})
+
+    def play_preset(self, name: str, source: str = "api") -> Future[Any]:
+        """Start a named master preset now (replacing the held command)."""
+        return self.submit(lambda: self._do_play_preset(name, source))
+
+    def _do_play_preset(self, name: str, source: str) -> dict[str, Any]:
+        if name not in self.presets:
+            raise ValueError(f"unknown preset {name!r}; choose one of "
+                             f"{', '.join(sorted(self.presets)) or '(none)'}")
+        self._require_motion_allowed()
+        if self._preset_run is not None:
+            self._end_preset("replaced")
+        self._preset_run = self.presets[name].start(float(self.sim.plant_state.t_s))
+        self._preset_name = name
+        return self._emit("master", {**command_dict(self._master), "preset": name,
+                                     "source": source})
+
+    def _end_preset(self, why: str) -> None:
+        name = self._preset_name
+        self._preset_run = None
+        self._preset_name = None
+        self._master = OperatorCommand.zero()
+        self._emit("master", {**command_dict(self._master), "preset_ended": name,
+                              "reason": why, "source": "loop"})
+        self.status = self._make_status()
+
+    def rotate_eye(self, angle_rad: float, axis: tuple[float, float, float],
+                   duration_s: float, source: str = "api") -> Future[Any]:
+        """Turn the eye by angle_rad about axis (base frame) over duration_s, from now."""
+        return self.submit(lambda: self._do_rotate_eye(angle_rad, axis, duration_s, source))
+
+    def _do_rotate_eye(self, angle_rad: float, axis: tuple[float, float, float],
+                       duration_s: float, source: str) -> dict[str, Any]:
+        axis = tuple(float(v) for v in axis)  # type: ignore[assignment]
+        if len(axis) != 3:
+            raise ValueError("eye rotation axis must have 3 components")
+        event = self.sim.rotate_eye(float(angle_rad), axis, float(duration_s))
+        return self._emit("eye-rotation", {"angle_rad": event.angle_rad,
+                                           "axis": list(event.axis),
+                                           "duration_s": event.duration_s,
+                                           "source": source})
+
+    def estop(self, source: str = "api") -> Future[Any]:
+        """Latch the emergency stop: zero joint velocity, no learning, master zeroed."""
+        return self.submit(lambda: self._do_estop(source))
+
+    def _do_estop(self, source: str) -> dict[str, Any]:
+        already = self._estop
+        if self._preset_run is not None:
+            self._end_preset("emergency stop")
+        self._master = OperatorCommand.zero()
+        self._estop = True
+        if already:
+            step, t_s = self._where()
+            return {"kind": "estop", "step": step, "t_s": t_s, "already": True}
+        return self._emit("estop", {"source": source})
+
+    def estop_reset(self, source: str = "api") -> Future[Any]:
+        return self.submit(lambda: self._do_estop_reset(source))
+
+    def _do_estop_reset(self, source: str) -> dict[str, Any]:
+        if not self._estop:
+            step, t_s = self._where()
+            return {"kind": "estop-reset", "step": step, "t_s": t_s, "already": True}
+        self._estop = False
+        return self._emit("estop-reset", {"source": source})
+
+    def reset(self, source: str = "api") -> Future[Any]:
+        """Back to the scenario's initial state (learning cleared, master zeroed).
+
+        The emergency stop, if latched, stays latched.
+        """
+        return self.submit(lambda: self._do_reset(source))
+
+    def _do_reset(self, source: str) -> dict[str, Any]:
+        from_step, from_t = self._where()
+        if self._preset_run is not None:
+            self._end_preset("reset")
+        self._master = OperatorCommand.zero()
+        self.sim.reset()
+        return self._emit("reset", {"from_step": from_step, "from_t_s": from_t,
+                                    "source": source})
+
+    def reset_learning(self, source: str = "api") -> Future[Any]:
+        """W and b back to zero."""
+        return self.submit(lambda: self._do_reset_learning(source))
+
+    def _do_reset_learning(self, source: str) -> dict[str, Any]:
+        self.sim.reset_learning()
+        return self._emit("reset-learning", {"source": source})
+
+    def set_paused(self, paused: bool, source: str = "api") -> Future[Any]:
+        """Pause (the twin stops stepping; changes are still applied) or resume."""
+        return self.submit(lambda: self._do_set_paused(bool(paused), source))
+
+    def _do_set_paused(self, paused: bool, source: str) -> dict[str, Any]:
+        if paused == self._paused:
+            step, t_s = self._where()
+            return {"kind": "pause", "step": step, "t_s": t_s, "paused": paused,
+                    "already": True}
+        self._paused = paused
+        return self._emit("pause", {"paused": paused, "source": source})
+
+    # ---- sinks and listeners (copy-on-write: the loop iterates without a lock) -------
+
+    def add_sink(self, sink: SampleSink) -> None:
+        self._sinks = (*self._sinks, sink)
+
+    def remove_sink(self, sink: SampleSink) -> None:
+        self._sinks = tuple(s for s in self._sinks if s is not sink)
+
+    def subscribe(self, name: str, maxlen: int = 256) -> SampleBuffer[Sample]:
+        """A new drop-oldest buffer that receives every sample from now on."""
+        buffer: SampleBuffer[Sample] = SampleBuffer(name, maxlen)
+        self.add_sink(buffer)
+        return buffer
+
+    def add_event_listener(self, listener: EventListener) -> None:
+        self._listeners = (*self._listeners, listener)
+
+    def remove_event_listener(self, listener: EventListener) -> None:
+        self._listeners = tuple(li for li in self._listeners if li != listener)
+
+    # ---- reading (any thread) --------------------------------------------------------
+
+    def stats(self) -> dict[str, Any]:
+        """Loop timing and fan-out statistics (ms, Hz, counts)."""
+        periods = self._periods_s.recent()
+        compute = self._compute_s.recent()
+        starts = self._tick_starts.recent()
+        rate = 0.0
+        if len(starts) > 1:
+            span = float(starts.max() - starts.min())
+            rate = (len(starts) - 1) / span if span > 0 else 0.0
+
+        def percentile_ms(values: np.ndarray, q: float) -> float | None:
+            return float(np.percentile(values, q) * 1000.0) if len(values) else None
+
+        return {
+            "period_s": self.period_s,
+            "rate_hz": rate,
+            "period_p50_ms": percentile_ms(periods, 50),
+            "period_p99_ms": percentile_ms(periods, 99),
+            "compute_p99_ms": percentile_ms(compute, 99),
+            "overruns": self.overruns,
+            "ticks": self.ticks,
+            "steps": self.steps,
+            "sink_errors": self.sink_errors,
+            "dropped": {getattr(s, "name", type(s).__name__): int(getattr(s, "dropped", 0))
+                        for s in self._sinks},
+        }
+
+    def state_dict(self, sample: Sample | None = None) -> dict[str, Any] | None:
+        """The console's state: the sample (latest unless given) as `Sample.to_dict()`
+        plus estop, paused, params, the held master command, the preset and loop stats.
+        None before the first step."""
+        sample = self.latest if sample is None else sample
+        if sample is None:
+            return None
+        status = self.status
+        return {
+            **sample.to_dict(),
+            "estop": status.estop,
+            "paused": status.paused,
+            "params": status.params.to_dict(),
+            "master_command": command_dict(status.master),
+            "preset": status.preset,
+            "loop": self.stats(),
+        }
