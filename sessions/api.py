@@ -1,0 +1,120 @@
+"""HTTP routes for the sessions catalogue, for the console's FastAPI app.
+
+    app.include_router(make_router(sessions_dir, active_paths=lambda: {recorder.path}))
+
+- GET    /api/sessions                 {"dir", "sessions": [{id, created, duration_s,
+                                        strategy, peak_force_mN, scenario, samples,
+                                        size_bytes, source, label, status, error}]}
+- GET    /api/sessions/{id}            the inspection (sessions.catalogue.inspect_session)
+- GET    /api/sessions/{id}/download   the MCAP file
+- DELETE /api/sessions/{id}            {"deleted": id}
+- POST   /api/sessions/{id}/resim      body {"strategy": "fixed" | null, "set":
+                                        ["beta_mN=50", ...]}: the `resim` metrics plus
+                                        {"overlay": {time_s, original_force_mN,
+                                        rerun_force_mN}} for the force-trace overlay
+
+Errors: 400 for an id that is not a plain session name (ids cannot leave the
+directory) or a bad re-simulation request, 404 for no such session, 409 for deleting a
+session being recorded, 422 for a file that is not a readable session (the detail says
+why, for example that it needs `rcm-console sessions recover`). Starting and stopping a
+recording belongs to the console's loop: it names the file with
+`sessions.catalogue.new_session_path(sessions_dir, label)` and drives a
+`sessions.recording.Recorder`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from typing import Any
+
+from fastapi import APIRouter, HTTPException
+from fastapi.responses import FileResponse
+from pydantic import BaseModel, Field
+
+from sessions.catalogue import (
+    Catalogue,
+    InvalidSessionIdError,
+    SessionNotFoundError,
+)
+from sessions.reader import SessionError
+
+
+class ResimRequest(BaseModel):
+    """A re-simulation: another strategy and/or `key=value` overrides (as the CLI)."""
+
+    strategy: str | None = None
+    set: list[str] = Field(default_factory=list)
+
+
+def make_router(sessions_dir: Path,
+                active_paths: Callable[[], Iterable[Path]] | None = None) -> APIRouter:
+    """Routes over the sessions in `sessions_dir` (which need not exist yet).
+
+    active_paths: returns the files being recorded right now; they are listed with
+    status "recording" and cannot be deleted.
+    """
+    catalogue = Catalogue(sessions_dir)
+    router = APIRouter()
+
+    def active() -> set[Path]:
+        return {Path(p).resolve() for p in (active_paths() if active_paths else ())}
+
+    def path_of(session_id: str) -> Path:
+        try:
+            return catalogue.path(session_id)
+        except InvalidSessionIdError as exc:
+            raise HTTPException(status_code=400, detail=str(exc)) from exc
+        except SessionNotFoundError as exc:
+            raise HTTPException(status_code=404, detail=str(exc)) from exc
+
+    @router.get("/api/sessions")
+    def list_sessions() -> dict[str, Any]:
+        recording = active()
+        entries = []
+        for entry in catalogue.list():
+            if (catalogue.dir / entry["file"]).resolve() in recording:
+                entry = {**entry, "status": "recording", "error": None}
+            entries.append(entry)
+        return {"dir": str(catalogue.dir), "sessions": entries}
+
+    @router.get("/api/sessions/{session_id}")
+    def inspect(session_id: str) -> dict[str, Any]:
+        path = path_of(session_id)
+        if path.resolve() in active():
+            raise HTTPException(status_code=409, detail=f"session {session_id!r} is being "
+                                "recorded; inspect it after the recording stops")
+        try:
+            return catalogue.inspect(session_id)
+        except SessionError as exc:
+            raise HTTPException(status_code=422, detail=str(exc)) from exc
+
+    @router.get("/api/sessions/{session_id}/download")
+    def download(session_id: str) -> FileResponse:
+        path = path_of(session_id)
+        return FileResponse(path, media_type="application/octet-stream",
+                            filename=path.name)
+
+    @router.delete("/api/sessions/{session_id}")
+    def delete(session_id: str) -> dict[str, str]:
+        path = path_of(session_id)
+        if path.resolve() in active():
+            raise HTTPException(status_code=409, detail=f"session {session_id!r} is being "
+                                "recorded; stop the recording first")
+        catalogue.delete(session_id)
+        return {"deleted": session_id}
+
+    @router.post("/api/sessions/{session_id}/resim")
+    def resim(session_id: str, request: ResimRequest) -> dict[str, Any]:
+        from sessions.resim import ResimError, metrics, resimulate
+
+        path = path_of(session_id)
+        try:
+            result = resimulate(path, request.strategy, request.set)
+        except ResimError as exc:
+            raise HTTPException(status_code=400, detail=str(exc)) from exc
+        except SessionError as exc:
+            raise HTTPException(status_code=422, detail=str(exc)) from exc
+        return {**metrics(result), "overlay": result.force_overlay()}
+
+    return router

@@ -1,0 +1,207 @@
+"""The sessions directory: naming new recordings, listing, inspecting, deleting.
+
+A session's id is its file name without `.mcap`; ids are letters, digits, `.`, `_`
+and `-`, start with a letter or digit, and always name a file directly inside the
+sessions directory (`session_path` refuses anything else, so no id can reach outside
+it). The directory is configurable: `--sessions-dir`, else $RCM_SESSIONS_DIR, else
+~/.local/share/rcm-console/sessions (or $XDG_DATA_HOME/rcm-console/sessions).
+
+Listing reads each file's metadata and summary records through MCAP's index (no pass
+over the samples, except for a file that lacks the summary record), and remembers the
+result per (path, size, modification time). A file that is not a readable session is
+listed with status "damaged" and the reason, and never stops the listing.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import threading
+from collections import Counter
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from sessions.reader import SessionError, SessionReader, load_session
+from sessions.schemas import SAMPLE_TOPIC
+
+SESSIONS_DIR_ENV = "RCM_SESSIONS_DIR"
+SUFFIX = ".mcap"
+_ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,199}")
+_LABEL_CHARACTERS = re.compile(r"[^A-Za-z0-9_-]+")
+
+
+class SessionNotFoundError(LookupError):
+    """No session with that id in the sessions directory."""
+
+
+class InvalidSessionIdError(ValueError):
+    """An id that is not a plain session name (for example one with `/` or `..`)."""
+
+
+def default_sessions_dir() -> Path:
+    """$RCM_SESSIONS_DIR, else $XDG_DATA_HOME/rcm-console/sessions, else
+    ~/.local/share/rcm-console/sessions."""
+    configured = os.environ.get(SESSIONS_DIR_ENV)
+    if configured:
+        return Path(configured).expanduser()
+    data_home = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(data_home) / "rcm-console" / "sessions"
+
+
+def new_session_path(sessions_dir: str | Path, label: str | None = None,
+                     now: datetime | None = None) -> Path:
+    """A fresh file path for a new recording: YYYYMMDD-HHMMSS[-label].mcap (local time),
+    with -2, -3... when taken. Creates the directory, and the (empty) file, so that two
+    recordings started in the same second cannot get the same path. The label is
+    reduced to letters, digits, `_` and `-` (at most 40)."""
+    directory = Path(sessions_dir)
+    directory.mkdir(parents=True, exist_ok=True)
+    stamp = (now or datetime.now()).strftime("%Y%m%d-%H%M%S")
+    clean = _LABEL_CHARACTERS.sub("-", label or "").strip("-")[:40]
+    base = f"{stamp}-{clean}" if clean else stamp
+    counter = 1
+    while True:
+        candidate = directory / f"{base}{'' if counter == 1 else f'-{counter}'}{SUFFIX}"
+        try:
+            candidate.touch(exist_ok=False)
+            return candidate
+        except FileExistsError:
+            counter += 1
+
+
+def session_id(path: Path) -> str:
+    return path.name[:-len(SUFFIX)] if path.name.endswith(SUFFIX) else path.name
+
+
+def session_path(sessions_dir: str | Path, session_id: str) -> Path:
+    """The file of a session id; InvalidSessionIdError for an id that is not a plain name or
+    leads outside the directory, SessionNotFoundError when there is no such file."""
+    if not isinstance(session_id, str) or not _ID_PATTERN.fullmatch(session_id) \
+            or ".." in session_id:
+        raise InvalidSessionIdError(f"invalid session id {session_id!r}")
+    directory = Path(sessions_dir).resolve()
+    path = directory / f"{session_id}{SUFFIX}"
+    resolved = path.resolve()
+    if resolved.parent != directory:  # a symlink pointing elsewhere
+        raise InvalidSessionIdError(f"session {session_id!r} is outside the sessions directory")
+    if not resolved.is_file():
+        raise SessionNotFoundError(f"no session {session_id!r} in {directory}")
+    return path
+
+
+def _iso_from_mtime(path: Path) -> str:
+    return datetime.fromtimestamp(path.stat().st_mtime, UTC).isoformat(timespec="seconds")
+
+
+def _entry(path: Path) -> dict[str, Any]:
+    stat = path.stat()
+    entry: dict[str, Any] = {
+        "id": session_id(path), "file": path.name, "size_bytes": stat.st_size,
+        "created": _iso_from_mtime(path), "duration_s": None, "strategy": None,
+        "peak_force_mN": None, "scenario": None, "samples": None, "source": None,
+        "label": "", "status": "ok", "error": None,
+    }
+    try:
+        with SessionReader(path) as reader:
+            meta = reader.metadata
+            summary = reader.session_summary
+            if summary is None:  # an older or foreign file: compute from the samples
+                norms = [r.data["force_mN"]["norm"] for r in reader.records(
+                    topics=(SAMPLE_TOPIC,))]
+                summary = {"peak_force_mN": max(norms, default=0.0), "samples": len(norms)}
+            strategies = summary.get("strategies") or [meta.get("strategy")]
+            entry.update(
+                created=meta.get("created", entry["created"]),
+                duration_s=reader.duration_s,
+                strategy=meta.get("strategy") if len(strategies) <= 1 else
+                "+".join(str(s) for s in strategies),
+                peak_force_mN=summary.get("peak_force_mN"),
+                samples=summary.get("samples"), scenario=meta.get("scenario"),
+                source=meta.get("source"), label=meta.get("label", ""))
+    except (SessionError, KeyError, TypeError) as exc:
+        entry.update(status="damaged", error=str(exc))
+    return entry
+
+
+class Catalogue:
+    """The sessions of one directory, with listing results cached per file version."""
+
+    def __init__(self, sessions_dir: str | Path) -> None:
+        self.dir = Path(sessions_dir)
+        self._cache: dict[Path, tuple[tuple[int, int], dict[str, Any]]] = {}
+        self._lock = threading.Lock()
+
+    def path(self, session_id: str) -> Path:
+        return session_path(self.dir, session_id)
+
+    def list(self) -> list[dict[str, Any]]:
+        """Every *.mcap file of the directory, newest first (by created)."""
+        if not self.dir.is_dir():
+            return []
+        entries = []
+        seen = set()
+        for path in sorted(self.dir.glob(f"*{SUFFIX}")):
+            if not path.is_file() or not _ID_PATTERN.fullmatch(session_id(path)):
+                continue
+            try:
+                stat = path.stat()
+            except OSError:
+                continue  # deleted while listing
+            version = (stat.st_size, stat.st_mtime_ns)
+            with self._lock:
+                cached = self._cache.get(path)
+            if cached is None or cached[0] != version:
+                cached = (version, _entry(path))
+                with self._lock:
+                    self._cache[path] = cached
+            seen.add(path)
+            entries.append(cached[1])
+        with self._lock:
+            for stale in set(self._cache) - seen:
+                del self._cache[stale]
+        return sorted(entries, key=lambda e: (e["created"], e["id"]), reverse=True)
+
+    def inspect(self, session_id: str) -> dict[str, Any]:
+        return inspect_session(self.path(session_id))
+
+    def delete(self, session_id: str) -> Path:
+        path = self.path(session_id)
+        path.unlink()
+        with self._lock:
+            self._cache.pop(path, None)
+        return path
+
+
+def inspect_session(path: str | Path) -> dict[str, Any]:
+    """What a session holds: metadata, duration, channels {topic, schema, messages},
+    event counts and the `rcm-console run` metrics of its samples. SessionError on a
+    damaged file."""
+    from controller.scenario import ScenarioError, build_scenario
+    from sessions.resim import summary_metrics_of
+
+    path = Path(path)
+    session = load_session(path)
+    meta = session.metadata
+    metrics = None
+    if session.samples:
+        try:
+            scenario = build_scenario(meta["scenario_raw"])
+        except (KeyError, TypeError, ValueError, ScenarioError) as exc:
+            raise SessionError(f"{path}: the recorded scenario does not build: {exc}") from exc
+        metrics = summary_metrics_of(scenario, meta.get("strategy", ""), meta.get("seed", 0),
+                                     session.sample_objects())
+    described = {key: meta.get(key) for key in (
+        "scenario", "seed", "strategy", "step_s", "software_version", "created", "source",
+        "label", "parent")}
+    return {
+        "id": session_id(path), "file": str(path), **described,
+        "params": meta.get("params"),
+        "starts_mid_run": "initial_state" in meta,
+        "duration_s": session.duration_s,
+        "samples": len(session.samples),
+        "dropped": (session.summary or {}).get("dropped"),
+        "channels": session.channels,
+        "events": dict(Counter(e.get("kind", "?") for e in session.events)),
+        "metrics": metrics,
+    }

@@ -1,0 +1,606 @@
+"""Recording sessions to MCAP: headless runs (`record_run`) and the live loop (`Recorder`).
+
+A session file holds, in this order: a metadata record `rcm.session` (scenario name and
+raw TOML dict, seed, strategy, parameters, step, software version, optionally a twin
+state snapshot), then chunks of messages on the channels of sessions/schemas.py, then at
+close a metadata record `rcm.session.summary` (duration, sample count, peak and mean
+force, samples dropped) and MCAP's summary section with the indexes.
+
+Times: each message's log_time is nanoseconds since the Unix epoch; every message of a
+file has a later log_time than the one before (ties are broken by one nanosecond), so
+sorting by log_time gives the order in which things happened. A live recording stamps
+the wall clock when `Recorder.sample()`/`event()` is called; a headless run stamps the
+start of the recording plus the twin time of the sample. Session time (what replay and
+the catalogue show) is log_time minus the first message's log_time.
+
+Crash safety: the live recorder closes the open chunk and flushes the file every
+`flush_period_s` (0.5 s), so a SIGKILL loses at most what arrived since (about 0.5 s,
+plus the queue the writer thread had not reached). The file then lacks its summary;
+`rcm-console sessions recover FILE` (sessions/recover.py) rebuilds it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.metadata
+import json
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import Iterable
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+import pinocchio as pin
+from mcap.writer import CompressionType, Writer
+
+from controller.params import ControllerParams
+from controller.scenario import Scenario, build_scenario
+from controller.simulation import Sample, Simulation
+from sessions.schemas import (
+    CHANNELS,
+    EVENT_KINDS,
+    EVENT_TOPIC,
+    SAMPLE_TOPIC,
+    SCENE_TOPIC,
+    SESSION_METADATA_NAME,
+    SUMMARY_METADATA_NAME,
+    TF_TOPIC,
+)
+
+# Metadata every session carries (see session_metadata()).
+REQUIRED_METADATA = ("scenario", "scenario_raw", "seed", "strategy", "params", "step_s",
+                     "software_version")
+
+MM_TO_M = 1e-3
+# Force arrow in the 3D scene: this many mm of arrow per mN of trocar force.
+FORCE_ARROW_MM_PER_MN = 0.01
+# 3D channels are written at most this often (session time); samples always.
+DEFAULT_SCENE_PERIOD_S = 1.0 / 30.0
+# Smaller chunks seek faster when scrubbing a replay; 256 KiB holds about 100 samples.
+DEFAULT_CHUNK_SIZE = 256 * 1024
+
+
+class RecordingError(RuntimeError):
+    """A recording could not be started or written; the message names the file."""
+
+
+def software_version() -> str:
+    try:
+        return importlib.metadata.version("rcm-console")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def session_metadata(scenario: Scenario, params: ControllerParams, seed: int, *,
+                     source: str = "console", label: str = "",
+                     initial_state: dict[str, Any] | None = None,
+                     **extra: Any) -> dict[str, Any]:
+    """The metadata of a session (what `Recorder` and `record_run` write).
+
+    params: the controller parameters in force at the first recorded step.
+    source: "run" (headless), "console" (live) or "resim" (a re-simulation).
+    initial_state: a `sessions.snapshot.capture_state(sim)` taken just before the first
+        recorded step, when the recording does not start at the scenario's initial state.
+    extra: further JSON-ready values (for example parent=... for a re-simulation).
+    """
+    metadata = {
+        "scenario": scenario.name, "scenario_raw": scenario.raw, "seed": int(seed),
+        "strategy": params.strategy, "params": params.to_dict(),
+        "step_s": scenario.step_s, "software_version": software_version(),
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "source": source, "label": label, **extra,
+    }
+    if initial_state is not None:
+        metadata["initial_state"] = initial_state
+    return metadata
+
+
+def _check_metadata(metadata: dict[str, Any]) -> dict[str, str]:
+    """Validate and encode metadata as MCAP wants it: every value a JSON string."""
+    if not isinstance(metadata, dict):
+        raise RecordingError(f"session metadata must be a dict, got {type(metadata).__name__}")
+    missing = [key for key in REQUIRED_METADATA if key not in metadata]
+    if missing:
+        raise RecordingError(f"session metadata lacks {', '.join(missing)}")
+    metadata = {"created": datetime.now(UTC).isoformat(timespec="seconds"), **metadata}
+    try:
+        ControllerParams(**metadata["params"])
+        build_scenario(metadata["scenario_raw"])
+        return {key: json.dumps(value, allow_nan=False) for key, value in metadata.items()}
+    except (TypeError, ValueError, KeyError) as exc:
+        raise RecordingError(f"invalid session metadata: {exc}") from exc
+
+
+def _timestamp(log_time_ns: int) -> dict[str, int]:
+    return {"sec": log_time_ns // 1_000_000_000, "nsec": log_time_ns % 1_000_000_000}
+
+
+def _vector3(v_mm: Iterable[float]) -> dict[str, float]:
+    x, y, z = (float(c) * MM_TO_M for c in v_mm)
+    return {"x": x, "y": y, "z": z}
+
+
+def _quaternion(rotation: np.ndarray) -> dict[str, float]:
+    x, y, z, w = pin.Quaternion(np.asarray(rotation, dtype=float)).coeffs()
+    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
+
+
+def _rotation_from(unit_from: np.ndarray, unit_to: np.ndarray) -> dict[str, float]:
+    q = pin.Quaternion.FromTwoVectors(unit_from, unit_to)
+    x, y, z, w = q.coeffs()
+    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
+
+
+_IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+
+
+def _colour(r: float, g: float, b: float, a: float = 1.0) -> dict[str, float]:
+    return {"r": r, "g": g, "b": b, "a": a}
+
+
+def _sphere(centre_mm: Iterable[float], diameter_mm: float,
+            colour: dict[str, float]) -> dict[str, Any]:
+    d = diameter_mm * MM_TO_M
+    return {"pose": {"position": _vector3(centre_mm), "orientation": _IDENTITY},
+            "size": {"x": d, "y": d, "z": d}, "color": colour}
+
+
+def _entity(entity_id: str, stamp: dict[str, int], frame_id: str = "base",
+            **primitives: list[dict[str, Any]]) -> dict[str, Any]:
+    entity: dict[str, Any] = {
+        "timestamp": stamp, "frame_id": frame_id, "id": entity_id,
+        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": frame_id != "base",
+        "metadata": [],
+    }
+    for kind in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts",
+                 "models"):
+        entity[kind] = primitives.get(kind, [])
+    return entity
+
+
+class SceneGeometry:
+    """Turns a sample into Foxglove 3D messages (metres, frame `base` = robot base).
+
+    Frames: `tool` sits at the lower gimbal A with its z axis along the tool axis;
+    `eye` sits at the eye centre, turned with the eye.
+    """
+
+    def __init__(self, scenario_raw: dict[str, Any]) -> None:
+        eye = build_scenario(scenario_raw).plant.eye
+        self.eye_centre_mm = np.asarray(eye.centre_mm, dtype=float)
+        self.eye_radius_mm = float(eye.radius_mm)
+        self.trocar_rest_mm = np.asarray(eye.trocar_mm, dtype=float)
+
+    def transforms(self, sample: dict[str, Any], log_time_ns: int) -> list[dict[str, Any]]:
+        stamp = _timestamp(log_time_ns)
+        axis = np.asarray(sample["tool_axis"], dtype=float)
+        return [
+            {"timestamp": stamp, "parent_frame_id": "base", "child_frame_id": "tool",
+             "translation": _vector3(sample["gimbal_a_mm"]),
+             "rotation": _rotation_from(np.array([0.0, 0.0, 1.0]), axis)},
+            {"timestamp": stamp, "parent_frame_id": "base", "child_frame_id": "eye",
+             "translation": _vector3(self.eye_centre_mm),
+             "rotation": _quaternion(np.asarray(sample["eye_rotation"]))},
+        ]
+
+    def scene(self, sample: dict[str, Any], log_time_ns: int) -> dict[str, Any]:
+        stamp = _timestamp(log_time_ns)
+        force = sample["force_mN"]
+        force_xyz = np.array([force["x"], force["y"], force["z"]], dtype=float)
+        force_norm = float(np.linalg.norm(force_xyz))
+        # Trocar colour: green when relaxed, red at 1 N and above.
+        level = min(1.0, force["norm"] / 1000.0)
+        arrows = []
+        if force_norm > 1e-9:
+            arrows.append({
+                "pose": {"position": _vector3(sample["trocar_mm"]),
+                         "orientation": _rotation_from(np.array([1.0, 0.0, 0.0]),
+                                                       force_xyz / force_norm)},
+                "shaft_length": force_norm * FORCE_ARROW_MM_PER_MN * MM_TO_M,
+                "shaft_diameter": 0.2 * MM_TO_M, "head_length": 0.8 * MM_TO_M,
+                "head_diameter": 0.5 * MM_TO_M, "color": _colour(0.9, 0.2, 0.1)})
+        radius_line_end = (self.trocar_rest_mm - self.eye_centre_mm)
+        pivot = sample["pivot_mm"]
+        return {"deletions": [], "entities": [
+            _entity("eye", stamp, "eye", spheres=[
+                _sphere((0.0, 0.0, 0.0), 2 * self.eye_radius_mm, _colour(0.95, 0.9, 0.85, 0.35))
+            ], lines=[{
+                "type": 0, "pose": {"position": _vector3((0, 0, 0)), "orientation": _IDENTITY},
+                "thickness": 0.15 * MM_TO_M, "scale_invariant": False,
+                "points": [_vector3((0, 0, 0)), _vector3(radius_line_end)],
+                "color": _colour(0.5, 0.4, 0.3, 0.8), "colors": [], "indices": []}]),
+            _entity("needle", stamp, lines=[{
+                "type": 0, "pose": {"position": _vector3((0, 0, 0)), "orientation": _IDENTITY},
+                "thickness": 0.31 * MM_TO_M, "scale_invariant": False,
+                "points": [_vector3(sample["gimbal_a_mm"]), _vector3(sample["tip_mm"])],
+                "color": _colour(0.75, 0.75, 0.8), "colors": [], "indices": []}]),
+            _entity("trocar", stamp, spheres=[
+                _sphere(sample["trocar_mm"], 1.0, _colour(level, 1.0 - 0.7 * level, 0.2, 0.8))]),
+            _entity("rcm_point", stamp, spheres=[
+                _sphere(sample["rcm_point_mm"], 0.6, _colour(0.2, 0.4, 1.0))]),
+            _entity("pivot", stamp, spheres=[] if pivot is None else [
+                _sphere(pivot, 0.5, _colour(1.0, 0.6, 0.1))]),
+            _entity("force", stamp, arrows=arrows, texts=[{
+                "pose": {"position": _vector3(np.add(sample["trocar_mm"], (0.0, 0.0, 2.0))),
+                         "orientation": _IDENTITY},
+                "billboard": True, "font_size": 14.0, "scale_invariant": True,
+                "color": _colour(1.0, 1.0, 1.0),
+                "text": f"|tau| {force['norm']:.0f} mN  {sample['module']}"}]),
+        ]}
+
+
+class SummaryStats:
+    """Running totals for the `rcm.session.summary` record."""
+
+    def __init__(self, step_s: float) -> None:
+        self.step_s = step_s
+        self.samples = 0
+        self.events = 0
+        self.force_sum_mN = 0.0
+        self.peak_force_mN = 0.0
+        self.first_log_ns: int | None = None
+        self.first_sample_ns: int | None = None
+        self.last_sample_ns: int | None = None
+        self.strategies: list[str] = []
+
+    def add_sample(self, sample: dict[str, Any], log_time_ns: int) -> None:
+        norm = float(sample["force_mN"]["norm"])
+        self.samples += 1
+        self.force_sum_mN += norm
+        self.peak_force_mN = max(self.peak_force_mN, norm)
+        if sample["strategy"] not in self.strategies:
+            self.strategies.append(sample["strategy"])
+        self._seen(log_time_ns)
+        if self.first_sample_ns is None:
+            self.first_sample_ns = log_time_ns
+        self.last_sample_ns = log_time_ns
+
+    def add_event(self, log_time_ns: int) -> None:
+        self.events += 1
+        self._seen(log_time_ns)
+
+    def _seen(self, log_time_ns: int) -> None:
+        if self.first_log_ns is None:
+            self.first_log_ns = log_time_ns
+
+    @property
+    def duration_s(self) -> float:
+        """From the first message to the end of the last sample's step, s."""
+        if self.last_sample_ns is None or self.first_log_ns is None:
+            return 0.0
+        return (self.last_sample_ns - self.first_log_ns) / 1e9 + self.step_s
+
+    def as_metadata(self, dropped: int) -> dict[str, str]:
+        values = {
+            "duration_s": self.duration_s, "samples": self.samples, "events": self.events,
+            "peak_force_mN": self.peak_force_mN,
+            "mean_force_mN": self.force_sum_mN / self.samples if self.samples else 0.0,
+            "strategies": self.strategies, "dropped": dropped,
+        }
+        return {key: json.dumps(value) for key, value in values.items()}
+
+
+class SessionWriter:
+    """Writes one session file, synchronously (the caller owns the thread).
+
+    `write_sample` / `write_event` take JSON-ready dicts and a log time (ns); `flush`
+    closes the open chunk and pushes it to the OS; `finish` writes the summary and
+    closes the file. Not thread-safe.
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, Any], *,
+                 chunk_size: int = DEFAULT_CHUNK_SIZE,
+                 scene_period_s: float = DEFAULT_SCENE_PERIOD_S) -> None:
+        self.path = Path(path)
+        encoded = _check_metadata(metadata)
+        self.geometry = SceneGeometry(metadata["scenario_raw"])
+        self.stats = SummaryStats(float(metadata["step_s"]))
+        self.scene_period_ns = int(scene_period_s * 1e9)
+        self._last_scene_ns: int | None = None
+        self._last_log_ns = 0
+        self._sequence = 0
+        try:
+            self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed in finish)
+        except OSError as exc:
+            raise RecordingError(f"cannot record to {self.path}: {exc.strerror}") from exc
+        self._writer = Writer(self._file, chunk_size=chunk_size,
+                              compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library=f"rcm-console/{software_version()}")
+        self._channels: dict[str, int] = {}
+        for spec in CHANNELS:
+            schema_id = self._writer.register_schema(spec.schema_name, "jsonschema",
+                                                     spec.schema_text.encode())
+            self._channels[spec.topic] = self._writer.register_channel(spec.topic, "json",
+                                                                       schema_id)
+        self._writer.add_metadata(SESSION_METADATA_NAME, encoded)
+        self._writer.flush()
+        self.finished = False
+
+    def _next_time(self, log_time_ns: int) -> int:
+        log_time_ns = max(int(log_time_ns), self._last_log_ns + 1)
+        self._last_log_ns = log_time_ns
+        return log_time_ns
+
+    def _add(self, topic: str, message: dict[str, Any], log_time_ns: int) -> None:
+        self._sequence = (self._sequence + 1) % 2**32
+        self._writer.add_message(self._channels[topic], log_time=log_time_ns,
+                                 data=json.dumps(message).encode(), publish_time=log_time_ns,
+                                 sequence=self._sequence)
+
+    def write_sample(self, sample: dict[str, Any], log_time_ns: int) -> int:
+        """Write a sample dict (Sample.to_dict()); returns the log time used."""
+        log_time_ns = self._next_time(log_time_ns)
+        self._add(SAMPLE_TOPIC, sample, log_time_ns)
+        self.stats.add_sample(sample, log_time_ns)
+        if self._last_scene_ns is None or \
+                log_time_ns - self._last_scene_ns >= self.scene_period_ns:
+            self._last_scene_ns = log_time_ns
+            for transform in self.geometry.transforms(sample, log_time_ns):
+                self._add(TF_TOPIC, transform, log_time_ns)
+            self._add(SCENE_TOPIC, self.geometry.scene(sample, log_time_ns), log_time_ns)
+        return log_time_ns
+
+    def write_event(self, event: dict[str, Any], log_time_ns: int) -> int:
+        """Write an event dict {kind, step, t_s, data}; returns the log time used."""
+        log_time_ns = self._next_time(log_time_ns)
+        self._add(EVENT_TOPIC, event, log_time_ns)
+        self.stats.add_event(log_time_ns)
+        return log_time_ns
+
+    def flush(self) -> None:
+        self._writer.flush()
+
+    def finish(self, dropped: int = 0) -> None:
+        if self.finished:
+            return
+        self.finished = True
+        try:
+            self._writer.add_metadata(SUMMARY_METADATA_NAME, self.stats.as_metadata(dropped))
+            self._writer.finish()
+        finally:
+            self._file.close()
+
+    def abandon(self) -> None:
+        """Close the file without a summary (after a write error)."""
+        self.finished = True
+        with contextlib.suppress(OSError):
+            self._file.close()
+
+
+def make_event(kind: str, step: int, t_s: float, data: dict[str, Any] | None) -> dict[str, Any]:
+    """Validate an event; raises ValueError naming the problem."""
+    if kind not in EVENT_KINDS:
+        raise ValueError(f"unknown event kind {kind!r}; choose one of {', '.join(EVENT_KINDS)}")
+    if isinstance(step, bool) or not isinstance(step, int | np.integer) or step < 0:
+        raise ValueError(f"event step must be a non-negative integer, got {step!r}")
+    if not isinstance(t_s, int | float) or not math.isfinite(t_s):
+        raise ValueError(f"event t_s must be a finite number, got {t_s!r}")
+    data = {} if data is None else data
+    if not isinstance(data, dict):
+        raise ValueError(f"event data must be a dict, got {type(data).__name__}")
+    event = {"kind": kind, "step": int(step), "t_s": float(t_s), "data": data}
+    try:
+        json.dumps(event, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"event data must be JSON-ready: {exc}") from exc
+    return event
+
+
+def _sample_dict(sample: Sample | dict[str, Any]) -> dict[str, Any]:
+    return sample if isinstance(sample, dict) else sample.to_dict()
+
+
+def record_run(path: str | Path, scenario: Scenario, strategy: str, seed: int,
+               samples: list[Sample]) -> None:
+    """Record a finished headless run (`rcm-console run --record FILE.mcap`).
+
+    The scenario's own eye rotations are written as events marked "scripted" (for the
+    channel and the timeline; re-simulation takes them from the scenario).
+    """
+    params = scenario.controller.updated(strategy=strategy)
+    writer = SessionWriter(path, session_metadata(scenario, params, seed, source="run"))
+    start_ns = time.time_ns()
+    pending = sorted(scenario.events, key=lambda e: e.start_s)
+    try:
+        for sample in samples:
+            # An event that starts within this step is in effect from this sample on.
+            while pending and pending[0].start_s < sample.t_s + scenario.step_s - 1e-12:
+                event = pending.pop(0)
+                writer.write_event(make_event("eye-rotation", sample.step, event.start_s, {
+                    "angle_rad": event.angle_rad, "axis": list(event.axis),
+                    "duration_s": event.duration_s, "scripted": True,
+                }), start_ns + round(max(event.start_s, sample.t_s) * 1e9))
+            writer.write_sample(sample.to_dict(), start_ns + round(sample.t_s * 1e9))
+        writer.finish()
+    except BaseException:
+        writer.abandon()
+        raise
+
+
+def start_recording(sim: Simulation, path: str | Path, *, label: str = "",
+                    **recorder_options: Any) -> Recorder:
+    """A Recorder for a live twin, with its metadata and a snapshot of its state.
+
+    Call it on the control-loop thread between two steps, and connect the recorder in
+    the same call, so that it sees every step from the snapshot on. With the console's
+    `server.loop.ControlLoop`:
+
+        def begin():
+            recorder = start_recording(loop.sim, new_session_path(sessions_dir, label))
+            loop.add_sink(recorder)
+            loop.add_event_listener(recorder.event)
+            return recorder
+        recorder = loop.submit(begin).result()
+        ...
+        loop.submit(lambda: (loop.remove_sink(recorder),
+                             loop.remove_event_listener(recorder.event))).result()
+        recorder.close()
+    """
+    from sessions.snapshot import capture_state
+
+    metadata = session_metadata(sim.scenario, sim.params, sim.seed, source="console",
+                                label=label, initial_state=capture_state(sim))
+    return Recorder(path, metadata, **recorder_options)
+
+
+class DropOldestQueue:
+    """A bounded FIFO that never blocks: when full, `put` drops the oldest item and
+    counts it in `dropped`. Thread-safe; `drain` takes everything at once."""
+
+    def __init__(self, maxsize: int) -> None:
+        if maxsize < 1:
+            raise ValueError(f"queue size must be >= 1, got {maxsize}")
+        self.maxsize = maxsize
+        self.dropped = 0
+        self._items: deque[Any] = deque()
+        self._lock = threading.Lock()
+
+    def put(self, item: Any) -> None:
+        with self._lock:
+            if len(self._items) >= self.maxsize:
+                self._items.popleft()
+                self.dropped += 1
+            self._items.append(item)
+
+    def count_dropped(self, n: int = 1) -> None:
+        """Count items dropped elsewhere (for example after a write error)."""
+        with self._lock:
+            self.dropped += n
+
+    def drain(self) -> list[Any]:
+        with self._lock:
+            items = list(self._items)
+            self._items.clear()
+        return items
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+class Recorder:
+    """Records the live loop to `path` without ever blocking it.
+
+    `sample(sample)` and `event(kind, step, t_s, data)` only stamp the wall clock and
+    queue; a writer thread of the recorder's own serialises and writes, and closes a
+    chunk at least every `flush_period_s`. Samples beyond `queue_size` waiting for the
+    writer are dropped oldest first and counted in `dropped`; events are never dropped.
+    Hand over a `Sample` (or its dict) and do not modify it afterwards.
+
+    The metadata (see `session_metadata`) must describe the twin as it is just before
+    the first sample handed over: parameters in force, and `initial_state` when that is
+    not the scenario's initial state. Call the methods from the loop thread in step
+    order: an event with step k is one that took effect before the sample of step k.
+    After `close()`, further samples and events are ignored.
+    """
+
+    def __init__(self, path: str | Path, metadata: dict[str, Any], *,
+                 queue_size: int = 10_000, flush_period_s: float = 0.5,
+                 scene_period_s: float = DEFAULT_SCENE_PERIOD_S) -> None:
+        if not flush_period_s > 0:
+            raise ValueError(f"flush_period_s must be > 0, got {flush_period_s}")
+        self.path = Path(path)
+        self._samples = DropOldestQueue(queue_size)
+        self._events: deque[tuple[int, int, dict[str, Any]]] = deque()
+        self._order_lock = threading.Lock()
+        self._order = 0
+        self._flush_period_s = flush_period_s
+        self._writer = SessionWriter(path, metadata, scene_period_s=scene_period_s)
+        self._stop = threading.Event()
+        self._closed = False
+        self.written = 0
+        self.error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name=f"recorder:{self.path.name}",
+                                        daemon=True)
+        self._thread.start()
+
+    @property
+    def dropped(self) -> int:
+        """Samples dropped because the writer fell behind (or failed)."""
+        return self._samples.dropped
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _next_order(self) -> int:
+        with self._order_lock:
+            self._order += 1
+            return self._order
+
+    def sample(self, sample: Sample | dict[str, Any]) -> None:
+        """Queue one loop sample (never blocks)."""
+        if self._closed:
+            return
+        self._samples.put((self._next_order(), time.time_ns(), sample))
+
+    def event(self, kind: str, step: int, t_s: float, data: dict[str, Any] | None = None
+              ) -> None:
+        """Queue an event (kinds in sessions.schemas.EVENT_KINDS; raises ValueError on a
+        bad kind or data, before anything is queued)."""
+        event = make_event(kind, step, t_s, data)
+        if self._closed:
+            return
+        self._events.append((self._next_order(), time.time_ns(), event))
+
+    def _take(self) -> list[tuple[int, int, str, Any]]:
+        items = [(order, t, "sample", s) for order, t, s in self._samples.drain()]
+        while self._events:
+            order, t, event = self._events.popleft()
+            items.append((order, t, "event", event))
+        items.sort(key=lambda item: item[0])
+        return items
+
+    def _run(self) -> None:
+        last_flush = time.monotonic()
+        poll_s = min(0.1, self._flush_period_s / 5)
+        while True:
+            stopping = self._stop.wait(poll_s)
+            for _, log_time_ns, kind, payload in self._take():
+                if self.error is not None:
+                    if kind == "sample":
+                        self._samples.count_dropped()
+                    continue
+                try:
+                    if kind == "sample":
+                        self._writer.write_sample(_sample_dict(payload), log_time_ns)
+                        self.written += 1
+                    else:
+                        self._writer.write_event(payload, log_time_ns)
+                except Exception as exc:  # disk full, unwritable value: stop writing
+                    self.error = exc
+            if self.error is None and (stopping or
+                                       time.monotonic() - last_flush >= self._flush_period_s):
+                try:
+                    self._writer.flush()
+                except Exception as exc:
+                    self.error = exc
+                last_flush = time.monotonic()
+            if stopping:
+                break
+
+    def close(self) -> None:
+        """Write what is queued, the summary and the index; raises RecordingError if
+        writing failed at any point (the file then needs `sessions recover`)."""
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        self._thread.join()
+        if self.error is None:
+            try:
+                self._writer.finish(dropped=self.dropped)
+            except Exception as exc:
+                self.error = exc
+        if self.error is not None:
+            self._writer.abandon()
+            raise RecordingError(f"recording to {self.path} failed: {self.error}")
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,353 @@
+"""Re-simulation: run a recorded session's operator inputs through the twin again,
+with the recorded parameters (to check that the twin reproduces it) or with others
+("what if beta had been lower?").
+
+The twin is rebuilt from the recording's metadata: the scenario from its raw TOML dict
+(`build_scenario`), the seed, the parameters in force at the first recorded step, and
+the twin state snapshot when the recording started mid-run. Then the records are
+replayed in order: an event with step k is applied when the twin is about to take
+step k (params -> `set_params`, eye-rotation -> `rotate_eye`, which starts at the
+twin's current time, reset, reset-learning, strategy; from estop to estop-reset the
+twin is held as the console's loop holds it: zero command, fixed strategy, no
+learning), and each recorded sample's master command drives the step of the same
+number. Steps whose samples the recorder dropped are driven by the last
+master command known (from "master" events or the sample before).
+
+The operator's inputs are replayed as recorded (open loop): an operator who would have
+reacted to a different force is not re-simulated; nor is a scripted sweep's reversal.
+
+Overrides: `--strategy S` and controller keys in `--set` (beta_mN=50,
+controller.l_r=2) hold for the whole re-run: recorded changes of those keys are
+skipped, recorded changes of other keys still apply. Other `--set` keys change the
+scenario (eye.rotational_stiffness_mNmm_per_rad=...), as in `rcm-console run`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+from controller.metrics import run_metrics
+from controller.params import ControllerParams
+from controller.scenario import (
+    Scenario,
+    ScenarioError,
+    apply_overrides,
+    build_scenario,
+    parse_override,
+)
+from controller.simulation import Sample, Simulation
+from controller.step import OperatorCommand
+from sessions.reader import Session, SessionError, load_session, master_command
+from sessions.recording import SessionWriter, session_metadata
+from sessions.snapshot import restore_state
+
+_CONTROLLER_KEYS = {f.name for f in fields(ControllerParams)}
+
+
+class ResimError(ValueError):
+    """A re-simulation cannot be set up or run; the message names the problem."""
+
+
+@dataclass
+class ResimResult:
+    """Original and re-run of one session.
+
+    original: the recorded sample dicts; rerun: the re-run's samples, one per recorded
+    sample (same step numbers), plus steps filled where the recording had dropped one.
+    rerun_for_original[i]: index into rerun of the step matching original[i].
+    identical: every recorded sample equals its re-run (exact float equality).
+    first_difference: (index into original, key) of the first mismatch, or None.
+    """
+
+    scenario: Scenario
+    seed: int
+    original_params: ControllerParams
+    params: ControllerParams
+    changes: dict[str, Any]
+    original: list[dict[str, Any]]
+    rerun: list[Sample]
+    rerun_for_original: list[int]
+    original_times_s: list[float]
+    filled_steps: int
+    events_applied: list[dict[str, Any]]
+    events_skipped: list[dict[str, Any]]
+    rerun_events: dict[int, dict[str, Any]]
+    identical: bool = False
+    first_difference: tuple[int, str] | None = None
+    notes: list[str] = field(default_factory=list)
+
+    def force_overlay(self) -> dict[str, list[float]]:
+        """Original and re-run |tau| (mN) against session time (s), sample by sample."""
+        return {
+            "time_s": list(self.original_times_s),
+            "original_force_mN": [d["force_mN"]["norm"] for d in self.original],
+            "rerun_force_mN": [self.rerun[i].tau_norm_mN for i in self.rerun_for_original],
+        }
+
+
+def hold_step(sim: Simulation) -> Sample:
+    """One step held by the emergency stop, exactly as the console's control loop takes
+    it (server/loop.py ControlLoop._hold_step): zero command under the fixed strategy
+    (qdot = 0, no learning), the sample labelled with the strategy in force."""
+    params = sim.params
+    sim.params = params.updated(strategy="fixed")
+    try:
+        sample = sim.step(OperatorCommand.zero())
+    finally:
+        sim.params = params
+    return replace(sample, strategy=params.strategy)
+
+
+def _param_changes(data: dict[str, Any]) -> dict[str, Any]:
+    """The changes of a "params" event: {"changes": {...}} (the console's loop) or bare."""
+    if isinstance(data.get("changes"), dict):
+        return dict(data["changes"])
+    return {k: v for k, v in data.items() if k not in ("source", "params")}
+
+
+def after_event_s(scenario: Scenario) -> float | None:
+    """End of the scenario's first eye rotation (as `rcm-console run` reports)."""
+    if not scenario.events:
+        return None
+    return scenario.events[0].start_s + scenario.events[0].duration_s
+
+
+def split_overrides(overrides: list[str]) -> tuple[dict[str, Any], list[tuple[str, Any]]]:
+    """`key=value` texts -> (controller changes, scenario overrides). ResimError on a
+    malformed one."""
+    controller: dict[str, Any] = {}
+    scenario: list[tuple[str, Any]] = []
+    for text in overrides:
+        try:
+            key, value = parse_override(text)
+        except ScenarioError as exc:
+            raise ResimError(str(exc)) from exc
+        bare = key.removeprefix("controller.")
+        if bare in _CONTROLLER_KEYS:
+            if isinstance(value, int) and not isinstance(value, bool) and \
+                    isinstance(getattr(ControllerParams(), bare), float):
+                value = float(value)
+            controller[bare] = value
+        else:
+            scenario.append((key, value))
+    return controller, scenario
+
+
+def _values_equal(a: Any, b: Any) -> bool:
+    """Exact equality of JSON-like values, with NaN equal to NaN and True unequal to 1."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_values_equal(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_values_equal(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return isinstance(a, bool) == isinstance(b, bool) and bool(a == b)
+
+
+def first_difference(recorded: dict[str, Any], rerun: dict[str, Any]) -> str | None:
+    """The first key whose value differs (exactly), or None."""
+    for key in recorded.keys() | rerun.keys():
+        if key not in recorded or key not in rerun or \
+                not _values_equal(recorded[key], rerun[key]):
+            return key
+    return None
+
+
+def resimulate(session: Session | str | Path, strategy: str | None = None,
+               overrides: list[str] | None = None) -> ResimResult:
+    """Re-run a session (a Session or a path) with an optional strategy and `key=value`
+    overrides. Raises ResimError (bad override) or SessionError (bad file)."""
+    if not isinstance(session, Session):
+        session = load_session(session)
+    meta = session.metadata
+    controller_changes, scenario_overrides = split_overrides(list(overrides or []))
+    if strategy is not None:
+        controller_changes["strategy"] = strategy
+    try:
+        raw = apply_overrides(meta["scenario_raw"], scenario_overrides)
+        scenario = build_scenario(raw)
+        original_params = ControllerParams(**meta["params"])
+        params = original_params.updated(**controller_changes)
+        seed = int(meta["seed"])
+    except KeyError as exc:
+        raise SessionError(f"{session.path}: session metadata lacks {exc}") from exc
+    except (ScenarioError, ValueError, TypeError) as exc:
+        raise ResimError(str(exc)) from exc
+
+    sim = Simulation(scenario, params, seed)
+    notes: list[str] = []
+    if "initial_state" in meta:
+        try:
+            restore_state(sim, meta["initial_state"])
+        except ValueError as exc:
+            raise ResimError(f"{session.path}: {exc}") from exc
+    elif session.samples and session.samples[0]["step"] != 0:
+        notes.append(f"the recording starts at step {session.samples[0]['step']} without a "
+                     "twin state snapshot: the re-run starts from the scenario's initial state")
+        sim.step_index = session.samples[0]["step"]
+
+    pinned = set(controller_changes)
+    rerun: list[Sample] = []
+    rerun_for_original: list[int] = []
+    applied: list[dict[str, Any]] = []
+    skipped: list[dict[str, Any]] = []
+    # The events as they took effect in the re-run, by index into session.events (what a
+    # recording of the re-run holds): scripted ones kept, pinned changes left out.
+    rerun_events: dict[int, dict[str, Any]] = {}
+    held_command = OperatorCommand.zero()
+    stopped = False
+    filled = 0
+
+    def take_step(command: OperatorCommand) -> Sample:
+        return hold_step(sim) if stopped else sim.step(command)
+
+    def advance_to(step: int) -> None:
+        nonlocal filled
+        while sim.step_index < step:
+            rerun.append(take_step(held_command))
+            filled += 1
+
+    for kind, index in session.order:
+        if kind == "event":
+            event = session.events[index]
+            advance_to(int(event["step"]))
+            data = event.get("data") or {}
+            event_kind = event["kind"]
+            if event_kind == "params":
+                recorded_changes = _param_changes(data)
+                changes = {k: v for k, v in recorded_changes.items() if k not in pinned}
+                if len(changes) < len(recorded_changes):
+                    skipped.append(event)
+                if not changes:
+                    continue
+                try:
+                    sim.set_params(**changes)
+                except (ValueError, TypeError) as exc:
+                    raise ResimError(f"recorded parameter change at step {event['step']} "
+                                     f"does not apply: {exc}") from exc
+                event = {**event, "data": {**data, "changes": changes,
+                                           "params": sim.params.to_dict()}}
+            elif event_kind == "strategy":
+                if "strategy" in pinned:
+                    skipped.append(event)
+                    continue
+                sim.set_params(strategy=data["strategy"])
+            elif event_kind == "eye-rotation":
+                if data.get("scripted"):
+                    skipped.append(event)  # part of the scenario already
+                    rerun_events[index] = event
+                    continue
+                sim.rotate_eye(float(data["angle_rad"]),
+                               tuple(float(v) for v in data["axis"]),  # type: ignore[arg-type]
+                               float(data["duration_s"]))
+            elif event_kind == "master":
+                held_command = master_command(data)
+            elif event_kind == "estop":
+                stopped = True
+            elif event_kind == "estop-reset":
+                stopped = False
+            elif event_kind == "reset":
+                sim.reset()
+            elif event_kind == "reset-learning":
+                sim.reset_learning()
+            elif event_kind == "pause":
+                pass  # no step is taken while paused; nothing to re-run
+            else:
+                skipped.append(event)
+                continue
+            applied.append(event)
+            rerun_events[index] = event
+        else:
+            recorded = session.samples[index]
+            step = int(recorded["step"])
+            if step < sim.step_index:
+                raise SessionError(f"{session.path}: sample of step {step} arrives after "
+                                   f"step {sim.step_index - 1}; the recording is out of order")
+            advance_to(step)
+            held_command = master_command(recorded["master"])
+            rerun_for_original.append(len(rerun))
+            rerun.append(take_step(held_command))
+
+    result = ResimResult(scenario, seed, original_params, params, controller_changes
+                         | dict(scenario_overrides), session.samples, rerun,
+                         rerun_for_original, session.sample_times_s, filled, applied, skipped,
+                         rerun_events, notes=notes)
+    result.identical = True
+    for i, j in enumerate(rerun_for_original):
+        key = first_difference(session.samples[i], rerun[j].to_dict())
+        if key is not None:
+            result.identical = False
+            result.first_difference = (i, key)
+            break
+    if filled:
+        notes.append(f"{filled} steps the recording had dropped were driven by the last "
+                     "known master command")
+    return result
+
+
+def summary_metrics_of(scenario: Scenario, strategy: str, seed: int,
+                       samples: list[Sample]) -> dict[str, Any]:
+    """The metrics `rcm-console run` prints, for any list of samples."""
+    from server.cli_run import summary_metrics
+
+    return summary_metrics(scenario, strategy, seed,
+                           run_metrics(samples, after_event_s(scenario)))
+
+
+def metrics(result: ResimResult) -> dict[str, Any]:
+    """{original, rerun} run metrics plus what changed and whether the re-run matches."""
+    from sessions.reader import sample_from_dict
+
+    original_samples = [sample_from_dict(d) for d in result.original]
+    rerun_samples = [result.rerun[i] for i in result.rerun_for_original]
+    out: dict[str, Any] = {
+        "original": summary_metrics_of(result.scenario, result.original_params.strategy,
+                                       result.seed, original_samples) if original_samples
+        else None,
+        "rerun": summary_metrics_of(result.scenario, result.params.strategy, result.seed,
+                                    rerun_samples) if rerun_samples else None,
+        "changes": result.changes,
+        "identical": result.identical,
+        "first_difference": None if result.first_difference is None else {
+            "sample": result.first_difference[0], "key": result.first_difference[1]},
+        "filled_steps": result.filled_steps,
+        "notes": result.notes,
+    }
+    return out
+
+
+def record_rerun(result: ResimResult, path: str | Path, session: Session) -> None:
+    """Write the re-run as a session of its own (source "resim"), with the events that
+    were applied, stamped with the original's log times so both line up in a viewer."""
+    metadata = session_metadata(result.scenario, result.params, result.seed, source="resim",
+                                label=str(session.metadata.get("label", "")),
+                                parent=session.path.name, changes=result.changes)
+    if "initial_state" in session.metadata:
+        metadata["initial_state"] = session.metadata["initial_state"]
+    writer = SessionWriter(path, metadata)
+    try:
+        rerun_index = 0
+        fallback_ns = time.time_ns()
+        last_ns = session.sample_log_times_ns[0] if session.sample_log_times_ns else fallback_ns
+        step_ns = round(result.scenario.step_s * 1e9)
+        for kind, index in session.order:
+            if kind == "event":
+                if index in result.rerun_events:
+                    writer.write_event(result.rerun_events[index], last_ns)
+                continue
+            target = result.rerun_for_original[index]
+            while rerun_index < target:  # steps filled in for dropped samples
+                last_ns = writer.write_sample(result.rerun[rerun_index].to_dict(),
+                                              last_ns + step_ns)
+                rerun_index += 1
+            last_ns = writer.write_sample(result.rerun[rerun_index].to_dict(),
+                                          session.sample_log_times_ns[index])
+            rerun_index += 1
+        writer.finish()
+    except BaseException:
+        writer.abandon()
+        raise

@@ -1,0 +1,149 @@
+"""The channels of a session recording and the JSON schema of each.
+
+Every message is JSON (`message_encoding = "json"`) with a JSON schema
+(`schema encoding = "jsonschema"`). Topics:
+
+- `/rcm/sample` (`rcm.Sample`): one loop sample, exactly `Sample.to_dict()`
+  (controller units: mm, mN, rad, s; base frame unless named abc = sensor frame).
+- `/rcm/event` (`rcm.Event`): an operator action or a scenario event (see EVENT_KINDS).
+- `/tf` (`foxglove.FrameTransform`): frames `tool` and `eye` in `base`, in metres.
+- `/scene` (`foxglove.SceneUpdate`): eye, trocar, needle, RCM point, pivot, force
+  arrow, in metres (Foxglove's 3D panel works in metres; the controller in mm).
+
+The two Foxglove schemas are the official text (sessions/foxglove_schemas.py).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from typing import Any
+
+from sessions.foxglove_schemas import (
+    FRAME_TRANSFORM_NAME,
+    FRAME_TRANSFORM_SCHEMA_TEXT,
+    SCENE_UPDATE_NAME,
+    SCENE_UPDATE_SCHEMA_TEXT,
+)
+
+SAMPLE_TOPIC = "/rcm/sample"
+EVENT_TOPIC = "/rcm/event"
+TF_TOPIC = "/tf"
+SCENE_TOPIC = "/scene"
+
+# What an event's `data` holds, by kind (an event with step k took effect before the
+# sample of step k). These are the events of the console's control loop
+# (server/loop.py); any kind may also carry "source" (who asked) and other notes.
+#   params        {"changes": {key: value, ...}, "params": {all after}}: a change passed
+#                 to Simulation.set_params (a bare {key: value, ...} is read the same)
+#   eye-rotation  {angle_rad, axis [3], duration_s}: Simulation.rotate_eye, starting at
+#                 the twin time of step k; "scripted": true marks a scenario's own event
+#                 (already in the scenario; re-simulation does not apply it again)
+#   master        {theta1_rad_s, theta2_rad_s, insertion_mm_s}: the operator's command
+#                 from step k on (every sample also carries the command it was given)
+#   estop         {}: emergency stop latched: from step k the twin is held (zero command,
+#                 fixed strategy, no learning; server/loop.py ControlLoop._hold_step)
+#   estop-reset   {}: the stop is released
+#   reset         {}: Simulation.reset() (step numbers and twin time restart at 0)
+#   reset-learning {}: Simulation.reset_learning()
+#   strategy      {strategy}: a strategy switch (Simulation.set_params(strategy=...))
+#   pause         {paused}: the loop stopped or resumed stepping (no effect on the twin)
+EVENT_KINDS = ("params", "eye-rotation", "master", "estop", "estop-reset", "reset",
+               "reset-learning", "strategy", "pause")
+
+SESSION_METADATA_NAME = "rcm.session"
+SUMMARY_METADATA_NAME = "rcm.session.summary"
+RECOVERY_METADATA_NAME = "rcm.recovery"
+
+
+def _number(description: str) -> dict[str, Any]:
+    return {"type": "number", "description": description}
+
+
+def _vector(n: int, description: str) -> dict[str, Any]:
+    return {"type": "array", "items": {"type": "number"}, "minItems": n, "maxItems": n,
+            "description": description}
+
+
+def _object(properties: dict[str, Any], description: str) -> dict[str, Any]:
+    return {"type": "object", "description": description, "properties": properties,
+            "required": list(properties)}
+
+
+SAMPLE_SCHEMA: dict[str, Any] = {
+    "title": "rcm.Sample",
+    **_object({
+        "step": {"type": "integer", "minimum": 0,
+                 "description": "step index since the last reset"},
+        "t_s": _number("twin time of the step, s"),
+        "q_mm": _vector(5, "joint positions q1..q5, mm"),
+        "qdot_cmd_mm_s": _vector(5, "commanded joint velocities, mm/s"),
+        "force_mN": _object({
+            "a": _number("sensor frame a, mN"), "b": _number("sensor frame b, mN"),
+            "c": _number("sensor frame c, mN"), "x": _number("base frame x, mN"),
+            "y": _number("base frame y, mN"), "z": _number("base frame z, mN"),
+            "norm": _number("|tau|, mN"),
+        }, "measured trocar force tau_abc, tau_xyz and |tau|"),
+        "true_force_mN": _vector(3, "noise-free force of the trocar on the tool, mN"),
+        "theta_rad": _vector(2, "RCM angles theta1, theta2, rad"),
+        "theta_rate_rad_s": _vector(2, "commanded angle rates after the strategy, rad/s"),
+        "rcm_point_mm": _vector(3, "RCM point in use, mm"),
+        "pivot_mm": {"anyOf": [_vector(3, "effective pivot, mm"), {"type": "null"}],
+                     "description": "effective pivot of the commanded motion, mm "
+                                    "(null when the axis does not rotate)"},
+        "trocar_mm": _vector(3, "true trocar centre, mm"),
+        "tip_mm": _vector(3, "tool tip, mm"),
+        "gimbal_a_mm": _vector(3, "lower gimbal A, mm"),
+        "tool_axis": _vector(3, "unit tool axis (pointing into the eye)"),
+        "rcm_error_mm": _number("lateral distance from the tool axis to the trocar, mm"),
+        "eye_rotation": {"type": "array", "minItems": 3, "maxItems": 3,
+                         "items": _vector(3, "row"),
+                         "description": "eye orientation, 3x3 rotation matrix (rows)"},
+        "master": _object({
+            "theta1_rad_s": _number("commanded theta1 rate, rad/s"),
+            "theta2_rad_s": _number("commanded theta2 rate, rad/s"),
+            "insertion_mm_s": _number("commanded insertion speed, mm/s"),
+        }, "the operator's (master) command given to this step"),
+        "strategy": {"type": "string", "enum": ["fixed", "adaptive", "airs"]},
+        "module": {"type": "string",
+                   "enum": ["idle", "robot-caused", "human-caused", "airs"]},
+        "learning": {"type": "boolean", "description": "W and b updated this step"},
+        "kappa_norm": _number("Frobenius norm of kappa(q), mm/rad"),
+        "at_limit": {"type": "array", "items": {"type": "boolean"}, "minItems": 5,
+                     "maxItems": 5, "description": "joints clamped at a limit this step"},
+    }, "One control-loop sample of the RCM console (Sample.to_dict()). Units in the names; "
+       "base frame (z up) unless the name says abc (sensor frame)."),
+}
+
+EVENT_SCHEMA: dict[str, Any] = {
+    "title": "rcm.Event",
+    **_object({
+        "kind": {"type": "string", "enum": list(EVENT_KINDS)},
+        "step": {"type": "integer", "minimum": 0,
+                 "description": "the event took effect before the sample of this step"},
+        "t_s": _number("twin time when the event took effect, s"),
+        "data": {"type": "object", "description": "kind-specific values (see "
+                 "sessions/schemas.py EVENT_KINDS)"},
+    }, "An operator action or scenario event during a session."),
+}
+
+
+@dataclass(frozen=True)
+class ChannelSpec:
+    """A channel: its topic, schema name and schema text (JSON schema, UTF-8)."""
+
+    topic: str
+    schema_name: str
+    schema_text: str
+
+    @property
+    def schema(self) -> dict[str, Any]:
+        return json.loads(self.schema_text)
+
+
+CHANNELS = (
+    ChannelSpec(SAMPLE_TOPIC, "rcm.Sample", json.dumps(SAMPLE_SCHEMA, indent=2)),
+    ChannelSpec(EVENT_TOPIC, "rcm.Event", json.dumps(EVENT_SCHEMA, indent=2)),
+    ChannelSpec(TF_TOPIC, FRAME_TRANSFORM_NAME, FRAME_TRANSFORM_SCHEMA_TEXT),
+    ChannelSpec(SCENE_TOPIC, SCENE_UPDATE_NAME, SCENE_UPDATE_SCHEMA_TEXT),
+)

@@ -1,0 +1,94 @@
+"""Snapshot of a running twin's state, so a recording started mid-run can be re-simulated.
+
+A session recorded from the first step needs no snapshot: the scenario, seed and
+parameters rebuild its initial state. The console may start recording at any time,
+though; then `capture_state(sim)` taken between two steps (on the loop thread) holds
+everything `Simulation.step` depends on besides the scenario and the parameters: joints,
+eye state, active eye rotations, noise generator state and the learned W and b.
+`restore_state(sim, state)` puts it back. The snapshot is JSON-ready; arrays that can be
+large (W is 5 x 2 x k) are stored as zlib-compressed raw float64, so they come back
+bit for bit.
+"""
+
+from __future__ import annotations
+
+import base64
+import zlib
+from dataclasses import asdict
+from typing import Any
+
+import numpy as np
+
+from controller.simulation import Simulation
+from controller.step import LearningState
+from controller.twin.eye import EyeState
+from controller.twin.plant import EyeRotation, PlantState
+
+SNAPSHOT_VERSION = 1
+
+
+def pack_array(array: np.ndarray) -> dict[str, Any]:
+    """A float64 array as {shape, zlib_base64} (exact)."""
+    data = np.ascontiguousarray(array, dtype="<f8")
+    return {"shape": list(data.shape),
+            "zlib_base64": base64.b64encode(zlib.compress(data.tobytes())).decode("ascii")}
+
+
+def unpack_array(packed: dict[str, Any]) -> np.ndarray:
+    raw = zlib.decompress(base64.b64decode(packed["zlib_base64"]))
+    return np.frombuffer(raw, dtype="<f8").reshape(packed["shape"]).astype(float)
+
+
+def capture_state(sim: Simulation) -> dict[str, Any]:
+    """Everything that evolves in `sim` between steps, JSON-ready. Call between steps."""
+    plant = sim.plant_state
+    return {
+        "version": SNAPSHOT_VERSION,
+        "step_index": sim.step_index,
+        "plant": {
+            "step": plant.step, "t_s": plant.t_s, "q_mm": plant.q_mm.tolist(),
+            "qdot_mm_s": plant.qdot_mm_s.tolist(),
+            "eye_disturbance_rotvec": plant.eye.disturbance_rotvec.tolist(),
+            "eye_slip_rotvec": plant.eye.slip_rotvec.tolist(),
+            "at_limit": plant.at_limit.tolist(),
+        },
+        "events": [{**asdict(e), "axis": list(e.axis)} for e in sim.events],
+        "rng": sim.rng.bit_generator.state,
+        "learning": {"weights": pack_array(sim.learning.weights),
+                     "bias": pack_array(sim.learning.bias)},
+    }
+
+
+def restore_state(sim: Simulation, state: dict[str, Any]) -> None:
+    """Put a `capture_state` snapshot back into `sim` (same scenario). Raises ValueError
+    on a snapshot that does not fit this simulation; `sim` is unchanged then."""
+    try:
+        if state.get("version") != SNAPSHOT_VERSION:
+            raise ValueError(f"unsupported snapshot version {state.get('version')!r}")
+        plant = state["plant"]
+        plant_state = PlantState(
+            int(plant["step"]), float(plant["t_s"]), np.array(plant["q_mm"], dtype=float),
+            np.array(plant["qdot_mm_s"], dtype=float),
+            EyeState(np.array(plant["eye_disturbance_rotvec"], dtype=float),
+                     np.array(plant["eye_slip_rotvec"], dtype=float)),
+            np.array(plant["at_limit"], dtype=bool))
+        events = [EyeRotation(float(e["start_s"]), float(e["duration_s"]),
+                              float(e["angle_rad"]), tuple(float(v) for v in e["axis"]))
+                  for e in state["events"]]
+        learning = LearningState(unpack_array(state["learning"]["weights"]),
+                                 unpack_array(state["learning"]["bias"]))
+        rng = np.random.default_rng()
+        rng.bit_generator.state = state["rng"]
+        step_index = int(state["step_index"])
+    except (KeyError, TypeError, ValueError, zlib.error) as exc:
+        raise ValueError(f"invalid twin state snapshot: {exc}") from exc
+    if plant_state.q_mm.shape != (5,):
+        raise ValueError("invalid twin state snapshot: q_mm must have 5 values")
+    if learning.weights.shape != sim.learning.weights.shape:
+        raise ValueError(f"invalid twin state snapshot: W has shape {learning.weights.shape}, "
+                         f"this scenario's approximator needs {sim.learning.weights.shape}")
+    sim.plant_state = plant_state
+    sim.events = events
+    sim.learning = learning
+    sim.rng = rng
+    sim.step_index = step_index
