@@ -19,6 +19,7 @@ from server.cli_common import ArgumentParser
 COMMAND_MODULES = (
     "server.cli_run",
     "server.cli_reproduce",
+    "sessions.cli",
 )
 
 
