@@ -149,10 +149,18 @@ def draw_fig6(results: dict[str, Any], path: Path) -> Path:
     with rc_context(STYLE):
         figure = Figure(figsize=(9, 6), layout="constrained")
         ax = figure.subplots()
-        ax.axhspan(fixed["min_force_mN"], fixed["max_force_mN"], color=COLOURS["fixed"],
-                   alpha=0.15, linewidth=0)
+        # Scale to the adjusted runs; a fixed-RCM level far above them would flatten
+        # every line, so it is then named in the legend instead of drawn.
+        top = 1.15 * max(r["max_force_mN"] for r in rows)
+        fixed_label = f"fixed RCM (any β): {fixed['mean_force_mN']:.0f} mN"
+        if fixed["mean_force_mN"] <= 2 * top:
+            top = max(top, 1.05 * fixed["max_force_mN"])
+            ax.axhspan(fixed["min_force_mN"], fixed["max_force_mN"], color=COLOURS["fixed"],
+                       alpha=0.15, linewidth=0)
+        else:
+            fixed_label += ", above this scale"
         ax.axhline(fixed["mean_force_mN"], color=COLOURS["fixed"], linestyle="--",
-                   label="fixed RCM (any β)")
+                   label=fixed_label)
         for index, l_r in enumerate(rates):
             line = sorted((r for r in rows if r["l_r"] == l_r), key=lambda r: r["beta_mN"])
             x = np.array([r["beta_mN"] for r in line]) + (index - (len(rates) - 1) / 2) * width
@@ -164,8 +172,8 @@ def draw_fig6(results: dict[str, Any], path: Path) -> Path:
         ax.set_xticks(betas)
         ax.set_xlabel("force threshold β (mN)")
         ax.set_ylabel("mean force |τ| over the sweep (mN)")
-        ax.set_ylim(bottom=0)
-        ax.legend(loc="best")
+        ax.set_ylim(0, top)
+        ax.legend(loc="upper left")
         ax.set_title("Fig. 6: learning parameters on the phantom sweep\n"
                      f"{_repeats_note(results).replace('band', 'error bars')}",
                      fontsize=12)
