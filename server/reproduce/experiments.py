@@ -212,8 +212,8 @@ def _relative_per_seed(runs: Sequence[RunOutcome],
 
 def rotation_window(scenario: Scenario) -> tuple[int, int]:
     """The samples the scenario's first eye rotation shows in, as 0-based indices
-    [first, end): from the first sample that sees the eye partly turned to the first
-    sample that sees it fully turned, inclusive. Sample k is taken at t = k * step_s.
+    [first, end): first is the first sample that sees the eye partly turned, end - 1 the
+    first sample that sees it fully turned. Sample k is taken at t = k * step_s.
     """
     if not scenario.events:
         raise ValueError(f"scenario {scenario.name} has no eye rotation; Fig. 4 needs one")
@@ -234,13 +234,17 @@ def rotation_window(scenario: Scenario) -> tuple[int, int]:
 
 
 def _fig4_summary(force_norm: np.ndarray, first: int, end: int) -> dict[str, float]:
-    """The numbers the paper quotes from Fig. 4, for one run (forces in mN)."""
+    """The numbers the paper quotes from Fig. 4, for one run (forces in mN): before the
+    rotation (samples [0, first)), at the first sample after it (end) and after it."""
+    if not 0 < first < end < len(force_norm):
+        raise ValueError(f"{FIG4_SCENARIO}: the eye rotation (samples {first}..{end - 1}) "
+                         f"must start after the first step and end before the last "
+                         f"({len(force_norm)} steps)")
     return {
         "peak_before_rotation_mN": float(force_norm[:first].max()),
         "mean_before_rotation_mN": float(force_norm[:first].mean()),
-        "force_at_rotation_end_mN": float(force_norm[min(end, len(force_norm) - 1)]),
-        "peak_after_rotation_mN": float(force_norm[end:].max()) if end < len(force_norm)
-        else float("nan"),
+        "force_at_rotation_end_mN": float(force_norm[end]),
+        "peak_after_rotation_mN": float(force_norm[end:].max()),
         "mean_force_mN": float(force_norm.mean()),
     }
 
