@@ -169,3 +169,56 @@ def test_record_rerun_keeps_the_timeline(tmp_path):
     rerun = load_session(tmp_path / "rerun.mcap")
     assert rerun.sample_times_s == session.sample_times_s
     assert [e["kind"] for e in rerun.events] == [e["kind"] for e in session.events]
+
+
+def test_console_loop_recording_reproduces_exactly(tmp_path):
+    """A recording of the console's control loop (server/loop.py), driven through its
+    public requests, re-simulates sample for sample."""
+    from server.loop import ControlLoop, paper_presets
+
+    scenario = load_scenario("phantom-master-slave")
+    loop = ControlLoop(Simulation.from_scenario(scenario), paper_presets(scenario))
+
+    def ticks(n: int) -> None:
+        for _ in range(n):
+            loop.tick()
+
+    loop.set_master(0.05, 0.0, 0.1)
+    ticks(12)  # the recording starts mid-run, after some learning
+
+    def begin() -> Recorder:
+        recorder = start_recording(loop.sim, tmp_path / "console.mcap")
+        loop.add_sink(recorder)
+        loop.add_event_listener(recorder.event)
+        return recorder
+
+    started = loop.submit(begin)
+    ticks(1)
+    recorder = started.result()
+    ticks(8)
+    loop.set_params({"beta_mN": 40.0, "strategy": "airs"})
+    ticks(5)
+    loop.rotate_eye(0.1, (1.0, 0.0, 0.0), 0.5)
+    ticks(8)
+    loop.estop()
+    ticks(4)
+    loop.estop_reset()
+    loop.set_master(-0.03, 0.01, 0.0)
+    ticks(5)
+    loop.reset_learning()
+    loop.set_params({"strategy": "adaptive"})
+    ticks(5)
+    loop.reset()
+    ticks(5)
+    stopped = loop.submit(lambda: (loop.remove_sink(recorder),
+                                   loop.remove_event_listener(recorder.event)))
+    ticks(1)
+    stopped.result()
+    recorder.close()
+
+    result = resimulate(tmp_path / "console.mcap")
+    assert result.identical, result.first_difference
+    kinds = {e["kind"] for e in result.events_applied}
+    assert {"params", "strategy", "eye-rotation", "estop", "estop-reset", "reset",
+            "reset-learning", "master"} <= kinds
+    assert len(result.rerun) == len(load_session(tmp_path / "console.mcap").samples)

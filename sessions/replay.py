@@ -1,0 +1,124 @@
+"""Replay of a recorded session: where in the session a player is, frame by frame.
+
+`ReplayClock` turns play / pause / speed (0.25x to 8x) / seek into a session time
+against a monotonic clock; `Replay` couples it with a loaded `Session` and hands the
+console, at each scene update, the sample to show, the samples since the previous
+frame (for the traces) and the events crossed (to flash "eye rotation", "e-stop"...).
+No I/O and no threads: the console calls `frame()` from its scene task.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from sessions.reader import Session
+
+MIN_SPEED = 0.25
+MAX_SPEED = 8.0
+SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+
+
+class ReplayClock:
+    """Session time (s) of a player over [0, duration_s]. Starts paused at 0."""
+
+    def __init__(self, duration_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+        if not duration_s >= 0:
+            raise ValueError(f"duration_s must be >= 0, got {duration_s}")
+        self.duration_s = float(duration_s)
+        self._clock = clock
+        self._anchor_position_s = 0.0
+        self._anchor_clock_s = clock()
+        self.speed = 1.0
+        self.playing = False
+
+    @property
+    def position_s(self) -> float:
+        position = self._anchor_position_s
+        if self.playing:
+            position += (self._clock() - self._anchor_clock_s) * self.speed
+        return min(max(position, 0.0), self.duration_s)
+
+    @property
+    def at_end(self) -> bool:
+        return self.position_s >= self.duration_s
+
+    def _re_anchor(self) -> None:
+        self._anchor_position_s = self.position_s
+        self._anchor_clock_s = self._clock()
+
+    def play(self) -> None:
+        """Play from here (from the start again when at the end)."""
+        if self.at_end:
+            self.seek(0.0)
+        self._re_anchor()
+        self.playing = True
+
+    def pause(self) -> None:
+        self._re_anchor()
+        self.playing = False
+
+    def set_speed(self, speed: float) -> None:
+        """Playback speed, MIN_SPEED..MAX_SPEED times real time (ValueError outside)."""
+        if isinstance(speed, bool) or not isinstance(speed, int | float) \
+                or not MIN_SPEED <= speed <= MAX_SPEED:
+            raise ValueError(f"replay speed must be within {MIN_SPEED}..{MAX_SPEED}, "
+                             f"got {speed!r}")
+        self._re_anchor()
+        self.speed = float(speed)
+
+    def seek(self, position_s: float) -> None:
+        """Jump to a session time (clamped to the session)."""
+        self._anchor_position_s = min(max(float(position_s), 0.0), self.duration_s)
+        self._anchor_clock_s = self._clock()
+
+
+@dataclass(frozen=True)
+class ReplayFrame:
+    """What to show now. index/sample: the current sample; time_s: the player's session
+    time; new_samples: samples since the last frame, in order (all of them up to index
+    after a seek backwards, for redrawing the traces); events: events crossed since the
+    last frame (none after a seek); ended: the player reached the end."""
+
+    index: int
+    sample: dict[str, Any]
+    time_s: float
+    new_samples: list[dict[str, Any]]
+    events: list[dict[str, Any]]
+    ended: bool
+    seeked: bool
+
+
+class Replay:
+    """A player over a loaded session (which must have samples)."""
+
+    def __init__(self, session: Session, clock: Callable[[], float] = time.monotonic) -> None:
+        if not session.samples:
+            raise ValueError(f"{session.path}: the session has no samples to replay")
+        self.session = session
+        self.clock = ReplayClock(session.sample_times_s[-1], clock)
+        self._last_index: int | None = None
+        self._last_time_s = 0.0
+        self._seeked = True
+
+    def seek(self, position_s: float) -> None:
+        self.clock.seek(position_s)
+        self._seeked = True
+
+    def frame(self) -> ReplayFrame:
+        time_s = self.clock.position_s
+        index = self.session.index_at(time_s)
+        last = self._last_index
+        seeked = self._seeked or last is None or index < last
+        if seeked:
+            new = self.session.samples[: index + 1]
+            events: list[dict[str, Any]] = []
+        else:
+            new = self.session.samples[last + 1: index + 1]
+            events = self.session.events_between(self._last_time_s, time_s) \
+                if time_s > self._last_time_s else []
+        self._last_index, self._last_time_s, self._seeked = index, time_s, False
+        return ReplayFrame(index, self.session.samples[index], time_s, new, events,
+                           self.clock.at_end, seeked)
