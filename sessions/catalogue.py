@@ -70,6 +70,12 @@ def new_session_path(sessions_dir: str | Path, label: str | None = None,
             counter += 1
 
 
+def is_valid_id(session_id: str) -> bool:
+    """A plain session name: no separators, no `..`, not hidden."""
+    return isinstance(session_id, str) and bool(_ID_PATTERN.fullmatch(session_id)) \
+        and ".." not in session_id
+
+
 def session_id(path: Path) -> str:
     return path.name[:-len(SUFFIX)] if path.name.endswith(SUFFIX) else path.name
 
@@ -77,8 +83,7 @@ def session_id(path: Path) -> str:
 def session_path(sessions_dir: str | Path, session_id: str) -> Path:
     """The file of a session id; InvalidSessionIdError for an id that is not a plain name or
     leads outside the directory, SessionNotFoundError when there is no such file."""
-    if not isinstance(session_id, str) or not _ID_PATTERN.fullmatch(session_id) \
-            or ".." in session_id:
+    if not is_valid_id(session_id):
         raise InvalidSessionIdError(f"invalid session id {session_id!r}")
     directory = Path(sessions_dir).resolve()
     path = directory / f"{session_id}{SUFFIX}"
@@ -142,7 +147,7 @@ class Catalogue:
         entries = []
         seen = set()
         for path in sorted(self.dir.glob(f"*{SUFFIX}")):
-            if not path.is_file() or not _ID_PATTERN.fullmatch(session_id(path)):
+            if not path.is_file() or not is_valid_id(session_id(path)):
                 continue
             try:
                 stat = path.stat()
