@@ -17,6 +17,7 @@ from server.cli_common import ArgumentParser
 
 # Modules that register commands, in the order `--help` lists them.
 COMMAND_MODULES = (
+    "server.cli_serve",
     "server.cli_run",
     "server.cli_reproduce",
     "sessions.cli",

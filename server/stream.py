@@ -147,8 +147,12 @@ class StreamHub:
             self._slots.discard(slot)
 
 
-async def cancel_task(task: asyncio.Task[Any]) -> None:
-    """Cancel a task and wait for it, swallowing its cancellation."""
+async def cancel_task(task: asyncio.Task[Any]) -> BaseException | None:
+    """Cancel a task and wait for it to end; return the exception it ended with, if it
+    had already failed (a peer that went away ends its pump with one)."""
+    if task.done():
+        return None if task.cancelled() else task.exception()
     task.cancel()
     with contextlib.suppress(asyncio.CancelledError):
         await task
+    return None

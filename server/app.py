@@ -1,0 +1,437 @@
+"""The console's web application: one origin for the page, the API and the 3D scene.
+
+`Console` assembles the running parts in one process: the control loop on the twin
+(server/loop.py), a viser server on an internal 127.0.0.1 port with the scene and
+panel (server/scene.py), and the websocket stream hub (server/stream.py).
+`create_app(console)` is the FastAPI app in front of them:
+
+- `/` the console page (web_assets/), which embeds the viser client from `/viser/`;
+- `/viser/...` viser's own page and assets, proxied from its internal port, and
+  `WS /viser`, its websocket, proxied the same way. viser's client opens its socket
+  at its page's own URL with `http` replaced by `ws` and the trailing slash dropped
+  (viser/client/src/App.tsx, `getDefaultServerFromUrl`), so the page at `/viser/`
+  connects to `ws://HOST:PORT/viser`, whether it is opened directly or in an iframe;
+- `/api/...` the operator API (OpenAPI at `/docs`), and `WS /api/stream`.
+
+Seams for later work: every API route hangs off one router (`api_router`), so an
+authentication dependency can be added in one place; `create_app(extra_routers=...)`
+mounts further routers (sessions, replay) beside it; the loop's sinks and event
+listeners take a recorder (server/loop.py).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import io
+import json
+import logging
+import math
+import urllib.error
+import urllib.request
+from collections.abc import AsyncIterator, Sequence
+from concurrent.futures import Future
+from dataclasses import replace
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import viser
+import websockets
+import websockets.asyncio.client
+from fastapi import (
+    APIRouter,
+    FastAPI,
+    HTTPException,
+    Request,
+    WebSocket,
+    WebSocketDisconnect,
+)
+from fastapi.responses import FileResponse, RedirectResponse, Response
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.concurrency import run_in_threadpool
+
+from controller.params import STRATEGIES
+from controller.scenario import Scenario
+from controller.simulation import Simulation
+from server.loop import CommandRejectedError, ControlLoop, Preset, command_dict, paper_presets
+from server.scene import ConsoleScene
+from server.stream import StreamHub, cancel_task
+
+log = logging.getLogger(__name__)
+
+# How long an API request waits for the loop to apply its change.
+APPLY_TIMEOUT_S = 3.0
+
+
+def web_assets_dir() -> Path:
+    return Path(str(resources.files("web_assets")))
+
+
+def json_safe(value: Any) -> Any:
+    """A copy with non-finite floats replaced by None (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
+def encode_json(value: Any) -> str:
+    try:
+        return json.dumps(value, allow_nan=False)
+    except ValueError:
+        return json.dumps(json_safe(value), allow_nan=False)
+
+
+class Console:
+    """The running console: loop, viser scene and stream hub, started and stopped together.
+
+    scenario: the twin's scenario; its step becomes `period_s` (the loop runs the twin in
+    real time) and its scripted eye rotations are left to the "signal-set" preset, so the
+    live twin starts idle. presets: master presets (default: `paper_presets(scenario)`).
+    """
+
+    def __init__(self, scenario: Scenario, period_s: float = 0.01,
+                 presets: dict[str, Preset] | None = None, scene_rate_hz: float = 30.0,
+                 stream_rate_hz: float = 50.0) -> None:
+        if not 0.001 <= period_s <= 1.0:
+            raise ValueError(f"loop period must be in [0.001, 1] s, got {period_s}")
+        self.scenario = scenario
+        live = replace(scenario, step_s=float(period_s), events=())
+        self.simulation = Simulation.from_scenario(live)
+        self.loop = ControlLoop(self.simulation,
+                                paper_presets(scenario) if presets is None else presets)
+        self.hub = StreamHub(self.loop.subscribe("stream", maxlen=64), self.encode_state,
+                             stream_rate_hz)
+        self.scene_rate_hz = scene_rate_hz
+        self.viser_server: viser.ViserServer | None = None
+        self.scene: ConsoleScene | None = None
+
+    @property
+    def viser_port(self) -> int:
+        if self.viser_server is None:
+            raise RuntimeError("the console is not started")
+        return int(self.viser_server.get_port())
+
+    def encode_state(self, sample: Any) -> str:
+        return encode_json(self.loop.state_dict(sample))
+
+    def start(self) -> None:
+        """Start viser (internal port), the scene updater and the control loop."""
+        # viser prints its own (internal) URL; the user must see only the console's.
+        with contextlib.redirect_stdout(io.StringIO()):
+            self.viser_server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+        self.scene = ConsoleScene(self.viser_server, self.loop, self.simulation.robot,
+                                  self.simulation.scenario.plant.eye, self.scene_rate_hz)
+        self.loop.start()
+        self.scene.start()
+
+    def stop(self) -> None:
+        if self.scene is not None:
+            self.scene.stop()
+        self.loop.stop()
+        if self.viser_server is not None:
+            with contextlib.redirect_stdout(io.StringIO()):
+                self.viser_server.stop()
+            self.viser_server = None
+
+    def viser_clients(self) -> int:
+        return 0 if self.viser_server is None else len(self.viser_server.get_clients())
+
+
+# ---- request bodies ---------------------------------------------------------------
+
+class ParamsUpdate(BaseModel):
+    """A partial change of controller parameters (units in the names)."""
+
+    model_config = ConfigDict(extra="forbid")
+    strategy: str | None = Field(None, description=f"one of {', '.join(STRATEGIES)}")
+    beta_mN: float | None = Field(None, description="robot-caused threshold (mN)")
+    c_mN: float | None = Field(None, description="human-caused margin above beta (mN)")
+    l_r: float | None = Field(None, description="learning rate (the paper's units)")
+    airs_C: float | None = Field(None, description="AIRS deceleration (1 = 100 %)")
+    thetadot_max_rad_s: float | None = Field(
+        None, description="human-caused module's maximum rate per axis (rad/s)")
+    rcm_depth_mm: float | None = Field(None, description="RCM in use below gimbal A (mm)")
+    airs_variant: str | None = Field(None, description="'stall' or 'literal'")
+    lr_unit_mm_per_mN_rad2: float | None = Field(None, description="one unit of l_r")
+    rotation_deadband_rad_s: float | None = None
+    max_kappa_step_mm_per_rad: float | None = None
+
+
+class MasterCommandBody(BaseModel):
+    """The virtual master's command, held until changed (rad/s, rad/s, mm/s)."""
+
+    model_config = ConfigDict(extra="forbid")
+    theta1_rad_s: float = 0.0
+    theta2_rad_s: float = 0.0
+    insertion_mm_s: float = 0.0
+
+
+class PresetBody(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str = Field(description="a preset name from GET /api/master")
+
+
+class EyeRotationBody(BaseModel):
+    """Turn the eye about its centre, from now (base frame)."""
+
+    model_config = ConfigDict(extra="forbid")
+    angle_rad: float = Field(description="rotation angle (rad), within +-pi/2")
+    axis: tuple[float, float, float] = Field((0.0, 1.0, 0.0), description="rotation axis")
+    duration_s: float = Field(0.5, description="ramp duration (s), >= 0")
+
+
+# ---- the app ----------------------------------------------------------------------
+
+async def applied(future: Future[Any]) -> dict[str, Any]:
+    """Wait for the loop to apply a request; map its refusal to an HTTP error."""
+    try:
+        return await asyncio.wait_for(asyncio.wrap_future(future), APPLY_TIMEOUT_S)
+    except TimeoutError as exc:
+        future.cancel()
+        raise HTTPException(503, "the control loop did not apply the change in time") \
+            from exc
+    except CommandRejectedError as exc:
+        raise HTTPException(409, str(exc)) from exc
+    except ValueError as exc:
+        raise HTTPException(422, str(exc)) from exc
+
+
+def api_router(console: Console) -> APIRouter:
+    loop = console.loop
+    router = APIRouter(prefix="/api")
+
+    @router.get("/health", summary="liveness and a few counters")
+    def health() -> dict[str, Any]:
+        latest = loop.latest
+        return {"status": "ok", "loop_running": loop.running,
+                "step": None if latest is None else latest.step,
+                "t_s": None if latest is None else latest.t_s,
+                "stream_clients": console.hub.clients,
+                "viser_clients": console.viser_clients()}
+
+    @router.get("/info", summary="scenario, loop period, strategies and presets")
+    def info() -> dict[str, Any]:
+        return {"scenario": console.scenario.name,
+                "description": console.scenario.description,
+                "period_s": loop.period_s, "strategies": list(STRATEGIES),
+                "presets": {name: p.description for name, p in loop.presets.items()}}
+
+    @router.get("/state", summary="the latest sample, estop, params and loop stats")
+    def state() -> Response:
+        value = loop.state_dict()
+        if value is None:
+            raise HTTPException(503, "the control loop has not produced a sample yet")
+        return Response(encode_json(value), media_type="application/json")
+
+    @router.get("/stats", summary="loop timing and fan-out statistics")
+    def stats() -> dict[str, Any]:
+        return json_safe({**loop.stats(),
+                          "stream": {"clients": console.hub.clients,
+                                     "messages_sent": console.hub.messages_sent,
+                                     "client_dropped": console.hub.client_dropped},
+                          "viser_clients": console.viser_clients()})
+
+    @router.get("/params", summary="the controller parameters in use")
+    def get_params() -> dict[str, Any]:
+        return loop.status.params.to_dict()
+
+    @router.put("/params", summary="change some controller parameters (422 on bad input)")
+    async def put_params(body: ParamsUpdate) -> dict[str, Any]:
+        changes = body.model_dump(exclude_unset=True)
+        return await applied(loop.set_params(changes, source="api"))
+
+    @router.get("/master", summary="the held master command, the preset playing, presets")
+    def get_master() -> dict[str, Any]:
+        status = loop.status
+        return {**command_dict(status.master), "preset": status.preset,
+                "presets": {name: p.description for name, p in loop.presets.items()}}
+
+    @router.post("/master", summary="hold a virtual-master command (ends a preset)")
+    async def post_master(body: MasterCommandBody) -> dict[str, Any]:
+        return await applied(loop.set_master(body.theta1_rad_s, body.theta2_rad_s,
+                                             body.insertion_mm_s, source="api"))
+
+    @router.post("/master/preset", summary="play a master preset from now")
+    async def post_preset(body: PresetBody) -> dict[str, Any]:
+        return await applied(loop.play_preset(body.name, source="api"))
+
+    @router.post("/eye-rotation", summary="rotate the eye about its centre from now")
+    async def post_eye_rotation(body: EyeRotationBody) -> dict[str, Any]:
+        return await applied(loop.rotate_eye(body.angle_rad, body.axis, body.duration_s,
+                                             source="api"))
+
+    @router.post("/estop", summary="latch the emergency stop")
+    async def post_estop() -> dict[str, Any]:
+        return await applied(loop.estop(source="api"))
+
+    @router.post("/estop/reset", summary="release the emergency stop")
+    async def post_estop_reset() -> dict[str, Any]:
+        return await applied(loop.estop_reset(source="api"))
+
+    @router.post("/reset", summary="reset the twin to the scenario's initial state")
+    async def post_reset() -> dict[str, Any]:
+        return await applied(loop.reset(source="api"))
+
+    @router.post("/reset-learning", summary="set the approximator's W and b to zero")
+    async def post_reset_learning() -> dict[str, Any]:
+        return await applied(loop.reset_learning(source="api"))
+
+    @router.post("/pause", summary="stop stepping the twin (changes still apply)")
+    async def post_pause() -> dict[str, Any]:
+        return await applied(loop.set_paused(True, source="api"))
+
+    @router.post("/resume", summary="step the twin again")
+    async def post_resume() -> dict[str, Any]:
+        return await applied(loop.set_paused(False, source="api"))
+
+    @router.websocket("/stream")
+    async def stream(websocket: WebSocket) -> None:
+        """The state (as GET /api/state) as one JSON text message per new sample, at up
+        to the hub's rate; a client that reads slowly gets the newest state only."""
+        await websocket.accept()
+        sender = asyncio.create_task(console.hub.serve(websocket.send_text))
+        receiver = asyncio.create_task(_until_disconnect(websocket))
+        await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
+        for task in (sender, receiver):
+            _log_unexpected(await cancel_task(task), "stream client")
+        with contextlib.suppress(Exception):
+            await websocket.close()
+
+    return router
+
+
+def _log_unexpected(exc: BaseException | None, what: str) -> None:
+    """A peer that goes away ends a pump with a disconnect; anything else is a bug."""
+    if exc is not None and not isinstance(
+            exc, WebSocketDisconnect | websockets.exceptions.ConnectionClosed | OSError):
+        log.error("%s failed", what, exc_info=exc)
+
+
+async def _until_disconnect(websocket: WebSocket) -> None:
+    with contextlib.suppress(WebSocketDisconnect):
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+
+
+class _ViserHttpProxy:
+    """Fetches viser's page and assets from its internal port (cached: they are static
+    files of the installed viser)."""
+
+    def __init__(self, console: Console) -> None:
+        self.console = console
+        self.cache: dict[tuple[str, bool], tuple[int, bytes, dict[str, str]]] = {}
+        # Never route a loopback request through an HTTP proxy from the environment.
+        self.opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+
+    def fetch(self, path: str, gzip_ok: bool) -> tuple[int, bytes, dict[str, str]]:
+        key = (path, gzip_ok)
+        if key in self.cache:
+            return self.cache[key]
+        request = urllib.request.Request(
+            f"http://127.0.0.1:{self.console.viser_port}/{path}",
+            headers={"Accept-Encoding": "gzip" if gzip_ok else "identity"})
+        try:
+            with self.opener.open(request, timeout=10) as response:
+                status, body = response.status, response.read()
+                headers = {k: v for k, v in response.headers.items()
+                           if k.lower() in ("content-type", "content-encoding")}
+        except urllib.error.HTTPError as exc:
+            return exc.code, exc.read(), {"Content-Type": "text/plain"}
+        if status == 200:
+            self.cache[key] = (status, body, headers)
+        return status, body, headers
+
+
+async def _proxy_viser_socket(websocket: WebSocket, port: int) -> None:
+    """Relay one browser websocket to viser's internal port, both ways, as it is."""
+    offered = list(websocket.scope.get("subprotocols", []))
+    try:
+        upstream = await websockets.asyncio.client.connect(
+            f"ws://127.0.0.1:{port}", subprotocols=offered or None,  # type: ignore[arg-type]
+            max_size=None, compression=None, proxy=None, open_timeout=10)
+    except (OSError, websockets.exceptions.WebSocketException, TimeoutError):
+        await websocket.close(code=1011, reason="the 3D scene server is not reachable")
+        return
+    await websocket.accept(subprotocol=upstream.subprotocol)
+
+    async def downstream() -> None:
+        async for message in upstream:
+            if isinstance(message, bytes):
+                await websocket.send_bytes(message)
+            else:
+                await websocket.send_text(message)
+
+    async def upstream_pump() -> None:
+        while True:
+            message = await websocket.receive()
+            if message["type"] == "websocket.disconnect":
+                return
+            if message.get("bytes") is not None:
+                await upstream.send(message["bytes"])
+            elif message.get("text") is not None:
+                await upstream.send(message["text"])
+
+    tasks = [asyncio.create_task(downstream()), asyncio.create_task(upstream_pump())]
+    await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+    for task in tasks:
+        _log_unexpected(await cancel_task(task), "viser proxy")
+    await upstream.close()
+    code = upstream.close_code if upstream.close_code not in (None, 1005, 1006) else 1000
+    with contextlib.suppress(Exception):
+        await websocket.close(code=code, reason=upstream.close_reason or "")
+
+
+def create_app(console: Console, extra_routers: Sequence[APIRouter] = ()) -> FastAPI:
+    """The FastAPI app serving `console` (which the caller starts and stops)."""
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        hub_task = asyncio.create_task(console.hub.run())
+        try:
+            yield
+        finally:
+            await cancel_task(hub_task)
+
+    app = FastAPI(
+        title="rcm-console",
+        description="Operator console and digital twin for online RCM adjustment "
+                    "(Xia et al.). Units: mm, mN, rad, s; frames: base (z up) unless "
+                    "'abc' (force sensor).",
+        version="0.1.0", lifespan=lifespan)
+    app.state.console = console
+    app.include_router(api_router(console))
+    for router in extra_routers:
+        app.include_router(router)
+
+    assets = web_assets_dir()
+    app.mount("/static", StaticFiles(directory=assets), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(assets / "index.html", media_type="text/html")
+
+    viser_http = _ViserHttpProxy(console)
+
+    @app.get("/viser", include_in_schema=False)
+    def viser_root() -> RedirectResponse:
+        return RedirectResponse("/viser/")
+
+    @app.get("/viser/{path:path}", include_in_schema=False)
+    async def viser_asset(path: str, request: Request) -> Response:
+        gzip_ok = "gzip" in request.headers.get("accept-encoding", "")
+        status, body, headers = await run_in_threadpool(viser_http.fetch, path, gzip_ok)
+        return Response(body, status_code=status, headers=headers)
+
+    @app.websocket("/viser")
+    async def viser_socket(websocket: WebSocket) -> None:
+        await _proxy_viser_socket(websocket, console.viser_port)
+
+    return app

@@ -1,0 +1,107 @@
+"""`rcm-console serve` (also plain `rcm-console`): the live console in one process.
+
+Starts the control loop on the twin, the viser scene on an internal port and FastAPI
+under uvicorn on HOST:PORT, prints the one URL to open and runs until Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import argparse
+import errno
+import socket
+import sys
+
+from controller.params import STRATEGIES
+from controller.scenario import ScenarioError, load_scenario
+from server.cli_common import fail
+
+DEFAULT_PERIOD_S = 0.01
+# Python hands the GIL between threads every 5 ms by default: too coarse for a 10 ms
+# loop that shares the process with the web server and the scene updater.
+GIL_SWITCH_INTERVAL_S = 0.001
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    serve = subparsers.add_parser(
+        "serve", help="start the live console on the digital twin (the default command)")
+    serve.add_argument("--scenario", default="phantom-master-slave",
+                       help="built-in name or path to a .toml file "
+                            "(default: phantom-master-slave)")
+    serve.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    serve.add_argument("--port", type=int, default=8000,
+                       help="port to listen on (default 8000; 0 picks a free one)")
+    serve.add_argument("--period", type=float, default=DEFAULT_PERIOD_S, metavar="SECONDS",
+                       help="control loop period and twin step in s (default 0.01; the "
+                            "paper's step is 0.1)")
+    serve.add_argument("--strategy", choices=STRATEGIES, default=None,
+                       help="override the scenario's strategy")
+    serve.add_argument("--set", dest="overrides", action="append", default=[],
+                       metavar="KEY=VALUE", help="override a scenario value, e.g. beta_mN=50")
+    serve.add_argument("--scene-rate", type=float, default=30.0, metavar="HZ",
+                       help="3D scene update rate (default 30 Hz)")
+    serve.set_defaults(handler=_serve)
+
+
+def bind_listening_socket(host: str, port: int) -> socket.socket:
+    """Bind HOST:PORT now so that a busy port is reported before anything starts."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    try:
+        sock.bind((host, port))
+    except OSError:
+        sock.close()
+        raise
+    sock.listen(128)
+    sock.set_inheritable(True)
+    return sock
+
+
+def console_url(host: str, port: int) -> str:
+    shown = "127.0.0.1" if host in ("0.0.0.0", "") else "[::1]" if host == "::" else \
+        f"[{host}]" if ":" in host else host
+    return f"http://{shown}:{port}/"
+
+
+def _serve(args: argparse.Namespace) -> int:
+    if not 0 <= args.port <= 65535:
+        return fail(f"--port must be in 0..65535, got {args.port}")
+    if not 0.001 <= args.period <= 1.0:
+        return fail(f"--period must be in [0.001, 1] s, got {args.period}")
+    if not 1.0 <= args.scene_rate <= 120.0:
+        return fail(f"--scene-rate must be in [1, 120] Hz, got {args.scene_rate}")
+    overrides = list(args.overrides)
+    if args.strategy:
+        overrides.append(f"controller.strategy={args.strategy}")
+    try:
+        scenario = load_scenario(args.scenario, overrides)
+    except ScenarioError as exc:
+        return fail(str(exc))
+    try:
+        sock = bind_listening_socket(args.host, args.port)
+    except OSError as exc:
+        if exc.errno == errno.EADDRINUSE:
+            return fail(f"port {args.port} on {args.host} is already in use; stop the other "
+                        f"server or choose another port with --port")
+        return fail(f"cannot listen on {args.host}:{args.port}: {exc.strerror or exc}")
+
+    # Imported here so that `--help` and argument errors stay fast.
+    import uvicorn
+
+    from server.app import Console, create_app
+
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    console = Console(scenario, period_s=args.period, scene_rate_hz=args.scene_rate)
+    console.start()
+    try:
+        port = sock.getsockname()[1]
+        print(f"rcm-console: {scenario.name}, loop period {args.period * 1000:g} ms; "
+              f"open {console_url(args.host, port)}  (Ctrl-C stops)", flush=True)
+        config = uvicorn.Config(create_app(console), log_level="warning",
+                                timeout_graceful_shutdown=3, ws_max_size=16 * 1024 * 1024)
+        uvicorn.Server(config).run(sockets=[sock])
+    finally:
+        console.stop()
+        sock.close()
+    print("rcm-console: stopped", flush=True)
+    return 0
