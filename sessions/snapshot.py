@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import base64
 import zlib
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from typing import Any
 
 import numpy as np
@@ -39,19 +39,35 @@ def unpack_array(packed: dict[str, Any]) -> np.ndarray:
     return np.frombuffer(raw, dtype="<f8").reshape(packed["shape"]).astype(float)
 
 
+def _encode(value: Any) -> Any:
+    """A state field as JSON: arrays tagged with their dtype, numpy scalars as Python."""
+    if isinstance(value, np.ndarray):
+        return {"ndarray": value.tolist(), "dtype": str(value.dtype)}
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _decode(value: Any) -> Any:
+    if isinstance(value, dict) and "ndarray" in value:
+        return np.array(value["ndarray"], dtype=value["dtype"])
+    return value
+
+
+def _fields_of(obj: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    # Every dataclass field, whatever the twin's state holds today (it grows as the
+    # eye model does); restore_state hands them back to the same constructor.
+    return {f.name: _encode(getattr(obj, f.name)) for f in fields(obj) if f.name not in skip}
+
+
 def capture_state(sim: Simulation) -> dict[str, Any]:
     """Everything that evolves in `sim` between steps, JSON-ready. Call between steps."""
     plant = sim.plant_state
     return {
         "version": SNAPSHOT_VERSION,
         "step_index": sim.step_index,
-        "plant": {
-            "step": plant.step, "t_s": plant.t_s, "q_mm": plant.q_mm.tolist(),
-            "qdot_mm_s": plant.qdot_mm_s.tolist(),
-            "eye_disturbance_rotvec": plant.eye.disturbance_rotvec.tolist(),
-            "eye_slip_rotvec": plant.eye.slip_rotvec.tolist(),
-            "at_limit": plant.at_limit.tolist(),
-        },
+        "plant": _fields_of(plant, skip=("eye",)),
+        "eye": _fields_of(plant.eye),
         "events": [{**asdict(e), "axis": list(e.axis)} for e in sim.events],
         "rng": sim.rng.bit_generator.state,
         "learning": {"weights": pack_array(sim.learning.weights),
@@ -60,20 +76,16 @@ def capture_state(sim: Simulation) -> dict[str, Any]:
 
 
 def restore_state(sim: Simulation, state: dict[str, Any]) -> None:
-    """Put a `capture_state` snapshot back into `sim` (same scenario). Raises ValueError
-    on a snapshot that does not fit this simulation; `sim` is unchanged then."""
+    """Put a `capture_state` snapshot back into `sim` (same scenario and software).
+    Raises ValueError on a snapshot that does not fit this simulation; `sim` is
+    unchanged then."""
     try:
         if state.get("version") != SNAPSHOT_VERSION:
             raise ValueError(f"unsupported snapshot version {state.get('version')!r}")
-        plant = state["plant"]
-        plant_state = PlantState(
-            int(plant["step"]), float(plant["t_s"]), np.array(plant["q_mm"], dtype=float),
-            np.array(plant["qdot_mm_s"], dtype=float),
-            EyeState(np.array(plant["eye_disturbance_rotvec"], dtype=float),
-                     np.array(plant["eye_slip_rotvec"], dtype=float)),
-            np.array(plant["at_limit"], dtype=bool))
-        events = [EyeRotation(float(e["start_s"]), float(e["duration_s"]),
-                              float(e["angle_rad"]), tuple(float(v) for v in e["axis"]))
+        eye = EyeState(**{k: _decode(v) for k, v in state["eye"].items()})
+        plant_state = PlantState(**{k: _decode(v) for k, v in state["plant"].items()},
+                                 eye=eye)
+        events = [EyeRotation(**{**e, "axis": tuple(float(v) for v in e["axis"])})
                   for e in state["events"]]
         learning = LearningState(unpack_array(state["learning"]["weights"]),
                                  unpack_array(state["learning"]["bias"]))
@@ -82,7 +94,7 @@ def restore_state(sim: Simulation, state: dict[str, Any]) -> None:
         step_index = int(state["step_index"])
     except (KeyError, TypeError, ValueError, zlib.error) as exc:
         raise ValueError(f"invalid twin state snapshot: {exc}") from exc
-    if plant_state.q_mm.shape != (5,):
+    if np.shape(plant_state.q_mm) != (5,):
         raise ValueError("invalid twin state snapshot: q_mm must have 5 values")
     if learning.weights.shape != sim.learning.weights.shape:
         raise ValueError(f"invalid twin state snapshot: W has shape {learning.weights.shape}, "
