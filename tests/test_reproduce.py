@@ -170,10 +170,10 @@ def test_report_numbers_come_from_the_results(results: dict[str, Any],
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "calibration: at beta = 200 mN the twin's mean force hardly depends on l_r (about "
-    "110 mN for l_r = 1..4 on the phantom sweep); with 2 repeats the rise from l_r = 1 to "
-    "2 (+13 mN) lies just outside the repeat ranges (0.4 mN apart). With 10 repeats "
-    "the trend holds within the spread."))
+    "calibration: at beta = 100-200 mN the twin's mean force on the phantom sweep hardly "
+    "depends on l_r (a few percent between l_r = 1 and 4), so in a 2-repeat run the "
+    "force rises somewhere along l_r beyond the repeat range; report.md's Fig. 6 claim "
+    "gives the place and margin"))
 def test_fig6_force_falls_as_lr_rises(results: dict[str, Any]) -> None:
     for beta in FIG6_BETA_VALUES_MN:
         line = [fig6_row(results, l_r, beta) for l_r in sorted(FIG6_LR_VALUES)]
