@@ -13,7 +13,8 @@ AIRS_VARIANTS = ("stall", "literal")
 # l_r in physical units, mm / (mN rad^2); this is what one unit of the paper's l_r is
 # worth. Chosen so that l_r = 1..4 sit in the low-gain regime where the paper's trends
 # appear on the phantom (DESIGN.md section 7; calibration in docs/assumptions.md).
-DEFAULT_LR_UNIT = 0.001
+# Scenario files set it per tissue, since the stiffness merged into it differs.
+DEFAULT_LR_UNIT = 0.0002
 
 
 @dataclass(frozen=True)
@@ -42,7 +43,7 @@ class ControllerParams:
     c_mN: float = 100.0
     l_r: float = 1.0
     lr_unit_mm_per_mN_rad2: float = DEFAULT_LR_UNIT
-    thetadot_max_rad_s: float = 0.1
+    thetadot_max_rad_s: float = 0.3
     airs_C: float = 1.0
     airs_variant: str = "stall"
     rotation_deadband_rad_s: float = 1e-6

@@ -199,7 +199,8 @@ def build_scenario(raw: dict[str, Any]) -> Scenario:
                  "rotational_stiffness_mNmm_per_rad"):
         if not getattr(eye, name) > 0:
             raise ScenarioError(f"eye.{name} must be > 0, got {getattr(eye, name)}")
-    for name in ("clearance_mm", "slip_force_mN", "creep_per_s", "damping_mNs_per_mm"):
+    for name in ("clearance_mm", "slip_force_mN", "creep_per_s",
+                 "rotational_damping_mNmms_per_rad"):
         if getattr(eye, name) < 0:
             raise ScenarioError(f"eye.{name} must be >= 0, got {getattr(eye, name)}")
     sensor = _construct(SensorParams, _section(raw, "sensor"), "sensor")

@@ -73,7 +73,10 @@ def test_eq3_rotation_reduces_a_human_caused_force() -> None:
         modules.append(sample.module)
     assert forces[0] > 200.0 and modules[0] == "human-caused"
     assert forces[-1] < forces[0] - 50.0
-    assert all(b <= a + 1e-9 for a, b in itertools.pairwise(forces))
+    # While the module turns the tool toward the force, the force falls step by step.
+    active = [f for f, m in zip(forces, modules, strict=True) if m == "human-caused"]
+    assert len(active) >= 3
+    assert all(b < a for a, b in itertools.pairwise(active))
 
 
 def test_rotation_about_the_true_trocar_leaves_no_lateral_force() -> None:

@@ -1,5 +1,7 @@
 """The twin plant: joint limits, the eye and trocar model, the sensor, determinism."""
 
+import itertools
+
 import numpy as np
 import pinocchio as pin
 import pytest
@@ -61,13 +63,24 @@ def test_eye_slips_above_the_breakaway_force() -> None:
     assert np.linalg.norm(again.force_mN) <= 300.0 + 1e-9
 
 
-def test_damping_adds_force_while_the_offset_grows() -> None:
-    eye = EyeParams(damping_mNs_per_mm=100.0)
+def test_damped_eye_adds_force_while_the_offset_grows_and_relaxes_to_the_spring() -> None:
+    """Kelvin-Voigt eye: a fast push meets more force than the series spring; held still,
+    the force relaxes to the quasi-static value; with no damping it is that value."""
+    damped = EyeParams(rotational_damping_mNmms_per_rad=14400.0, slip_force_mN=0.0)
+    still = EyeParams(rotational_damping_mNmms_per_rad=0.0, slip_force_mN=0.0)
     axis = np.array([0.0, 0.0, -1.0])
-    still = solve_contact(eye, EyeState.rest(), np.array([0.05, 0.0, 0.0]), axis, 0.1)
-    moving = solve_contact(eye, still.state, np.array([0.06, 0.0, 0.0]), axis, 0.1)
-    held = solve_contact(eye, moving.state, np.array([0.06, 0.0, 0.0]), axis, 0.1)
-    assert np.linalg.norm(moving.force_mN) > np.linalg.norm(held.force_mN)
+    tool = np.array([0.2, 0.0, 0.0])
+    spring = np.linalg.norm(solve_contact(still, EyeState.rest(), tool, axis, 0.1).force_mN)
+    assert spring == pytest.approx(still.series_stiffness_mN_per_mm * (0.2 - 0.01))
+    state = EyeState.rest()
+    forces = []
+    for _ in range(40):
+        contact = solve_contact(damped, state, tool, axis, 0.1)
+        forces.append(float(np.linalg.norm(contact.force_mN)))
+        state = contact.state
+    assert forces[0] > 1.2 * spring
+    assert all(b <= a + 1e-9 for a, b in itertools.pairwise(forces))
+    assert forces[-1] == pytest.approx(spring, rel=1e-6)
 
 
 def test_sensor_noise_and_quantisation() -> None:

@@ -14,6 +14,10 @@ eye yields by |F| / k_eye at the trocar. Beyond a breakaway force the eye slips
 the phantom's servo holder, or the ex-vivo eye's tissue, gives way). An optional creep
 lets a soft eye drift slowly toward where it is pushed. Axial friction is ignored, as in
 the paper. Frames: base frame, mm, mN.
+
+Optional damping (Kelvin-Voigt on the eye's yield: the servo holding the phantom eye is
+PD-controlled, orbital and ex-vivo tissue is viscoelastic) makes the yield a state of its
+own; with damping 0 the model is the quasi-static series spring above.
 """
 
 from __future__ import annotations
@@ -35,6 +39,8 @@ class EyeParams:
     rotational_stiffness_mNmm_per_rad: K_rot of the eye's holder or orbit.
     slip_force_mN: breakaway force above which the eye slips; 0 disables slip.
     creep_per_s: rate at which the rest orientation follows the yielded one; 0 disables.
+    rotational_damping_mNmms_per_rad: D_rot, viscous damping of the eye's yield about its
+        centre (the servo's PD holding the phantom, viscoelastic tissue); 0 = none.
     """
 
     radius_mm: float = 12.0
@@ -44,7 +50,7 @@ class EyeParams:
     rotational_stiffness_mNmm_per_rad: float = 338000.0
     slip_force_mN: float = 0.0
     creep_per_s: float = 0.0
-    damping_mNs_per_mm: float = 0.0
+    rotational_damping_mNmms_per_rad: float = 0.0
 
     @property
     def centre_mm(self) -> np.ndarray:
@@ -54,6 +60,11 @@ class EyeParams:
     def eye_stiffness_mN_per_mm(self) -> float:
         """Tangential stiffness of the eye at the trocar, K_rot / r^2."""
         return self.rotational_stiffness_mNmm_per_rad / self.radius_mm**2
+
+    @property
+    def eye_damping_mNs_per_mm(self) -> float:
+        """Tangential damping of the eye at the trocar, D_rot / r^2."""
+        return self.rotational_damping_mNmms_per_rad / self.radius_mm**2
 
     @property
     def series_stiffness_mN_per_mm(self) -> float:
@@ -67,15 +78,16 @@ class EyeState:
 
     disturbance_rotvec: the commanded rest rotation (the surgeon turning the eye).
     slip_rotvec: rotation accumulated by slip and creep.
+    yield_mm: the elastic yield of the trocar from its rest position (base frame).
     """
 
     disturbance_rotvec: np.ndarray
     slip_rotvec: np.ndarray
-    excess_mm: float = 0.0
+    yield_mm: np.ndarray
 
     @classmethod
     def rest(cls) -> EyeState:
-        return cls(np.zeros(3), np.zeros(3), 0.0)
+        return cls(np.zeros(3), np.zeros(3), np.zeros(3))
 
     def rest_rotation(self) -> np.ndarray:
         return pin.exp3(self.slip_rotvec) @ pin.exp3(self.disturbance_rotvec)
@@ -110,36 +122,50 @@ def _rotvec_moving_point(radius_vec: np.ndarray, displacement: np.ndarray) -> np
 
 def solve_contact(eye: EyeParams, state: EyeState, gimbal_a_mm: np.ndarray,
                   axis: np.ndarray, step_s: float) -> Contact:
-    """Force on the tool for the tool axis line (A, t) and the eye in its current state."""
+    """Force on the tool for the tool axis line (A, t) and the eye in its current state.
+
+    o is the lateral offset from the axis to the trocar at rest, y the eye's yield at the
+    trocar and z = o + y the offset after it. The eye obeys d_eye dy/dt + k_eye y = -F;
+    implicit Euler over the step, with D = d_eye / step_s, gives
+    (D + k_eye) z + k_contact max(|z| - clearance, 0) z / |z| = (D + k_eye) o + D y_prev,
+    so z is parallel to the right-hand side r and |z| solves a scalar piecewise-linear
+    equation. D = 0 is the quasi-static series spring of the module docstring.
+    """
     centre = eye.centre_mm
     rest_rotation = state.rest_rotation()
     trocar_rest = centre + rest_rotation @ (np.asarray(eye.trocar_mm) - centre)
-    offset = _lateral(trocar_rest - gimbal_a_mm, axis)
-    distance = float(np.linalg.norm(offset))
-    excess = distance - eye.clearance_mm
-    if excess <= 0.0:
-        return Contact(np.zeros(3), trocar_rest, distance, rest_rotation,
-                       EyeState(state.disturbance_rotvec, state.slip_rotvec, 0.0))
-
-    direction = offset / distance
-    k_series = eye.series_stiffness_mN_per_mm
-    excess_rate = (excess - state.excess_mm) / step_s
-    force_norm = max(k_series * excess + eye.damping_mNs_per_mm * excess_rate, 0.0)
-    slip_rotvec = state.slip_rotvec
     radius_vec = trocar_rest - centre
-    if eye.slip_force_mN > 0.0 and force_norm > eye.slip_force_mN:
-        slide = -(force_norm - eye.slip_force_mN) / k_series * direction
-        slip_rotvec = slip_rotvec + _rotvec_moving_point(radius_vec, slide)
-        trocar_rest = trocar_rest + slide
-        force_norm = eye.slip_force_mN
-    force = force_norm * direction
-    yield_mm = -force / eye.eye_stiffness_mN_per_mm
-    if eye.creep_per_s > 0.0:
-        slip_rotvec = slip_rotvec + _rotvec_moving_point(
-            radius_vec, eye.creep_per_s * step_s * yield_mm)
+    offset = _lateral(trocar_rest - gimbal_a_mm, axis)
+    k_contact, k_eye = eye.contact_stiffness_mN_per_mm, eye.eye_stiffness_mN_per_mm
+    damping = eye.eye_damping_mNs_per_mm / step_s
+    rhs = (damping + k_eye) * offset + damping * _lateral(state.yield_mm, axis)
+    rhs_norm = float(np.linalg.norm(rhs))
+    slip_rotvec = state.slip_rotvec
+
+    if rhs_norm <= (damping + k_eye) * eye.clearance_mm:
+        # No contact: a damped eye relaxes toward rest, an undamped one is at rest.
+        yield_mm = rhs / (damping + k_eye) - offset
+        force_norm, direction = 0.0, np.zeros(3)
+    else:
+        direction = rhs / rhs_norm
+        total = damping + k_eye + k_contact
+        force_norm = k_contact * (rhs_norm - (damping + k_eye) * eye.clearance_mm) / total
+        if eye.slip_force_mN > 0.0 and force_norm > eye.slip_force_mN:
+            # dF/d|o| = k_contact (D + k_eye) / total: the slide that brings F to breakaway.
+            slide = -(force_norm - eye.slip_force_mN) * total / (
+                k_contact * (damping + k_eye)) * direction
+            slip_rotvec = slip_rotvec + _rotvec_moving_point(radius_vec, slide)
+            trocar_rest = trocar_rest + slide
+            offset = offset + slide
+            force_norm = eye.slip_force_mN
+        yield_mm = (eye.clearance_mm + force_norm / k_contact) * direction - offset
+        if eye.creep_per_s > 0.0:
+            slip_rotvec = slip_rotvec + _rotvec_moving_point(
+                radius_vec, eye.creep_per_s * step_s * yield_mm)
+
     trocar = trocar_rest + yield_mm
-    eye_rotation = pin.exp3(_rotvec_moving_point(radius_vec, trocar - trocar_rest)) @ (
+    eye_rotation = pin.exp3(_rotvec_moving_point(radius_vec, yield_mm)) @ (
         pin.exp3(slip_rotvec) @ pin.exp3(state.disturbance_rotvec))
     offset_after = float(np.linalg.norm(_lateral(trocar - gimbal_a_mm, axis)))
-    return Contact(force, trocar, offset_after, eye_rotation,
-                   EyeState(state.disturbance_rotvec, slip_rotvec, excess))
+    return Contact(force_norm * direction, trocar, offset_after, eye_rotation,
+                   EyeState(state.disturbance_rotvec, slip_rotvec, yield_mm))

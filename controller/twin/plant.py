@@ -87,7 +87,7 @@ def observe(plant: PlantParams, robot: RobotKinematics, state: PlantState,
             rng: np.random.Generator) -> tuple[Contact, np.ndarray]:
     """Solve the trocar contact at the current state; return it and the sensor reading."""
     eye_state = EyeState(eye_disturbance(events, state.t_s), state.eye.slip_rotvec,
-                         state.eye.excess_mm)
+                         state.eye.yield_mm)
     gimbal_a, axis = robot.tool_axis(state.q_mm)
     contact = solve_contact(plant.eye, eye_state, gimbal_a, axis, step_s)
     reading = read_sensor(plant.sensor, contact.force_mN, robot.angles(state.q_mm), rng)
