@@ -69,9 +69,12 @@ def _run(args: argparse.Namespace) -> int:
     metrics = summary_metrics(scenario, strategy, seed,
                               run_metrics(samples, _first_event_end_s(scenario)))
     if args.record:
-        from sessions.recording import record_run
+        from sessions.recording import RecordingError, record_run
 
-        record_run(args.record, scenario, strategy, seed, samples)
+        try:
+            record_run(args.record, scenario, strategy, seed, samples)
+        except RecordingError as exc:
+            return fail(str(exc))
         metrics["recording"] = args.record
     if args.json:
         print(json.dumps(metrics))

@@ -253,8 +253,10 @@ def _eye_model_text(scenarios: dict[str, dict[str, Any]]) -> str:
                  "aside).")
     if any_set("creep_per_s"):
         text += f" The eye creeps toward where it is pushed ({eye('creep_per_s', '/s')})."
-    if any_set("damping_mNs_per_mm"):
-        text += f" A viscous term adds damping ({eye('damping_mNs_per_mm', 'mN·s/mm')})."
+    if any_set("rotational_damping_mNmms_per_rad"):
+        text += (" The eye's yield is damped (Kelvin-Voigt, "
+                 f"{eye('rotational_damping_mNmms_per_rad', 'mN·mm·s/rad')}), which damps the "
+                 "learning loop; there is no inertia.")
     else:
         text += " The response is quasi-static: no damping, no inertia."
     return text + (" A real eye is neither rigid nor linear; axial friction is ignored, as "
