@@ -1,9 +1,9 @@
-"""`rcm-console reproduce`: a small reproduction writes valid files, and the relations
-the paper reports hold on it (Fig. 6 trends, Table I ordering and thresholds).
+"""`rcm-console reproduce`: a reproduction writes valid files, and the relations the
+paper reports hold on it (Fig. 6 trends, Table I ordering and thresholds).
 
-One reproduction with 2 repeats runs once for the module (a few seconds on 2 cores).
-No test compares with a fixed number of the twin: the calibration is still moving, so
-the tests check relations computed from the run itself.
+One reproduction with 10 repeats, as in the paper, runs once for the module (about 15-25 s
+on 2 cores). No test compares with a fixed number of the twin: the tests check relations
+computed from the run itself, so a recalibration does not make them stale.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from server.reproduce.experiments import (
     run_all,
 )
 
-REPEATS = 2
+REPEATS = 10  # as in the paper; the trends are claims about the mean over repeats
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 OUTPUT_FILES = ("results.json", "table1.csv", "fig4.png", "fig5.png", "fig6.png",
                 "fig7.png", "report.md")
@@ -169,11 +169,6 @@ def test_report_numbers_come_from_the_results(results: dict[str, Any],
 # --- the paper's relations -----------------------------------------------------------
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "calibration: at beta = 100-200 mN the twin's mean force on the phantom sweep hardly "
-    "depends on l_r (a few percent between l_r = 1 and 4), so in a 2-repeat run the "
-    "force rises somewhere along l_r beyond the repeat range; report.md's Fig. 6 claim "
-    "gives the place and margin"))
 def test_fig6_force_falls_as_lr_rises(results: dict[str, Any]) -> None:
     for beta in FIG6_BETA_VALUES_MN:
         line = [fig6_row(results, l_r, beta) for l_r in sorted(FIG6_LR_VALUES)]
