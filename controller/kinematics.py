@@ -21,6 +21,7 @@ from the URDF; the map between its coordinates and q is analytic.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -102,6 +103,14 @@ class HpsmKinematics:
         self.d0_mm = float(-tip_frame.placement.translation[2] * MM_PER_M)
         self._needle_frame = self.model.getFrameId("needle_link")
         self._needle_joint = self.model.getJointId("insertion")
+        if not self.model.frames[self._needle_frame].placement.isIdentity():
+            raise ValueError("the needle_link frame must sit at its joint's origin")
+        # Where each of (q1, q2, phi_a, phi_b, q5, q3, q4) goes in Pinocchio's q; the
+        # first five are the serial chain's Jacobian columns.
+        self._cfg_index = np.array([self._i.lower_x, self._i.lower_y, self._i.theta1,
+                                    self._i.theta2, self._i.insertion, self._i.upper_x,
+                                    self._i.upper_y])
+        self._chain_cols = self._cfg_index[:5]
 
         lower = self.model.lowerPositionLimit * MM_PER_M
         upper = self.model.upperPositionLimit * MM_PER_M
@@ -117,23 +126,19 @@ class HpsmKinematics:
     def angles(self, q_mm: np.ndarray) -> np.ndarray:
         return np.arctan(np.array([q_mm[0] - q_mm[2], q_mm[1] - q_mm[3]]) / self.h_mm)
 
-    def _gimbal_angles(self, q_mm: np.ndarray) -> tuple[float, float]:
-        """Pinocchio gimbal angles (about -y, then about the rotated x)."""
-        theta1, theta2 = self.angles(q_mm)
-        phi_b = np.arctan(np.tan(theta2) * np.cos(theta1))
-        return float(theta1), float(phi_b)
-
     def pinocchio_configuration(self, q_mm: np.ndarray) -> np.ndarray:
-        """Pinocchio's q (metres, radians) for joint vector q_mm."""
-        phi_a, phi_b = self._gimbal_angles(q_mm)
-        cfg = np.zeros(self.model.nq)
-        cfg[self._i.lower_x] = q_mm[0] / MM_PER_M
-        cfg[self._i.lower_y] = q_mm[1] / MM_PER_M
-        cfg[self._i.theta1] = phi_a
-        cfg[self._i.theta2] = phi_b
-        cfg[self._i.insertion] = q_mm[4] / MM_PER_M
-        cfg[self._i.upper_x] = q_mm[2] / MM_PER_M
-        cfg[self._i.upper_y] = q_mm[3] / MM_PER_M
+        """Pinocchio's q (metres, radians) for joint vector q_mm.
+
+        The gimbal turns about -y by phi_a = theta1, then about the rotated x by
+        phi_b = atan(tan(theta2) cos(theta1)), which points the axis along
+        (tan theta1, tan theta2, -1).
+        """
+        h = self.h_mm
+        phi_a = math.atan((q_mm[0] - q_mm[2]) / h)
+        phi_b = math.atan((q_mm[1] - q_mm[3]) / h * math.cos(phi_a))
+        cfg = np.empty(self.model.nq)
+        cfg[self._cfg_index] = (q_mm[0] / MM_PER_M, q_mm[1] / MM_PER_M, phi_a, phi_b,
+                                q_mm[4] / MM_PER_M, q_mm[2] / MM_PER_M, q_mm[3] / MM_PER_M)
         return cfg
 
     def urdf_configuration(self, q_mm: np.ndarray) -> np.ndarray:
@@ -184,40 +189,41 @@ class HpsmKinematics:
         h = self.h_mm
         u = (q_mm[0] - q_mm[2]) / h
         v = (q_mm[1] - q_mm[3]) / h
-        phi_a = np.arctan(u)
-        d_phi_a = np.array([1.0, 0.0, -1.0, 0.0, 0.0]) / (h * (1.0 + u * u))
-        d_v = np.array([0.0, 1.0, 0.0, -1.0, 0.0]) / h
-        w = v * np.cos(phi_a)
-        d_phi_b = (d_v * np.cos(phi_a) - v * np.sin(phi_a) * d_phi_a) / (1.0 + w * w)
-        rows = np.zeros((5, 5))
-        rows[0, 0] = 1.0 / MM_PER_M
-        rows[1, 1] = 1.0 / MM_PER_M
-        rows[2] = d_phi_a
-        rows[3] = d_phi_b
-        rows[4, 4] = 1.0 / MM_PER_M
-        return rows
+        phi_a = math.atan(u)
+        cos_a, sin_a = math.cos(phi_a), math.sin(phi_a)
+        d_phi_a = 1.0 / (h * (1.0 + u * u))
+        w = v * cos_a
+        d_phi_b = 1.0 / (1.0 + w * w)
+        # d phi_b / dq = (d v cos_a - v sin_a d phi_a) / (1 + w^2), d v = (0, 1, 0, -1, 0) / h
+        cross = -v * sin_a * d_phi_a * d_phi_b
+        along = cos_a / h * d_phi_b
+        m = 1.0 / MM_PER_M
+        return np.array([
+            [m, 0.0, 0.0, 0.0, 0.0],
+            [0.0, m, 0.0, 0.0, 0.0],
+            [d_phi_a, 0.0, -d_phi_a, 0.0, 0.0],
+            [cross, along, -cross, -along, 0.0],
+            [0.0, 0.0, 0.0, 0.0, m],
+        ])
 
     def jacobian(self, q_mm: np.ndarray, rcm_depth_mm: float) -> np.ndarray:
-        cfg = self.pinocchio_configuration(q_mm)
-        pin.computeJointJacobians(self.model, self.data, cfg)
-        pin.updateFramePlacements(self.model, self.data)
-        frame_jac = pin.getFrameJacobian(self.model, self.data, self._needle_frame,
-                                         pin.LOCAL_WORLD_ALIGNED)
-        placement = self.data.oMf[self._needle_frame]
-        axis = -placement.rotation[:, 2]
+        frame_jac = pin.computeFrameJacobian(self.model, self.data,
+                                             self.pinocchio_configuration(q_mm),
+                                             self._needle_frame, pin.LOCAL_WORLD_ALIGNED)
+        # computeFrameJacobian placed the joints; the needle frame is its joint's origin.
+        axis = -self.data.oMi[self._needle_joint].rotation[:, 2]
         # The material point at depth a below A is (a - q5) further along the axis than
-        # the needle frame origin: v_p = v_o + omega x (p - o).
-        offset_m = (rcm_depth_mm - q_mm[4]) / MM_PER_M * axis
-        chain_cols = [self._i.lower_x, self._i.lower_y, self._i.theta1, self._i.theta2,
-                      self._i.insertion]
-        lin = frame_jac[:3, chain_cols]
-        ang = frame_jac[3:, chain_cols]
-        point_lin = lin - np.cross(offset_m, ang, axisa=0, axisb=0, axisc=0)
+        # the needle frame origin o: v_p = v_o + omega x (p - o) = v_o - [p - o]x omega.
+        ox, oy, oz = (rcm_depth_mm - q_mm[4]) / MM_PER_M * axis
+        skew = np.array([[0.0, -oz, oy], [oz, 0.0, -ox], [-oy, ox, 0.0]])
+        chain = frame_jac[:, self._chain_cols]
         jac = np.empty((5, 5))
-        jac[:3] = point_lin @ self._chain_derivative(q_mm) * MM_PER_M
+        jac[:3] = (chain[:3] - skew @ chain[3:]) @ self._chain_derivative(q_mm) * MM_PER_M
         h = self.h_mm
         u = (q_mm[0] - q_mm[2]) / h
         v = (q_mm[1] - q_mm[3]) / h
-        jac[3] = np.array([1.0, 0.0, -1.0, 0.0, 0.0]) / (h * (1.0 + u * u))
-        jac[4] = np.array([0.0, 1.0, 0.0, -1.0, 0.0]) / (h * (1.0 + v * v))
+        du = 1.0 / (h * (1.0 + u * u))
+        dv = 1.0 / (h * (1.0 + v * v))
+        jac[3] = (du, 0.0, -du, 0.0, 0.0)
+        jac[4] = (0.0, dv, 0.0, -dv, 0.0)
         return jac

@@ -64,11 +64,20 @@ class RbfApproximator:
     def features(self, q_mm: np.ndarray) -> np.ndarray:
         """S(q), shape (k,)."""
         inv_s2 = 1.0 / (self.sigma_mm * self.sigma_mm)
-        out = np.ones(1)
-        for axis, qj in zip(self.axes_mm, q_mm, strict=True):
-            factor = np.exp(-((qj - axis) ** 2) * inv_s2)
-            out = np.multiply.outer(out, factor).ravel()
-        return out
+        factors = [np.exp(-((qj - axis) ** 2) * inv_s2)
+                   for axis, qj in zip(self.axes_mm, q_mm, strict=True)]
+        return _outer_all(factors)
+
+
+def _outer_all(factors: list[np.ndarray]) -> np.ndarray:
+    """Flattened outer product of 1-D arrays, first factor slowest (C order).
+
+    Split in halves so the large intermediate arrays are made once, not per factor.
+    """
+    if len(factors) == 1:
+        return factors[0]
+    half = len(factors) // 2
+    return np.multiply.outer(_outer_all(factors[:half]), _outer_all(factors[half:])).ravel()
 
 
 def kappa(weights: np.ndarray, bias: np.ndarray, features: np.ndarray) -> np.ndarray:

@@ -79,8 +79,10 @@ class StepOutput:
 def _bounded(d_weights: np.ndarray, d_bias: np.ndarray, features: np.ndarray,
              limit: float) -> tuple[np.ndarray, np.ndarray]:
     """Scale an update so that |Delta kappa| <= limit (the optional safeguard)."""
+    if limit <= 0:
+        return d_weights, d_bias
     step_norm = float(np.linalg.norm(d_weights @ features + d_bias))
-    if limit <= 0 or step_norm <= limit:
+    if step_norm <= limit:
         return d_weights, d_bias
     scale = limit / step_norm
     return d_weights * scale, d_bias * scale
@@ -129,7 +131,9 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
                                                    params.learning_gain)
             d_weights, d_bias = _bounded(d_weights, d_bias, features,
                                          params.max_kappa_step_mm_per_rad)
-            new_state = LearningState(state.weights + d_weights, state.bias + d_bias)
+            # d_weights is a fresh array: adding into it leaves the input state untouched.
+            d_weights += state.weights
+            new_state = LearningState(d_weights, state.bias + d_bias)
             learning = True
         kappa_now = kappa(new_state.weights, new_state.bias, features)
     elif params.strategy == "airs" and tau_norm > params.beta_mN:

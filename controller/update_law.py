@@ -36,4 +36,4 @@ def weight_bias_update(tau_xyz_mN: np.ndarray, jac_translation: np.ndarray,
     """
     common = (gain_mm_per_mN_rad2 * step_s) * update_direction(
         tau_xyz_mN, jac_translation, thetadot_rad_s)
-    return common[:, :, None] * features, common
+    return np.multiply.outer(common, features), common
