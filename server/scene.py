@@ -48,8 +48,9 @@ from server.stream import SampleBuffer
 log = logging.getLogger(__name__)
 
 MM_PER_M = 1000.0
-# Force arrow length per unit force (mm per mN): 1 N draws a 10 mm arrow.
-ARROW_MM_PER_MN = 0.01
+# Force arrow length per unit force (mm per mN): 1 N draws a 15 mm arrow.
+ARROW_MM_PER_MN = 0.015
+MARKER_RADIUS_MM = 0.45
 # A control the operator touched this recently is left alone by the re-synchronisation,
 # so that it cannot overwrite a change whose request is still on its way to the loop.
 OPERATOR_HOLD_S = 0.3
@@ -169,7 +170,7 @@ class ConsoleScene:
         centre = self.eye.centre_mm
         camera = self.server.initial_camera
         camera.look_at = tuple(trocar)
-        camera.position = tuple(trocar + np.array([34.0, -48.0, 20.0]))
+        camera.position = tuple(trocar + np.array([27.0, -37.0, 14.0]))
         camera.near = 0.5
         camera.far = 5000.0
 
@@ -188,21 +189,22 @@ class ConsoleScene:
                                 thickness=1.5, thickness_units="screen")
         outward = trocar - centre
         self.cannula = scene.add_cylinder(
-            "/trocar/cannula", radius=0.45, height=2.5, color=(120, 120, 130), opacity=0.6,
+            "/trocar/cannula", radius=0.6, height=3.0, color=(120, 120, 130), opacity=0.6,
             position=tuple(trocar), wxyz=rotation_z_to(outward))
         self.trocar_centre = scene.add_icosphere(
-            "/markers/trocar_centre", radius=0.3, color=COLOUR_TROCAR_CENTRE,
+            "/markers/trocar_centre", radius=MARKER_RADIUS_MM, color=COLOUR_TROCAR_CENTRE,
             position=tuple(trocar))
         self.rcm_marker = scene.add_icosphere(
-            "/markers/rcm_in_use", radius=0.3, color=COLOUR_RCM,
+            "/markers/rcm_in_use", radius=MARKER_RADIUS_MM, color=COLOUR_RCM,
             position=tuple(trocar + np.array([0.0, 0.0, 1.0])))
         self.pivot_marker = scene.add_icosphere(
-            "/markers/effective_pivot", radius=0.25, color=COLOUR_PIVOT, visible=False)
+            "/markers/effective_pivot", radius=0.8 * MARKER_RADIUS_MM, color=COLOUR_PIVOT,
+            visible=False)
         self.force_arrow = scene.add_arrows(
             "/markers/force", np.array([[trocar, trocar + np.array([1e-3, 0, 0])]]),
-            COLOUR_BELOW_BETA, shaft_radius=0.12, head_radius=0.3, head_length=0.6)
+            COLOUR_BELOW_BETA, shaft_radius=0.18, head_radius=0.45, head_length=0.9)
         self.trail = scene.add_line_segments(
-            "/markers/trail", np.zeros((1, 2, 3)) + trocar, COLOUR_TRAIL, thickness=2.0,
+            "/markers/trail", np.zeros((1, 2, 3)) + trocar, COLOUR_TRAIL, thickness=3.0,
             thickness_units="screen")
 
     def _update_scene(self, samples: list[Sample]) -> None:
@@ -272,7 +274,7 @@ class ConsoleScene:
                 ("c (mN)", "c_mN", 0.0, 500.0, 5.0),
                 ("l_r", "l_r", 0.0, 5.0, 0.1),
                 ("C (1 = 100 %)", "airs_C", 0.0, 2.0, 0.05),
-                ("thetadot_max (rad/s)", "thetadot_max_rad_s", 0.0, 0.3, 0.005),
+                ("thetadot_max (rad/s)", "thetadot_max_rad_s", 0.0, 0.5, 0.005),
             )
             for label, name, low, high, step in sliders:
                 value = float(getattr(params, name))

@@ -16,7 +16,8 @@
   };
 
   const $ = (id) => document.getElementById(id);
-  const state = { latest: null, messages: 0, connected: false };
+  // moduleCounts: how many streamed states showed each module (idle, robot-caused, ...).
+  const state = { latest: null, messages: 0, connected: false, moduleCounts: {} };
   // Exposed for tests and for poking at from the browser console.
   window.rcmConsole = state;
 
@@ -161,6 +162,7 @@
       const s = JSON.parse(event.data);
       state.latest = s;
       state.messages += 1;
+      state.moduleCounts[s.module] = (state.moduleCounts[s.module] || 0) + 1;
       showState(s);
       appendSample(s);
     };

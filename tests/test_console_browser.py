@@ -1,0 +1,201 @@
+"""End to end in headless Chromium (Debian's package, driven by Playwright): open the
+console as a user would, drive it from the panel, the keyboard and the API, watch the
+twin, the traces and the force, and save a screenshot."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+import urllib.request
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from test_console_cli import RunningConsole
+
+playwright_sync = pytest.importorskip("playwright.sync_api")
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+VIEWPORT = {"width": 1280, "height": 800}
+
+pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(),
+                                reason="Debian's chromium is not installed (tests/run.sh)")
+
+
+def api(url: str, path: str, body: dict[str, Any] | None = None,
+        method: str | None = None) -> dict[str, Any]:
+    data = None if body is None else json.dumps(body).encode()
+    request = urllib.request.Request(
+        url + path.lstrip("/"), data=data, method=method or ("POST" if data else "GET"),
+        headers={"Content-Type": "application/json"})
+    opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+    with opener.open(request, timeout=10) as response:
+        return json.load(response)
+
+
+def wait_for(condition: Callable[[], Any], timeout_s: float = 20.0, what: str = "") -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what or 'a condition'}")
+
+
+@pytest.fixture(scope="module")
+def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningConsole]:
+    running = RunningConsole(tmp_path_factory.mktemp("console"), "serve", "--port", "0")
+    try:
+        yield running
+    finally:
+        running.stop()
+
+
+@pytest.fixture(scope="module")
+def page(console: RunningConsole) -> Iterator[Any]:
+    with playwright_sync.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport=VIEWPORT)
+            page.goto(console.url)
+            # The panel only takes a client's input after its first camera message,
+            # which is also when the server counts it as connected.
+            wait_for(lambda: api(console.url, "/api/health")["viser_clients"] >= 1, 60,
+                     "the viser client to connect")
+            page.frame_locator("#scene").get_by_text("beta (mN)").wait_for(timeout=30000)
+            wait_for(lambda: page.evaluate("window.rcmConsole.messages") > 5, 20,
+                     "the stream")
+            _dismiss_software_rendering_notice(page)
+            yield page
+        finally:
+            browser.close()
+
+
+def _dismiss_software_rendering_notice(page: Any) -> None:
+    """viser warns about software WebGL (the CI browser has no GPU); close the note."""
+    notice = page.frame_locator("#scene").locator(".mantine-Notification-root",
+                                                  has_text="Software WebGL")
+    if notice.count():
+        notice.locator("button").first.click()
+
+
+def scene_frame(page: Any) -> Any:
+    return page.frame_locator("#scene")
+
+
+def slider_thumb(page: Any, label: str) -> Any:
+    """The thumb of the panel slider labelled `label` (viser labels the slider's root)."""
+    frame = scene_frame(page)
+    target = frame.locator("label").get_by_text(label, exact=True).get_attribute("for")
+    return frame.locator(f'[id="{target}"] [role="slider"]')
+
+
+def test_panel_and_api_change_one_state(console: RunningConsole, page: Any) -> None:
+    before = api(console.url, "/api/params")["beta_mN"]
+    thumb = slider_thumb(page, "beta (mN)")
+    thumb.focus()
+    for _ in range(3):
+        thumb.press("ArrowRight")
+    moved = wait_for(lambda: (b := api(console.url, "/api/params")["beta_mN"]) != before
+                     and b, what="/api/params to follow the beta slider")
+    assert moved > before
+    api(console.url, "/api/params", {"c_mN": 150.0}, method="PUT")
+    c_thumb = slider_thumb(page, "c (mN)")
+    wait_for(lambda: c_thumb.get_attribute("aria-valuenow") == "150",
+             what="the c slider to follow /api/params")
+    api(console.url, "/api/params", {"beta_mN": before, "c_mN": 100.0}, method="PUT")
+    wait_for(lambda: slider_thumb(page, "beta (mN)").get_attribute("aria-valuenow")
+             == f"{before:g}", what="the beta slider to follow /api/params")
+
+
+def test_keyboard_master_moves_the_twin(console: RunningConsole, page: Any) -> None:
+    api(console.url, "/api/reset", method="POST")
+    start = api(console.url, "/api/state")
+    page.locator("header .brand").click()  # focus the console page, not the scene
+    page.keyboard.down("ArrowRight")
+    moving = wait_for(lambda: (s := api(console.url, "/api/state"))["theta_rad"][0]
+                      > start["theta_rad"][0] + 0.01 and s, what="theta1 to grow")
+    assert moving["master"]["theta1_rad_s"] > 0
+    page.keyboard.up("ArrowRight")
+    wait_for(lambda: api(console.url, "/api/master")["theta1_rad_s"] == 0.0,
+             what="the master to stop on key release")
+    # Keys pressed while the 3D scene has focus drive the master as well.
+    scene_frame(page).locator("canvas[data-engine]").click(position={"x": 150, "y": 150})
+    page.keyboard.down("KeyW")
+    wait_for(lambda: api(console.url, "/api/master")["insertion_mm_s"] > 0,
+             what="W to insert")
+    page.keyboard.up("KeyW")
+    wait_for(lambda: api(console.url, "/api/master")["insertion_mm_s"] == 0.0,
+             what="the insertion to stop")
+
+
+def test_rotate_eye_force_rises_then_falls_under_adaptive(
+        console: RunningConsole, page: Any, tmp_path: Path) -> None:
+    api(console.url, "/api/params", {"strategy": "adaptive"}, method="PUT")
+    api(console.url, "/api/reset", method="POST")
+    params = api(console.url, "/api/params")
+    threshold = params["beta_mN"] + params["c_mN"]
+    wait_for(lambda: page.evaluate("window.rcmConsole.latest.t_s") < 2.0, 10,
+             what="the page to show the reset twin")
+    t_before = page.evaluate("window.rcmConsole.latest.t_s")
+    page.evaluate("window.rcmConsole.moduleCounts = {}")
+    scene_frame(page).get_by_role("button", name="Rotate eye").click()
+
+    def force_trace() -> tuple[list[float], list[float]]:
+        """The page's own |tau| trace since the rotation: (t in s, |tau| in mN)."""
+        columns = page.evaluate("({t: window.rcmConsole.columns.t,"
+                                " f: window.rcmConsole.columns.norm})")
+        pairs = [(t, f) for t, f in zip(columns["t"], columns["f"], strict=True)
+                 if t > t_before]
+        return [t for t, _ in pairs], [f for _, f in pairs]
+
+    wait_for(lambda: max(force_trace()[1], default=0.0) > threshold, 15,
+             what="|tau| to rise above beta + c")
+    page.screenshot(path=str(tmp_path / "console-force-high.png"))  # the red arrow
+
+    def fell_back() -> bool:
+        """A second after the peak, the median |tau| of the last second is <= beta + c."""
+        times, forces = force_trace()
+        peak_t = times[forces.index(max(forces))]
+        recent = sorted(f for t, f in zip(times, forces, strict=True) if t > times[-1] - 1.0)
+        return times[-1] - peak_t > 1.0 and recent[len(recent) // 2] <= threshold
+
+    wait_for(fell_back, 20, what="|tau| to fall back to beta + c")
+    forces = force_trace()[1]
+    assert forces[-1] < max(forces)
+    modules = page.evaluate("window.rcmConsole.moduleCounts")
+    assert modules.get("human-caused", 0) > 0, modules  # the adaptive strategy acted
+    header = page.locator("#chip-force").inner_text()
+    assert header.startswith("|τ|") and header.endswith("mN")
+    assert page.locator("#chip-strategy").inner_text() == "strategy adaptive"
+
+    # The traces are live: they keep growing with the twin's time.
+    length = page.evaluate("window.rcmConsole.columns.t.length")
+    wait_for(lambda: page.evaluate("window.rcmConsole.columns.t.length") != length, 5,
+             what="the traces to move")
+
+    # Show the panel from its top (e-stop and status) in the screenshot.
+    scene_frame(page).get_by_role("button", name="EMERGENCY STOP").scroll_into_view_if_needed()
+    shot = tmp_path / "console.png"
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 20_000
+    print(f"\nscreenshot: {shot}")
+
+
+def test_emergency_stop_from_the_page(console: RunningConsole, page: Any) -> None:
+    page.locator("#estop").click()
+    wait_for(lambda: api(console.url, "/api/state")["estop"], what="the e-stop to latch")
+    wait_for(lambda: page.locator("#chip-estop").is_visible(), what="the banner")
+    assert page.locator("#estop-reset").is_enabled()
+    page.keyboard.down("ArrowLeft")
+    time.sleep(0.3)
+    page.keyboard.up("ArrowLeft")
+    assert api(console.url, "/api/master")["theta1_rad_s"] == 0.0  # refused while latched
+    scene_frame(page).get_by_role("button", name="Reset E-stop").click()
+    wait_for(lambda: not api(console.url, "/api/state")["estop"], what="the panel's reset")
+    wait_for(lambda: not page.locator("#chip-estop").is_visible(), what="banner to go")
