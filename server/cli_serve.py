@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import signal
 import socket
 import sys
 
@@ -91,6 +92,9 @@ def _serve(args: argparse.Namespace) -> int:
     from server.app import Console, create_app
 
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    # uvicorn shuts down gracefully on SIGINT/SIGTERM and then re-raises the signal;
+    # turn SIGTERM, like Ctrl-C, into an exception so that everything is stopped below.
+    signal.signal(signal.SIGTERM, _raise_stop)
     console = Console(scenario, period_s=args.period, scene_rate_hz=args.scene_rate)
     console.start()
     try:
@@ -100,8 +104,18 @@ def _serve(args: argparse.Namespace) -> int:
         config = uvicorn.Config(create_app(console), log_level="warning",
                                 timeout_graceful_shutdown=3, ws_max_size=16 * 1024 * 1024)
         uvicorn.Server(config).run(sockets=[sock])
+    except (KeyboardInterrupt, _StopRequestedError):
+        pass  # the normal way to stop a server
     finally:
         console.stop()
         sock.close()
     print("rcm-console: stopped", flush=True)
     return 0
+
+
+class _StopRequestedError(Exception):
+    """SIGTERM received."""
+
+
+def _raise_stop(signum: int, frame: object) -> None:
+    raise _StopRequestedError
