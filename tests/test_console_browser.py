@@ -199,3 +199,9 @@ def test_emergency_stop_from_the_page(console: RunningConsole, page: Any) -> Non
     scene_frame(page).get_by_role("button", name="Reset E-stop").click()
     wait_for(lambda: not api(console.url, "/api/state")["estop"], what="the panel's reset")
     wait_for(lambda: not page.locator("#chip-estop").is_visible(), what="banner to go")
+
+
+def test_the_server_logged_no_errors(console: RunningConsole, page: Any) -> None:
+    """Everything above ran without an exception in the server (loop, scene, proxy)."""
+    log = console.stderr_path.read_text()
+    assert "Traceback" not in log and "ERROR" not in log, log

@@ -259,7 +259,8 @@
   // ---- start -----------------------------------------------------------------------
 
   fetch("/api/info").then((r) => r.json()).then((info) => {
-    $("scenario").textContent = `· ${info.scenario} · loop ${(info.period_s * 1000).toFixed(0)} ms`;
+    $("scenario").textContent = `· ${info.scenario}`;
+    $("chip-rate").title = `control loop rate; period ${(info.period_s * 1000).toFixed(0)} ms`;
   }).catch(() => {});
   buildCharts();
   connect();
