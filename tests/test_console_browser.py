@@ -201,6 +201,19 @@ def test_emergency_stop_from_the_page(console: RunningConsole, page: Any) -> Non
     wait_for(lambda: not page.locator("#chip-estop").is_visible(), what="banner to go")
 
 
+def test_the_scene_opens_directly_on_its_own_too(console: RunningConsole, page: Any) -> None:
+    """/viser/ outside the console page: viser's client finds its socket at /viser."""
+    direct = page.context.browser.new_page(viewport=VIEWPORT)
+    try:
+        before = api(console.url, "/api/health")["viser_clients"]
+        direct.goto(console.url + "viser/")
+        direct.get_by_role("button", name="Rotate eye").wait_for(timeout=30000)
+        wait_for(lambda: api(console.url, "/api/health")["viser_clients"] > before, 30,
+                 "the direct client to connect")
+    finally:
+        direct.close()
+
+
 def test_the_server_logged_no_errors(console: RunningConsole, page: Any) -> None:
     """Everything above ran without an exception in the server (loop, scene, proxy)."""
     log = console.stderr_path.read_text()
