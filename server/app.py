@@ -49,6 +49,7 @@ from fastapi import (
 )
 from fastapi.responses import FileResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
+from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
@@ -204,7 +205,7 @@ async def applied(future: Future[Any]) -> dict[str, Any]:
 
 def api_router(console: Console) -> APIRouter:
     loop = console.loop
-    router = APIRouter(prefix="/api")
+    router = APIRouter(prefix="/api", tags=["console"])
 
     @router.get("/health", summary="liveness and a few counters")
     def health() -> dict[str, Any]:
@@ -400,7 +401,9 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = ()) -> Fas
         finally:
             await cancel_task(hub_task)
 
-    app = FastAPI(
+    # FastAPIOffline: /docs and /redoc from the installed package, not a CDN (consoles
+    # often run on lab networks without internet access).
+    app = FastAPIOffline(
         title="rcm-console",
         description="Operator console and digital twin for online RCM adjustment "
                     "(Xia et al.). Units: mm, mN, rad, s; frames: base (z up) unless "

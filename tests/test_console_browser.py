@@ -214,6 +214,16 @@ def test_the_scene_opens_directly_on_its_own_too(console: RunningConsole, page: 
         direct.close()
 
 
+def test_the_api_documentation_renders_offline(console: RunningConsole, page: Any) -> None:
+    docs = page.context.browser.new_page(viewport=VIEWPORT)
+    try:
+        docs.goto(console.url + "docs")
+        docs.get_by_text("/api/eye-rotation").first.wait_for(timeout=30000)
+        assert docs.get_by_text("/api/params").count() >= 2  # GET and PUT
+    finally:
+        docs.close()
+
+
 def test_the_server_logged_no_errors(console: RunningConsole, page: Any) -> None:
     """Everything above ran without an exception in the server (loop, scene, proxy)."""
     log = console.stderr_path.read_text()
