@@ -219,6 +219,11 @@ class ControlLoop:
     presets: named master presets the operator can play (see `paper_presets`).
     Use `start()`/`stop()` for the real-time thread; tests may instead call `tick()`
     directly, without the thread, for exact step-by-step control.
+
+    Of the simulation the loop uses only `step(command) -> Sample`, `set_params`,
+    `rotate_eye`, `reset`, `reset_learning`, `params` (read, and swapped for the e-stop
+    hold), `step_s`, `step_index` and `plant_state.t_s`: an adapter for real hardware
+    that offers the same can take the twin's place.
     """
 
     def __init__(self, simulation: Simulation,
