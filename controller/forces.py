@@ -9,6 +9,8 @@ g = |tau|^2 / 2, and Eq. 3 and Eq. 27 act in the directions the paper describes.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -24,8 +26,16 @@ def sensor_rotation(theta_rad: np.ndarray) -> np.ndarray:
 
 
 def sensor_to_base(tau_abc_mN: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
-    """Eq. 1: tau_xyz = R^-1 tau_abc (R is a rotation, so R^-1 = R^T)."""
-    return sensor_rotation(theta_rad).T @ tau_abc_mN
+    """Eq. 1: tau_xyz = R^-1 tau_abc (R is a rotation, so R^-1 = R^T).
+
+    Written out, since it runs every control step (the matrix form is sensor_rotation).
+    """
+    c1, s1 = math.cos(theta_rad[0]), math.sin(theta_rad[0])
+    c2, s2 = math.cos(theta_rad[1]), math.sin(theta_rad[1])
+    a, b, c = tau_abc_mN
+    return np.array([c1 * a - s1 * c,
+                     s1 * s2 * a + c2 * b + c1 * s2 * c,
+                     s1 * c2 * a - s2 * b + c1 * c2 * c])
 
 
 def base_to_sensor(tau_xyz_mN: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:

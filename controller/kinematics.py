@@ -110,7 +110,12 @@ class HpsmKinematics:
         self._cfg_index = np.array([self._i.lower_x, self._i.lower_y, self._i.theta1,
                                     self._i.theta2, self._i.insertion, self._i.upper_x,
                                     self._i.upper_y])
-        self._chain_cols = self._cfg_index[:5]
+        chain = self._cfg_index[:5]
+        # A slice when the chain's columns are contiguous and in order (they are for
+        # the shipped URDF): slicing is cheaper than fancy indexing.
+        self._chain_cols: slice | np.ndarray = (
+            slice(int(chain[0]), int(chain[0]) + 5)
+            if np.array_equal(chain, np.arange(chain[0], chain[0] + 5)) else chain)
 
         lower = self.model.lowerPositionLimit * MM_PER_M
         upper = self.model.upperPositionLimit * MM_PER_M
@@ -154,12 +159,12 @@ class HpsmKinematics:
     # ---- forward kinematics ------------------------------------------------------
 
     def tool_axis(self, q_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        pin.framesForwardKinematics(self.model, self.data, self.pinocchio_configuration(q_mm))
-        placement = self.data.oMf[self._needle_frame]
-        axis = -placement.rotation[:, 2]
-        # The needle frame sits q5 below A along the axis.
-        gimbal_a = placement.translation * MM_PER_M - q_mm[4] * axis
-        return gimbal_a, axis
+        # The closed form of the URDF's chain (tests check it against Pinocchio's forward
+        # kinematics); it runs several times a step, so it avoids a Pinocchio round trip.
+        dx, dy = q_mm[0] - q_mm[2], q_mm[1] - q_mm[3]
+        length = math.sqrt(dx * dx + dy * dy + self.h_mm * self.h_mm)
+        gimbal_a = np.array([q_mm[0], q_mm[1], 0.0])
+        return gimbal_a, np.array([dx / length, dy / length, -self.h_mm / length])
 
     def point_on_axis(self, q_mm: np.ndarray, depth_mm: float) -> np.ndarray:
         """The axis point depth_mm below A (mm, base frame)."""
@@ -171,10 +176,8 @@ class HpsmKinematics:
 
     def axis_rates(self, q_mm: np.ndarray,
                    qdot_mm_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        gimbal_a = np.array([q_mm[0], q_mm[1], 0.0])
-        gimbal_b = np.array([q_mm[2], q_mm[3], self.h_mm])
-        length = float(np.linalg.norm(gimbal_a - gimbal_b))
-        axis = (gimbal_a - gimbal_b) / length
+        _, axis = self.tool_axis(q_mm)
+        length = self.h_mm / -axis[2]
         a_rate = np.array([qdot_mm_s[0], qdot_mm_s[1], 0.0])
         relative = a_rate - np.array([qdot_mm_s[2], qdot_mm_s[3], 0.0])
         return a_rate, (relative - float(relative @ axis) * axis) / length

@@ -12,7 +12,7 @@ exponentials instead of p^5); the result is the same number.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -43,6 +43,12 @@ class RbfApproximator:
 
     axes_mm: tuple[np.ndarray, ...]
     sigma_mm: float
+    _stacked_axes: np.ndarray | None = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        same_size = len({len(a) for a in self.axes_mm}) == 1
+        object.__setattr__(self, "_stacked_axes",
+                           np.stack(self.axes_mm) if same_size else None)
 
     @classmethod
     def on_grid(cls, lower_mm: np.ndarray, upper_mm: np.ndarray, p: int,
@@ -63,9 +69,13 @@ class RbfApproximator:
 
     def features(self, q_mm: np.ndarray) -> np.ndarray:
         """S(q), shape (k,)."""
-        inv_s2 = 1.0 / (self.sigma_mm * self.sigma_mm)
-        factors = [np.exp(-((qj - axis) ** 2) * inv_s2)
-                   for axis, qj in zip(self.axes_mm, q_mm, strict=True)]
+        if self._stacked_axes is not None:
+            # Equal-size axes: one exp over all of them (the common, paper's case).
+            distance = q_mm[:, None] - self._stacked_axes
+            factors = list(np.exp(distance * distance * (-1.0 / self.sigma_mm**2)))
+        else:
+            factors = [np.exp(-((qj - axis) ** 2) / self.sigma_mm**2)
+                       for axis, qj in zip(self.axes_mm, q_mm, strict=True)]
         return _outer_all(factors)
 
 

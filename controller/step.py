@@ -13,6 +13,7 @@ The three strategies share the same RCM rotation qdot = (Jinv[:, 3:5] + kappa) t
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -106,13 +107,13 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
     """
     theta = robot.angles(q_mm)
     tau_xyz = sensor_to_base(tau_abc_mN, theta)
-    tau_norm = float(np.linalg.norm(tau_abc_mN))
+    tau_norm = math.sqrt(float(tau_abc_mN @ tau_abc_mN))
     jac = robot.jacobian(q_mm, rcm_depth(robot, q_mm, rcm_point_mm))
     jac_inv = np.linalg.inv(jac)
     rotation_columns = jac_inv[:, 3:5]
 
     operator_rate = np.asarray(command.theta_rad_s, dtype=float)
-    rotating = float(np.linalg.norm(operator_rate)) > params.rotation_deadband_rad_s
+    rotating = math.sqrt(float(operator_rate @ operator_rate)) > params.rotation_deadband_rad_s
     rate = operator_rate
     module = "idle"
     learning = False

@@ -21,6 +21,7 @@ COMMAND_MODULES = (
     "server.cli_run",
     "server.cli_reproduce",
     "sessions.cli",
+    "server.cli_bench",
 )
 
 

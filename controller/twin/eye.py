@@ -22,6 +22,7 @@ own; with damping 0 the model is the quasi-static series spring above.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -117,7 +118,10 @@ def _lateral(vector: np.ndarray, axis: np.ndarray) -> np.ndarray:
 
 def _rotvec_moving_point(radius_vec: np.ndarray, displacement: np.ndarray) -> np.ndarray:
     """Small rotation about the centre that moves the point at radius_vec by displacement."""
-    return np.cross(radius_vec, displacement) / float(radius_vec @ radius_vec)
+    (rx, ry, rz), (dx, dy, dz) = radius_vec, displacement
+    # A hand-written cross product: np.cross costs ~10 us on 3-vectors.
+    return np.array([ry * dz - rz * dy, rz * dx - rx * dz, rx * dy - ry * dx]) / float(
+        radius_vec @ radius_vec)
 
 
 def solve_contact(eye: EyeParams, state: EyeState, gimbal_a_mm: np.ndarray,
@@ -139,7 +143,7 @@ def solve_contact(eye: EyeParams, state: EyeState, gimbal_a_mm: np.ndarray,
     k_contact, k_eye = eye.contact_stiffness_mN_per_mm, eye.eye_stiffness_mN_per_mm
     damping = eye.eye_damping_mNs_per_mm / step_s
     rhs = (damping + k_eye) * offset + damping * _lateral(state.yield_mm, axis)
-    rhs_norm = float(np.linalg.norm(rhs))
+    rhs_norm = math.sqrt(float(rhs @ rhs))
     slip_rotvec = state.slip_rotvec
 
     if rhs_norm <= (damping + k_eye) * eye.clearance_mm:
@@ -166,6 +170,7 @@ def solve_contact(eye: EyeParams, state: EyeState, gimbal_a_mm: np.ndarray,
     trocar = trocar_rest + yield_mm
     eye_rotation = pin.exp3(_rotvec_moving_point(radius_vec, yield_mm)) @ (
         pin.exp3(slip_rotvec) @ pin.exp3(state.disturbance_rotvec))
-    offset_after = float(np.linalg.norm(_lateral(trocar - gimbal_a_mm, axis)))
+    lateral_after = _lateral(trocar - gimbal_a_mm, axis)
+    offset_after = math.sqrt(float(lateral_after @ lateral_after))
     return Contact(force_norm * direction, trocar, offset_after, eye_rotation,
                    EyeState(state.disturbance_rotvec, slip_rotvec, yield_mm))

@@ -1,0 +1,278 @@
+"""Measurements behind `rcm-console bench`: the controller step, the twin step, MCAP
+writing, the headless run and the full live loop at 1 kHz.
+
+Every measurement returns plain numbers (microseconds, fractions, ratios). The
+reference step below is a plain numpy transcription of the paper's equations, kept so
+the optimised `controller.step.controller_step` can be checked against it (a test does)
+and timed beside it.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.forces import human_caused_rates, sensor_rotation
+from controller.kinematics import HpsmKinematics
+from controller.metrics import run_metrics
+from controller.params import ControllerParams
+from controller.rbf import RbfApproximator
+from controller.scenario import load_scenario
+from controller.simulation import Simulation, run_scenario
+from controller.step import LearningState, OperatorCommand, controller_step, rcm_depth
+from controller.twin.plant import advance, observe
+
+LOOP_PERIOD_S = 0.001
+
+
+def time_calls_us(call: Callable[[], Any], count: int, warmup: int = 50) -> np.ndarray:
+    """Wall time of each of `count` calls, in microseconds."""
+    for _ in range(warmup):
+        call()
+    times = np.empty(count)
+    clock = time.perf_counter
+    for i in range(count):
+        start = clock()
+        call()
+        times[i] = clock() - start
+    return times * 1e6
+
+
+# ---- the reference step -----------------------------------------------------------
+
+def reference_adaptive_step(params: ControllerParams, robot: HpsmKinematics,
+                            centres_mm: np.ndarray, sigma_mm: float, state: LearningState,
+                            q_mm: np.ndarray, tau_abc_mN: np.ndarray,
+                            command: OperatorCommand, step_s: float,
+                            rcm_point_mm: np.ndarray) -> tuple[np.ndarray, LearningState]:
+    """The adaptive step written equation by equation (Eq. 1-3, 12, 23), with the
+    paper's generalised inverse and explicit loops over i and j. Slow on purpose."""
+    theta = robot.angles(q_mm)
+    rotation = sensor_rotation(theta)                                   # Eq. 2
+    tau_xyz = np.linalg.inv(rotation) @ tau_abc_mN                      # Eq. 1
+    tau_norm = math.sqrt(sum(t * t for t in tau_abc_mN))
+    jac = robot.jacobian(q_mm, rcm_depth(robot, q_mm, rcm_point_mm))
+    jac_inv = np.linalg.pinv(jac)                                       # Eq. 4's dagger
+    features = np.exp(-np.sum((q_mm - centres_mm) ** 2, axis=1) / sigma_mm**2)  # Eq. 12
+
+    rate = np.asarray(command.theta_rad_s, dtype=float)
+    rotating = float(np.linalg.norm(rate)) > params.rotation_deadband_rad_s
+    learn = False
+    if rotating and tau_norm > params.beta_mN:
+        learn = True
+    elif not rotating and tau_norm > params.beta_mN + params.c_mN:
+        learn = True
+        rate = human_caused_rates(tau_xyz, params.thetadot_max_rad_s)  # Eq. 3
+    weights, bias = state.weights.copy(), state.bias.copy()
+    if learn:
+        for i in range(2):                                              # Eq. 23
+            for j in range(5):
+                common = (params.l_r * params.lr_unit_mm_per_mN_rad2 * step_s
+                          * (tau_abc_mN @ rotation @ jac[0:3, j]) * rate[i])
+                weights[j, i, :] += common * features
+                bias[j, i] += common
+    kappa = np.einsum("jik,k->ji", weights, features) + bias           # Eq. 12
+    qdot = (jac_inv[:, 3:5] + kappa) @ rate
+    qdot = qdot + jac_inv @ np.concatenate([jac[:3, 4] * command.insertion_mm_s, [0, 0]])
+    return qdot, LearningState(weights, bias)
+
+
+@dataclass
+class StepBench:
+    """One adaptive step with learning on every call (beta = 0, rotating), k = p^5."""
+
+    params: ControllerParams
+    robot: HpsmKinematics
+    rbf: RbfApproximator
+    state: LearningState
+    q_mm: np.ndarray
+    tau_abc_mN: np.ndarray
+    command: OperatorCommand
+    rcm_point_mm: np.ndarray
+    step_s: float = LOOP_PERIOD_S
+
+    @classmethod
+    def create(cls) -> StepBench:
+        robot = HpsmKinematics()
+        rbf = RbfApproximator.on_grid(robot.joint_lower_mm, robot.joint_upper_mm, 5, 15.2)
+        q = np.array([1.0, 0.5, 2.0, 1.2, 0.3])
+        params = ControllerParams(strategy="adaptive", beta_mN=0.0, l_r=1.0)
+        return cls(params, robot, rbf, LearningState.zeros(rbf.n_centres), q,
+                   np.array([120.0, -60.0, 15.0]),
+                   OperatorCommand(np.array([0.05, 0.02]), 0.1),
+                   robot.point_on_axis(q, params.rcm_depth_mm))
+
+    def optimised(self) -> None:
+        out = controller_step(self.params, self.robot, self.rbf, self.state, self.q_mm,
+                              self.tau_abc_mN, self.command, self.step_s, self.rcm_point_mm)
+        self.state = out.state
+
+    def reference(self) -> None:
+        _, self.state = reference_adaptive_step(
+            self.params, self.robot, self.rbf.centres(), self.rbf.sigma_mm, self.state,
+            self.q_mm, self.tau_abc_mN, self.command, self.step_s, self.rcm_point_mm)
+
+
+# ---- the twin, MCAP and headless ----------------------------------------------------
+
+def twin_step_us(count: int) -> np.ndarray:
+    """observe + advance of the phantom twin with a constant rotation command."""
+    sim = Simulation.from_scenario(load_scenario("phantom-sweep"), "fixed")
+    qdot = np.array([-0.1, -0.1, -0.25, -0.25, 0.0])
+    state = sim.plant_state
+
+    def step() -> None:
+        nonlocal state
+        contact, _ = observe(sim.scenario.plant, sim.robot, state, [], sim.step_s, sim.rng)
+        state = advance(sim.scenario.plant, sim.robot, state, contact, qdot, sim.step_s)
+        if np.any(state.at_limit):
+            state = sim.plant_state
+
+    return time_calls_us(step, count)
+
+
+def mcap_us_per_sample(count: int) -> float:
+    """Writer time per recorded sample (all channels), from a real run's samples."""
+    from sessions.recording import record_run
+
+    scenario = load_scenario("phantom-sweep", ["run.step_s=0.001", "master.max_steps=100000"])
+    samples = run_scenario(scenario, "adaptive")[:count]
+    with tempfile.TemporaryDirectory() as folder:
+        start = time.perf_counter()
+        record_run(Path(folder) / "bench.mcap", scenario, "adaptive", scenario.seed, samples)
+        elapsed = time.perf_counter() - start
+    return elapsed / len(samples) * 1e6
+
+
+def headless_realtime_factor(repeats: int = 3) -> float:
+    """Simulated seconds per wall second of a headless run at the paper's 0.1 s step
+    (phantom-sweep, adaptive, metrics included); the median of `repeats` runs."""
+    scenario = load_scenario("phantom-sweep")
+    factors = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        samples = run_scenario(scenario, "adaptive")
+        run_metrics(samples)
+        factors.append(len(samples) * scenario.step_s / (time.perf_counter() - start))
+    return statistics.median(factors)
+
+
+# ---- the live loop ------------------------------------------------------------------
+
+class _TickClock:
+    """A loop sink that notes when each sample left the loop (monotonic, s)."""
+
+    def __init__(self) -> None:
+        self.times: list[float] = []
+
+    def sample(self, sample: Any) -> None:
+        self.times.append(time.perf_counter())
+
+
+def _stream_viewer(url: str, stop: threading.Event, counts: list[int], index: int) -> None:
+    from websockets.sync.client import connect
+
+    with connect(url, open_timeout=10) as socket:
+        while not stop.is_set():
+            try:
+                socket.recv(timeout=1.0)
+            except TimeoutError:
+                continue
+            counts[index] += 1
+
+
+def live_loop(seconds: float, viewers: int, record: bool,
+              progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """The console at 1 kHz on the twin (phantom-sweep's sweep preset playing, adaptive,
+    learning), with its scene publisher, `viewers` stream clients and, if asked, a
+    recording; returns the period error percentiles and the overrun fraction."""
+    import sys
+
+    import uvicorn
+
+    from server.app import Console, create_app
+    from server.cli_serve import GIL_SWITCH_INTERVAL_S, bind_listening_socket
+    from sessions.recording import start_recording
+
+    previous_switch = sys.getswitchinterval()
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    console = Console(load_scenario("phantom-sweep"), period_s=LOOP_PERIOD_S)
+    clock = _TickClock()
+    stop = threading.Event()
+    threads: list[threading.Thread] = []
+    counts = [0] * viewers
+    sock = bind_listening_socket("127.0.0.1", 0)
+    server = uvicorn.Server(uvicorn.Config(create_app(console), log_level="warning"))
+    recorder = None
+    with tempfile.TemporaryDirectory() as folder:
+        try:
+            console.start()
+            threads.append(threading.Thread(target=server.run, kwargs={"sockets": [sock]},
+                                            daemon=True))
+            threads[0].start()
+            deadline = time.monotonic() + 20
+            while not server.started and time.monotonic() < deadline:
+                time.sleep(0.05)
+            url = f"ws://127.0.0.1:{sock.getsockname()[1]}/api/stream"
+            for index in range(viewers):
+                viewer = threading.Thread(target=_stream_viewer,
+                                          args=(url, stop, counts, index), daemon=True)
+                viewer.start()
+                threads.append(viewer)
+            loop = console.loop
+
+            def begin() -> Any:
+                started = start_recording(loop.sim, Path(folder) / "bench.mcap") \
+                    if record else None
+                if started is not None:
+                    loop.add_sink(started)
+                    loop.add_event_listener(started.event)
+                loop.add_sink(clock)
+                return started
+
+            recorder = loop.submit(begin).result(timeout=5)
+            loop.play_preset("sweep").result(timeout=5)
+            ticks_at_start, overruns_at_start = loop.ticks, loop.overruns
+            end = time.monotonic() + seconds
+            while (now := time.monotonic()) < end:
+                time.sleep(min(1.0, end - now))
+                if progress is not None:
+                    progress(1.0 - (end - time.monotonic()) / seconds)
+                if loop.status.preset is None:
+                    loop.play_preset("sweep")
+            ticks = loop.ticks - ticks_at_start
+            overruns = loop.overruns - overruns_at_start
+            loop.submit(lambda: loop.remove_sink(clock)).result(timeout=5)
+            if recorder is not None:
+                loop.submit(lambda: (loop.remove_sink(recorder),
+                                     loop.remove_event_listener(recorder.event))
+                            ).result(timeout=5)
+                recorder.close()
+        finally:
+            stop.set()
+            server.should_exit = True
+            for thread in threads:
+                thread.join(10)
+            console.stop()
+            sock.close()
+            sys.setswitchinterval(previous_switch)
+    periods = np.diff(np.asarray(clock.times))
+    error_us = np.abs(periods - LOOP_PERIOD_S) * 1e6
+    return {
+        "loop_period_error_us_p50": float(np.percentile(error_us, 50)),
+        "loop_period_error_us_p99": float(np.percentile(error_us, 99)),
+        "loop_overrun_fraction": overruns / max(ticks, 1),
+        "loop_ticks": int(ticks),
+        "loop_samples_recorded": 0 if recorder is None else len(clock.times),
+        "loop_recording_dropped": 0 if recorder is None else int(recorder.dropped),
+        "loop_viewer_messages": [int(c) for c in counts],
+    }
