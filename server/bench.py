@@ -10,6 +10,8 @@ and timed beside it.
 from __future__ import annotations
 
 import math
+import multiprocessing
+import multiprocessing.process
 import statistics
 import tempfile
 import threading
@@ -178,11 +180,13 @@ class _TickClock:
         self.times.append(time.perf_counter())
 
 
-def _stream_viewer(url: str, stop: threading.Event, counts: list[int], index: int) -> None:
+def _stream_viewer(url: str, seconds: float, counts: Any, index: int) -> None:
+    """A viewer in a process of its own (as a browser would be): read the stream."""
     from websockets.sync.client import connect
 
+    end = time.monotonic() + seconds
     with connect(url, open_timeout=10) as socket:
-        while not stop.is_set():
+        while time.monotonic() < end:
             try:
                 socket.recv(timeout=1.0)
             except TimeoutError:
@@ -207,9 +211,10 @@ def live_loop(seconds: float, viewers: int, record: bool,
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     console = Console(load_scenario("phantom-sweep"), period_s=LOOP_PERIOD_S)
     clock = _TickClock()
-    stop = threading.Event()
     threads: list[threading.Thread] = []
-    counts = [0] * viewers
+    processes: list[multiprocessing.process.BaseProcess] = []
+    spawn = multiprocessing.get_context("spawn")
+    counts = spawn.Array("l", viewers)
     sock = bind_listening_socket("127.0.0.1", 0)
     server = uvicorn.Server(uvicorn.Config(create_app(console), log_level="warning"))
     recorder = None
@@ -224,10 +229,12 @@ def live_loop(seconds: float, viewers: int, record: bool,
                 time.sleep(0.05)
             url = f"ws://127.0.0.1:{sock.getsockname()[1]}/api/stream"
             for index in range(viewers):
-                viewer = threading.Thread(target=_stream_viewer,
-                                          args=(url, stop, counts, index), daemon=True)
+                viewer = spawn.Process(target=_stream_viewer,
+                                       args=(url, seconds + 30.0, counts, index), daemon=True)
                 viewer.start()
-                threads.append(viewer)
+                processes.append(viewer)
+            # Let the viewers connect before the measurement starts.
+            time.sleep(2.0 if viewers else 0.0)
             loop = console.loop
 
             def begin() -> Any:
@@ -258,7 +265,9 @@ def live_loop(seconds: float, viewers: int, record: bool,
                             ).result(timeout=5)
                 recorder.close()
         finally:
-            stop.set()
+            for viewer in processes:
+                viewer.terminate()
+                viewer.join(10)
             server.should_exit = True
             for thread in threads:
                 thread.join(10)
