@@ -1,7 +1,12 @@
-"""The real-time control loop: one thread that steps the twin at a fixed period.
+"""The real-time control loop: one thread that steps a plant at a fixed period.
 
-The loop owns one `controller.simulation.Simulation` and is the only code that touches
-it. Everything else talks to the loop through two narrow channels:
+The plant is the digital twin in this process (a `controller.simulation.Simulation`,
+the default) or a robot behind a network adapter (server/network_plant.py). Each
+period the loop runs one control cycle (server/cycle.py): read the plant's joints and
+force, run the controller, let the safety supervisor (server/safety.py) clamp or hold
+the command, command the plant. The loop is the only code that touches the plant, the
+controller's state and the supervisor. Everything else talks to the loop through two
+narrow channels:
 
 - *Requests in*: thread-safe methods (`set_params`, `set_master`, `rotate_eye`, `estop`,
   ...) put a change on a queue and return a `concurrent.futures.Future`. The loop applies
@@ -17,15 +22,22 @@ it. Everything else talks to the loop through two narrow channels:
 
   A recorder plugs in with `loop.add_sink(recorder)` and
   `loop.add_event_listener(recorder.event)`, and out again with the matching `remove_*`.
+  The supervisor's events are "safety-trip" {reason, detail, what} (its step: the first
+  step held), "safety-clamp" {reasons, detail} (a clamp starts acting), "safety-reset"
+  {cleared} and "plant-link" {connected, robot_session, detail}.
 
 Timing: absolute deadlines on the monotonic clock (deadline k = start + k * period), so
 jitter does not accumulate; a tick that finishes after the next deadline counts as an
 overrun and the loop skips the deadlines already missed rather than bursting to catch
 up (twin time then lags the wall clock). The loop never waits on a client.
 
-Emergency stop: latched. While set, each step commands zero joint velocity and does not
-learn (the twin keeps stepping so the traces stay live); the virtual master is zeroed
-and motion requests are rejected until `estop_reset()`.
+Emergency stop and safety trips: latched. While either is set, each step commands zero
+joint velocity and does not learn (the plant keeps stepping so the traces stay live);
+the virtual master is zeroed, a preset ends and motion requests are rejected until the
+operator's reset, `estop_reset()`, which releases the stop and clears the trips (it is
+refused while a trip's cause persists, e.g. the robot is still disconnected).
+
+Twin-only requests (eye rotation, reset, pause) are refused on a robot plant.
 """
 
 from __future__ import annotations
@@ -37,23 +49,28 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 
 from controller.master import Feedback, MasterScript, Segment, SweepOperator
 from controller.params import ControllerParams
+from controller.runtime import ControllerRuntime, SimulationRuntime
 from controller.scenario import Scenario, load_scenario
 from controller.simulation import Sample, Simulation
 from controller.step import OperatorCommand
 from controller.twin.plant import EyeRotation
+from server.cycle import ControlCycle
+from server.plant import Plant, TwinPlant
+from server.safety import ResetRefusedError, SafetyLimits, Supervisor, Trip
 from server.stream import SampleBuffer
 
 log = logging.getLogger(__name__)
 
 EVENT_KINDS = ("params", "strategy", "master", "eye-rotation", "estop", "estop-reset",
-               "reset", "reset-learning", "pause")
+               "reset", "reset-learning", "pause", "safety-trip", "safety-clamp",
+               "safety-reset", "plant-link")
 
 # The virtual master's bounds: a browser slider or a script must not command more.
 MASTER_MAX_THETA_RAD_S = 0.5
@@ -187,6 +204,7 @@ class LoopStatus:
     preset: str | None
     estop: bool
     paused: bool
+    tripped: tuple[str, ...] = ()  # the supervisor's latched trip reasons
 
 
 def command_dict(command: OperatorCommand) -> dict[str, float]:
@@ -214,22 +232,44 @@ class _Ring:
 # ---- the loop ---------------------------------------------------------------------
 
 class ControlLoop:
-    """Steps `simulation` every `simulation.step_s` seconds on its own thread.
+    """Runs one control cycle every period on its own thread.
 
+    simulation: the twin, stepped every `simulation.step_s` seconds; also the scenario,
+    robot model and parameters the loop starts from. plant: drive this plant instead
+    (a robot, server/network_plant.py); the twin is then not stepped, `sim` is None and
+    the controller's state lives in a `ControllerRuntime` of the loop's own.
     presets: named master presets the operator can play (see `paper_presets`).
+    limits: the safety supervisor's (default: the scenario's [safety] table).
     Use `start()`/`stop()` for the real-time thread; tests may instead call `tick()`
     directly, without the thread, for exact step-by-step control.
 
-    Of the simulation the loop uses only `step(command) -> Sample`, `set_params`,
-    `rotate_eye`, `reset`, `reset_learning`, `params` (read, and swapped for the e-stop
-    hold), `step_s`, `step_index` and `plant_state.t_s`: an adapter for real hardware
-    that offers the same can take the twin's place.
+    For the twin, the controller's state is the Simulation's own (`SimulationRuntime`),
+    so `sessions.snapshot.capture_state(loop.sim)` sees the loop's learning.
     """
 
-    def __init__(self, simulation: Simulation,
-                 presets: dict[str, Preset] | None = None) -> None:
-        self.sim = simulation
-        self.period_s = float(simulation.step_s)
+    def __init__(self, simulation: Simulation, presets: dict[str, Preset] | None = None,
+                 *, plant: Plant | None = None, limits: SafetyLimits | None = None) -> None:
+        self.scenario = simulation.scenario
+        self.robot = simulation.robot
+        self.sim: Simulation | None
+        self.runtime: ControllerRuntime
+        if plant is None:
+            self.sim = simulation
+            self.plant: Plant = TwinPlant(simulation)
+            self.runtime = SimulationRuntime(simulation)
+        else:
+            self.sim = None
+            self.plant = plant
+            self.runtime = ControllerRuntime(simulation.robot, simulation.approximator,
+                                             simulation.params, simulation.rcm_point_mm)
+        self.period_s = float(self.plant.period_s)
+        if limits is None:
+            limits = SafetyLimits.from_scenario_raw(self.scenario.raw)
+        self.supervisor = Supervisor(limits, self.robot.joint_lower_mm,
+                                     self.robot.joint_upper_mm)
+        self.cycle = ControlCycle(self.plant, self.runtime, self.supervisor)
+        self._last_q_mm = np.asarray(simulation.plant_state.q_mm, dtype=float)
+        self._link = (True, None) if plant is None else (False, None)
         self.presets = dict(presets or {})
         self._requests: queue.SimpleQueue[tuple[Callable[[], Any], Future[Any]]] = \
             queue.SimpleQueue()
@@ -238,9 +278,9 @@ class ControlLoop:
         self._master = OperatorCommand.zero()
         self._preset_run: _ScriptRun | _SweepRun | None = None
         self._preset_name: str | None = None
-        self._estop = False
         self._paused = False
         self.status = self._make_status()
+        self.safety_state = self._make_safety_state()
         self.latest: Sample | None = None
         # Statistics, written by the loop thread only.
         self.ticks = 0
@@ -265,6 +305,7 @@ class ControlLoop:
         self._thread.start()
 
     def stop(self, timeout_s: float = 2.0) -> None:
+        """Stop the thread and close the plant (a network plant's socket)."""
         self._closed = True
         self._stop.set()
         if self._thread is not None:
@@ -272,6 +313,7 @@ class ControlLoop:
             self._thread = None
         # Whoever is still waiting for a change learns that it will never be applied.
         self._fail_pending(CommandRejectedError("the control loop has stopped"))
+        self.plant.close()
 
     @property
     def running(self) -> bool:
@@ -299,7 +341,8 @@ class ControlLoop:
     # ---- one tick --------------------------------------------------------------------
 
     def tick(self, now_s: float | None = None) -> Sample | None:
-        """Apply queued changes, then (unless paused) take one step and publish it."""
+        """Apply queued changes, then (unless paused) run one cycle and publish it.
+        Returns the sample, or None (paused, or the plant has given no reading yet)."""
         now_s = time.monotonic() if now_s is None else now_s
         if self._last_tick_start is not None:
             self._periods_s.push(now_s - self._last_tick_start)
@@ -310,11 +353,17 @@ class ControlLoop:
         if self._paused:
             return None
         command = self._next_command()
-        sample = self._hold_step() if self._estop else self.sim.step(command)
+        result = self.cycle.step(command)
+        self._publish_safety(result.trips, result.sample, result.clamps_started,
+                             result.clamp_detail)
+        sample = result.sample
+        if sample is None:
+            return None
         self.steps += 1
+        self._last_q_mm = sample.q_mm
         if self._preset_run is not None:
             self._preset_run.observe(sample)
-            if self._preset_run.done(self.sim.plant_state.t_s):
+            if self._preset_run.done(self.plant.t_s):
                 self._end_preset("finished")
         self.latest = sample
         for sink in self._sinks:
@@ -327,31 +376,46 @@ class ControlLoop:
 
     def _next_command(self) -> OperatorCommand:
         run = self._preset_run
-        if run is None or self._estop:
+        if run is None or not self.supervisor.motion_allowed:
             return self._master
-        t_s = self.sim.plant_state.t_s
+        t_s = self.plant.t_s
         for event in run.due_events(t_s):
-            self._do_rotate_eye(event.angle_rad, event.axis, event.duration_s,
-                                f"preset:{self._preset_name}")
+            if self.sim is not None:  # a robot's eye is real: a preset cannot turn it
+                self._do_rotate_eye(event.angle_rad, event.axis, event.duration_s,
+                                    f"preset:{self._preset_name}")
         command = run.command(t_s)
         if command_dict(command) != command_dict(self._master):
             self._master = command
             self.status = self._make_status()
         return command
 
-    def _hold_step(self) -> Sample:
-        """One step with zero joint velocity and no learning (emergency stop).
-
-        The fixed strategy with a zero command gives qdot = 0 and never updates W, b;
-        the learned state is kept for when the stop is reset.
-        """
-        params = self.sim.params
-        self.sim.params = params.updated(strategy="fixed")
-        try:
-            sample = self.sim.step(OperatorCommand.zero())
-        finally:
-            self.sim.params = params
-        return replace(sample, strategy=params.strategy)
+    def _publish_safety(self, trips: tuple[Trip, ...], sample: Sample | None,
+                        clamps_started: tuple[str, ...], clamp_detail: str) -> None:
+        """Events for this cycle's trips, clamps and link changes (before its sample
+        goes out, so a recording holds them in step order); a trip ends the preset and
+        zeroes the master, as the emergency stop does."""
+        for trip in trips:
+            self._emit("safety-trip", {"reason": trip.reason, "detail": trip.detail,
+                                       "what": trip.to_dict()["what"],
+                                       "source": "supervisor"}, where=(trip.step, trip.t_s))
+        if trips:
+            if self._preset_run is not None:
+                self._end_preset("safety trip")
+            self._master = OperatorCommand.zero()
+        if clamps_started and sample is not None:
+            self._emit("safety-clamp", {"reasons": list(clamps_started),
+                                        "detail": clamp_detail, "source": "supervisor"},
+                       where=(sample.step, sample.t_s))
+        health = self.plant.health()
+        link = (health.connected, health.robot_session)
+        if link != self._link:
+            self._link = link
+            self._emit("plant-link", {"connected": health.connected,
+                                      "robot_session": health.robot_session,
+                                      "detail": health.detail, "source": "plant"})
+        if trips:
+            self.status = self._make_status()
+        self.safety_state = self._make_safety_state(health)
 
     # ---- requests --------------------------------------------------------------------
 
@@ -382,6 +446,7 @@ class ControlLoop:
             else:
                 future.set_result(result)
             self.status = self._make_status()
+            self.safety_state = self._make_safety_state()
 
     def _fail_pending(self, exc: Exception) -> None:
         while True:
@@ -393,15 +458,21 @@ class ControlLoop:
                 future.set_exception(exc)
 
     def _make_status(self) -> LoopStatus:
-        return LoopStatus(self.sim.params, self._master, self._preset_name, self._estop,
-                          self._paused)
+        supervisor = self.supervisor
+        return LoopStatus(self.runtime.params, self._master, self._preset_name,
+                          supervisor.estop, self._paused, tuple(supervisor.trips))
+
+    def _make_safety_state(self, health: Any = None) -> dict[str, Any]:
+        health = self.plant.health() if health is None else health
+        return {**self.supervisor.state_dict(), "plant": health.to_dict()}
 
     def _where(self) -> tuple[int, float]:
-        """(index, twin time) of the next step: where a change applied now takes effect."""
-        return self.sim.step_index, float(self.sim.plant_state.t_s)
+        """(index, time) of the next step: where a change applied now takes effect."""
+        return self.plant.step_index, float(self.plant.t_s)
 
-    def _emit(self, kind: str, data: dict[str, Any]) -> dict[str, Any]:
-        step, t_s = self._where()
+    def _emit(self, kind: str, data: dict[str, Any],
+              where: tuple[int, float] | None = None) -> dict[str, Any]:
+        step, t_s = self._where() if where is None else where
         for listener in self._listeners:
             try:
                 listener(kind, step, t_s, data)
@@ -410,8 +481,18 @@ class ControlLoop:
         return {"kind": kind, "step": step, "t_s": t_s, **data}
 
     def _require_motion_allowed(self) -> None:
-        if self._estop:
+        if self.supervisor.estop:
             raise CommandRejectedError("the emergency stop is latched; reset it first")
+        if self.supervisor.trips:
+            raise CommandRejectedError(
+                "motion is stopped by the safety supervisor (" +
+                ", ".join(self.supervisor.trips) + "); reset it first")
+
+    def _require_twin(self, what: str) -> Simulation:
+        if self.sim is None:
+            raise CommandRejectedError(f"cannot {what}: this loop drives a robot "
+                                       f"({self.plant.kind}), not the twin")
+        return self.sim
 
     # Each public request below returns a Future; its `_do_*` body runs on the loop.
 
@@ -422,8 +503,8 @@ class ControlLoop:
     def _do_set_params(self, changes: dict[str, Any], source: str) -> dict[str, Any]:
         if not changes:
             raise ValueError("no parameters given")
-        old = self.sim.params
-        new = self.sim.set_params(**changes)
+        old = self.runtime.params
+        new = self.runtime.set_params(self._last_q_mm, **changes)
         if new.strategy != old.strategy:
             self._emit("strategy", {"strategy": new.strategy, "previous": old.strategy,
                                     "source": source})
@@ -476,7 +557,7 @@ class ControlLoop:
         self._require_motion_allowed()
         if self._preset_run is not None:
             self._end_preset("replaced")
-        self._preset_run = self.presets[name].start(float(self.sim.plant_state.t_s))
+        self._preset_run = self.presets[name].start(float(self.plant.t_s))
         self._preset_name = name
         return self._emit("master", {**command_dict(self._master), "preset": name,
                                      "source": source})
@@ -497,10 +578,11 @@ class ControlLoop:
 
     def _do_rotate_eye(self, angle_rad: float, axis: tuple[float, float, float],
                        duration_s: float, source: str) -> dict[str, Any]:
+        sim = self._require_twin("rotate the eye")
         axis = tuple(float(v) for v in axis)  # type: ignore[assignment]
         if len(axis) != 3:
             raise ValueError("eye rotation axis must have 3 components")
-        event = self.sim.rotate_eye(float(angle_rad), axis, float(duration_s))
+        event = sim.rotate_eye(float(angle_rad), axis, float(duration_s))
         return self._emit("eye-rotation", {"angle_rad": event.angle_rad,
                                            "axis": list(event.axis),
                                            "duration_s": event.duration_s,
@@ -511,25 +593,34 @@ class ControlLoop:
         return self.submit(lambda: self._do_estop(source))
 
     def _do_estop(self, source: str) -> dict[str, Any]:
-        already = self._estop
         if self._preset_run is not None:
             self._end_preset("emergency stop")
         self._master = OperatorCommand.zero()
-        self._estop = True
-        if already:
+        if not self.supervisor.latch_estop():
             step, t_s = self._where()
             return {"kind": "estop", "step": step, "t_s": t_s, "already": True}
         return self._emit("estop", {"source": source})
 
     def estop_reset(self, source: str = "api") -> Future[Any]:
+        """The operator's reset: release the emergency stop and clear the supervisor's
+        latched trips. All or nothing: refused (CommandRejectedError) while a trip's
+        cause persists."""
         return self.submit(lambda: self._do_estop_reset(source))
 
     def _do_estop_reset(self, source: str) -> dict[str, Any]:
-        if not self._estop:
+        try:
+            cleared = self.supervisor.reset()
+        except ResetRefusedError as exc:
+            raise CommandRejectedError(str(exc)) from exc
+        result: dict[str, Any] | None = None
+        if cleared:
+            result = self._emit("safety-reset", {"cleared": cleared, "source": source})
+        if self.supervisor.release_estop():
+            result = self._emit("estop-reset", {"source": source})
+        if result is None:
             step, t_s = self._where()
             return {"kind": "estop-reset", "step": step, "t_s": t_s, "already": True}
-        self._estop = False
-        return self._emit("estop-reset", {"source": source})
+        return {**result, "cleared": cleared}
 
     def reset(self, source: str = "api") -> Future[Any]:
         """Back to the scenario's initial state (learning cleared, master zeroed).
@@ -539,11 +630,12 @@ class ControlLoop:
         return self.submit(lambda: self._do_reset(source))
 
     def _do_reset(self, source: str) -> dict[str, Any]:
+        sim = self._require_twin("reset the twin (reset-learning clears W and b)")
         from_step, from_t = self._where()
         if self._preset_run is not None:
             self._end_preset("reset")
         self._master = OperatorCommand.zero()
-        self.sim.reset()
+        sim.reset()
         return self._emit("reset", {"from_step": from_step, "from_t_s": from_t,
                                     "source": source})
 
@@ -552,7 +644,7 @@ class ControlLoop:
         return self.submit(lambda: self._do_reset_learning(source))
 
     def _do_reset_learning(self, source: str) -> dict[str, Any]:
-        self.sim.reset_learning()
+        self.runtime.reset_learning()
         return self._emit("reset-learning", {"source": source})
 
     def set_paused(self, paused: bool, source: str = "api") -> Future[Any]:
@@ -564,6 +656,9 @@ class ControlLoop:
             step, t_s = self._where()
             return {"kind": "pause", "step": step, "t_s": t_s, "paused": paused,
                     "already": True}
+        if paused:
+            self._require_twin("pause (a robot's time does not stop; use the emergency "
+                               "stop)")
         self._paused = paused
         return self._emit("pause", {"paused": paused, "source": source})
 
@@ -618,8 +713,9 @@ class ControlLoop:
 
     def state_dict(self, sample: Sample | None = None) -> dict[str, Any] | None:
         """The console's state: the sample (latest unless given) as `Sample.to_dict()`
-        plus estop, paused, params, the held master command, the preset and loop stats.
-        None before the first step."""
+        plus estop, paused, params, the held master command, the preset, loop stats and
+        `safety` (the supervisor's state, `Supervisor.state_dict()`, with the plant's
+        health under "plant"). None before the first step."""
         sample = self.latest if sample is None else sample
         if sample is None:
             return None
@@ -632,4 +728,5 @@ class ControlLoop:
             "master_command": command_dict(status.master),
             "preset": status.preset,
             "loop": self.stats(),
+            "safety": self.safety_state,
         }

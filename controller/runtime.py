@@ -1,0 +1,202 @@
+"""The controller's side of a control loop, apart from any plant.
+
+`controller.simulation.Simulation` fuses the twin and the controller into one `step`.
+A loop that drives other plants (a robot over the network) needs the two apart:
+read the joints and the force from the plant, run the controller here, let a safety
+supervisor check the command, send it to the plant. This module holds the middle part:
+
+- `ControllerRuntime`: the controller's mutable state (parameters, the RCM point in
+  use, the learned W and b) and its step. The step does not keep its learning by
+  itself: the caller `commit`s it, so that a supervisor can freeze learning.
+- `SimulationRuntime`: the same, with its state kept in a `Simulation` (the twin), so
+  that what reads a Simulation (the sessions' snapshot, the re-simulation) sees the
+  loop's learning as it is.
+- `held_output`: what the controller reports for a step the supervisor holds (zero
+  command, no learning).
+- `assemble_sample`: the `Sample` of one step from the reading, the controller's
+  output and the command sent. For the twin it equals `Simulation.step`'s sample bit
+  for bit; for a plant that does not know the true force, trocar, eye rotation and RCM
+  error, it is a `RobotSample`, whose dict holds None there.
+
+Units: mm, mN, rad, s; base frame (z up) unless a name says abc (sensor frame).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from controller.forces import sensor_to_base
+from controller.kinematics import HpsmKinematics
+from controller.params import ControllerParams
+from controller.rbf import RbfApproximator, bandwidth_eq25
+from controller.scenario import Scenario
+from controller.simulation import Sample, Simulation, pivot_point
+from controller.step import LearningState, OperatorCommand, StepOutput, controller_step
+
+# Sample fields only a simulated plant knows; None in a RobotSample's dict.
+TWIN_ONLY_FIELDS = ("true_force_mN", "trocar_mm", "rcm_error_mm", "eye_rotation")
+
+
+def approximator_for(scenario: Scenario, robot: HpsmKinematics) -> RbfApproximator:
+    """The RBF approximator a scenario asks for (as `Simulation` builds it)."""
+    sigma = scenario.rbf.sigma_mm or bandwidth_eq25(
+        robot.joint_lower_mm, robot.joint_upper_mm, scenario.rbf.p)
+    return RbfApproximator.on_grid(robot.joint_lower_mm, robot.joint_upper_mm,
+                                   scenario.rbf.p, sigma)
+
+
+class ControllerRuntime:
+    """Parameters, RCM point in use (mm, base frame) and learned W, b of one loop."""
+
+    def __init__(self, robot: HpsmKinematics, approximator: RbfApproximator,
+                 params: ControllerParams, rcm_point_mm: np.ndarray) -> None:
+        self.robot = robot
+        self.approximator = approximator
+        self.params = params
+        self.rcm_point_mm = np.asarray(rcm_point_mm, dtype=float)
+        self.learning = LearningState.zeros(approximator.n_centres)
+
+    @classmethod
+    def for_scenario(cls, scenario: Scenario, q_mm: np.ndarray,
+                     params: ControllerParams | None = None) -> ControllerRuntime:
+        """A fresh runtime for `scenario`, its RCM point placed on the axis at q_mm."""
+        robot = HpsmKinematics(Path(scenario.urdf) if scenario.urdf else None)
+        params = scenario.controller if params is None else params
+        return cls(robot, approximator_for(scenario, robot), params,
+                   robot.point_on_axis(np.asarray(q_mm, dtype=float), params.rcm_depth_mm))
+
+    def step(self, q_mm: np.ndarray, tau_abc_mN: np.ndarray, command: OperatorCommand,
+             step_s: float) -> StepOutput:
+        """The controller's command for one step; the learning is kept only on commit."""
+        return controller_step(self.params, self.robot, self.approximator, self.learning,
+                               q_mm, tau_abc_mN, command, step_s, self.rcm_point_mm)
+
+    def commit(self, output: StepOutput) -> None:
+        """Keep the learning of a step whose command went to the plant."""
+        self.learning = output.state
+
+    def set_params(self, q_mm: np.ndarray, **changes: Any) -> ControllerParams:
+        """A partial parameter change (validated; nothing changes on error). A new
+        rcm_depth_mm places the RCM point on the axis at the current joints q_mm."""
+        self.params = self.params.updated(**changes)
+        if "rcm_depth_mm" in changes:
+            self.rcm_point_mm = self.robot.point_on_axis(q_mm, self.params.rcm_depth_mm)
+        return self.params
+
+    def reset_learning(self) -> None:
+        """W and b back to zero."""
+        self.learning = LearningState.zeros(self.approximator.n_centres)
+
+
+class SimulationRuntime(ControllerRuntime):
+    """The runtime of the in-process twin: its state is `sim`'s own (params, learning,
+    rcm_point_mm), so the twin's snapshot and re-simulation read the loop's state."""
+
+    def __init__(self, sim: Simulation) -> None:  # state lives in sim: no super().__init__
+        self.sim = sim
+
+    @property  # type: ignore[override]
+    def robot(self) -> HpsmKinematics:
+        return self.sim.robot
+
+    @property  # type: ignore[override]
+    def approximator(self) -> RbfApproximator:
+        return self.sim.approximator
+
+    @property  # type: ignore[override]
+    def params(self) -> ControllerParams:
+        return self.sim.params
+
+    @params.setter
+    def params(self, value: ControllerParams) -> None:
+        self.sim.params = value
+
+    @property  # type: ignore[override]
+    def learning(self) -> LearningState:
+        return self.sim.learning
+
+    @learning.setter
+    def learning(self, value: LearningState) -> None:
+        self.sim.learning = value
+
+    @property  # type: ignore[override]
+    def rcm_point_mm(self) -> np.ndarray:
+        return self.sim.rcm_point_mm
+
+    @rcm_point_mm.setter
+    def rcm_point_mm(self, value: np.ndarray) -> None:
+        self.sim.rcm_point_mm = value
+
+    def set_params(self, q_mm: np.ndarray, **changes: Any) -> ControllerParams:
+        # Simulation.set_params places a new RCM point at the twin's own joints (q_mm).
+        return self.sim.set_params(**changes)
+
+
+def held_output(runtime: ControllerRuntime, q_mm: np.ndarray,
+                tau_abc_mN: np.ndarray) -> StepOutput:
+    """The controller's report for a step held by the supervisor: zero joint velocity,
+    no learning, module idle; the force as measured. It equals what the fixed strategy
+    computes from a zero command, so a held step matches `sessions.resim.hold_step`."""
+    return StepOutput(
+        qdot_mm_s=np.zeros(5), state=runtime.learning, module="idle", learning=False,
+        tau_xyz_mN=sensor_to_base(tau_abc_mN, runtime.robot.angles(q_mm)),
+        tau_norm_mN=float(np.linalg.norm(tau_abc_mN)), theta_rate_rad_s=np.zeros(2),
+        kappa_norm=0.0)
+
+
+@dataclass(frozen=True)
+class TwinTruth:
+    """What only a simulated plant knows about a step (base frame): the noise-free
+    force on the tool (mN), the trocar centre (mm), the lateral distance of the tool
+    axis from it (mm) and the eye's orientation (3x3)."""
+
+    true_force_mN: np.ndarray
+    trocar_mm: np.ndarray
+    rcm_error_mm: float
+    eye_rotation: np.ndarray
+
+
+@dataclass(frozen=True)
+class RobotSample(Sample):
+    """A sample of a plant that measures only joints and force: the TWIN_ONLY_FIELDS
+    are None, and None in `to_dict()` too (the sessions schema allows it)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        # Sample.to_dict converts every array field; give it stand-ins for the unknown
+        # ones and put None back in their place.
+        stand_ins = {"true_force_mN": np.zeros(3), "trocar_mm": np.zeros(3),
+                     "rcm_error_mm": 0.0, "eye_rotation": np.eye(3)}
+        values = {f.name: getattr(self, f.name) for f in fields(Sample)} | stand_ins
+        out = Sample(**values).to_dict()
+        out.update(dict.fromkeys(TWIN_ONLY_FIELDS))
+        return out
+
+
+def assemble_sample(step: int, t_s: float, q_mm: np.ndarray, tau_abc_mN: np.ndarray,
+                    output: StepOutput, qdot_sent_mm_s: np.ndarray,
+                    runtime: ControllerRuntime, command: OperatorCommand,
+                    at_limit: np.ndarray, truth: TwinTruth | None) -> Sample:
+    """The sample of one step: the state it started from (q_mm, tau_abc_mN), what the
+    controller computed (output), the joint velocity sent to the plant (qdot_sent_mm_s,
+    after the supervisor), the operator's command and the joints stopped at a limit."""
+    robot = runtime.robot
+    gimbal_a, axis = robot.tool_axis(q_mm)
+    gimbal_a_rate, axis_rate = robot.axis_rates(q_mm, qdot_sent_mm_s)
+    common = dict(
+        step=step, t_s=t_s, q_mm=q_mm, qdot_cmd_mm_s=qdot_sent_mm_s, tau_abc_mN=tau_abc_mN,
+        tau_xyz_mN=output.tau_xyz_mN, tau_norm_mN=output.tau_norm_mN,
+        theta_rad=robot.angles(q_mm), theta_rate_rad_s=output.theta_rate_rad_s,
+        rcm_point_mm=runtime.rcm_point_mm,
+        pivot_mm=pivot_point(gimbal_a, axis, gimbal_a_rate, axis_rate),
+        tip_mm=gimbal_a + (robot.d0_mm + q_mm[4]) * axis, gimbal_a_mm=gimbal_a,
+        tool_axis=axis, master=command, strategy=runtime.params.strategy,
+        module=output.module, learning=output.learning, kappa_norm=output.kappa_norm,
+        at_limit=at_limit)
+    if truth is None:
+        return RobotSample(**common, **dict.fromkeys(TWIN_ONLY_FIELDS))  # type: ignore[arg-type]
+    return Sample(**common, true_force_mN=truth.true_force_mN, trocar_mm=truth.trocar_mm,
+                  rcm_error_mm=truth.rcm_error_mm, eye_rotation=truth.eye_rotation)

@@ -1,0 +1,111 @@
+"""One control cycle: read the plant, run the controller, let the supervisor decide,
+command the plant, and describe the step as a `Sample`.
+
+    reading  = plant.read()                        joints, force (sensor frame)
+    trips    = supervisor.check(reading, health)   may the plant move this step?
+    output   = runtime.step(q, tau, command)       the strategy's joint velocities
+    limited  = supervisor.limit(output.qdot, q)    clamped to speed and joint limits
+    plant.command(limited.qdot)                    (zero while held)
+
+A held step (emergency stop or a trip) runs no controller: it commands zero, learns
+nothing and is reported as `controller.runtime.held_output` describes (module idle),
+which is how `sessions.resim.hold_step` holds the twin too. Learning is committed only
+for a step whose command went to the plant.
+
+The console's control loop (server/loop.py) runs one cycle per period; the
+re-simulation of a console session (sessions/resim.py) runs the same cycle on a twin,
+so that a console session re-runs sample for sample, clamps and trips included.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.runtime import (
+    ControllerRuntime,
+    SimulationRuntime,
+    assemble_sample,
+    held_output,
+)
+from controller.simulation import Sample, Simulation
+from controller.step import OperatorCommand
+from server.plant import Plant, TwinPlant
+from server.safety import Limited, SafetyLimits, Supervisor, Trip
+
+
+@dataclass(frozen=True)
+class CycleResult:
+    """One cycle's outcome. sample: None when the plant has never given a reading.
+    trips: latched this cycle. clamps_started: clamp reasons that acted this cycle and
+    not the one before, with the supervisor's detail line."""
+
+    sample: Sample | None
+    trips: tuple[Trip, ...] = ()
+    clamps_started: tuple[str, ...] = ()
+    clamp_detail: str = ""
+
+
+class ControlCycle:
+    """plant + controller runtime + supervisor, stepped one cycle at a time."""
+
+    def __init__(self, plant: Plant, runtime: ControllerRuntime,
+                 supervisor: Supervisor) -> None:
+        self.plant = plant
+        self.runtime = runtime
+        self.supervisor = supervisor
+
+    def step(self, command: OperatorCommand) -> CycleResult:
+        plant, supervisor = self.plant, self.supervisor
+        step, t_s = plant.step_index, plant.t_s
+        reading = plant.read()
+        trips = supervisor.check(reading, plant.health(), step, t_s)
+        if reading is None:  # nothing to control from: hold, and say so
+            supervisor.no_clamp()
+            plant.set_enabled(False)
+            plant.command(np.zeros(5))
+            return CycleResult(None, tuple(trips))
+
+        previous_clamps = supervisor.clamping
+        limited: Limited | None = None
+        if supervisor.motion_allowed:
+            output = self.runtime.step(reading.q_mm, reading.tau_abc_mN, command,
+                                       plant.period_s)
+            verdict = supervisor.limit(output.qdot_mm_s, reading.q_mm, plant.period_s,
+                                       step, t_s)
+            if isinstance(verdict, Trip):
+                trips.append(verdict)
+            else:
+                limited = verdict
+                self.runtime.commit(output)
+        if limited is None:
+            supervisor.no_clamp()
+            output = held_output(self.runtime, reading.q_mm, reading.tau_abc_mN)
+            qdot, stopped, given = np.zeros(5), np.zeros(5, dtype=bool), \
+                OperatorCommand.zero()
+        else:
+            qdot, stopped, given = limited.qdot_mm_s, limited.at_limit, command
+
+        plant.set_enabled(limited is not None)
+        plant_at_limit = plant.command(qdot)
+        sample = assemble_sample(step, t_s, reading.q_mm, reading.tau_abc_mN, output, qdot,
+                                 self.runtime, given,
+                                 np.asarray(plant_at_limit, dtype=bool) | stopped,
+                                 reading.truth)
+        started = tuple(c for c in supervisor.clamping if c not in previous_clamps)
+        return CycleResult(sample, tuple(trips), started,
+                           limited.detail if limited is not None and started else "")
+
+
+def twin_cycle(sim: Simulation, limits: SafetyLimits | None = None, *,
+               trips: bool = True) -> ControlCycle:
+    """The console's cycle on the twin `sim` (its state stays in `sim`), with the
+    supervisor's limits (default: the scenario's [safety] table). trips=False: a
+    supervisor that only clamps, for a re-simulation that takes trips from a recording.
+    """
+    if limits is None:
+        limits = SafetyLimits.from_scenario_raw(sim.scenario.raw)
+    supervisor = Supervisor(limits, sim.robot.joint_lower_mm, sim.robot.joint_upper_mm,
+                            trips=trips)
+    return ControlCycle(TwinPlant(sim), SimulationRuntime(sim), supervisor)
