@@ -11,18 +11,30 @@ panel (server/scene.py), and the websocket stream hub (server/stream.py).
   at its page's own URL with `http` replaced by `ws` and the trailing slash dropped
   (viser/client/src/App.tsx, `getDefaultServerFromUrl`), so the page at `/viser/`
   connects to `ws://HOST:PORT/viser`, whether it is opened directly or in an iframe;
-- `/api/...` the operator API (OpenAPI at `/docs`), and `WS /api/stream`.
+- `/api/...` the operator API (OpenAPI at `/docs`), and `WS /api/stream`;
+- `/api/sessions...` the sessions catalogue (sessions/api.py) and `/api/recording...`,
+  `/api/replay...` recording and replay in the console (sessions/console_api.py).
+
+Recording and replay: `Console` holds one `sessions.live.LiveRecording` of its loop
+and one `sessions.player.ConsolePlayer`. While a replay is on, the loop keeps running
+but the scene (server/scene.py) and the stream show the replay: `WS /api/stream` then
+sends the replayed sample (with the recorded parameters and a `replay` block) instead
+of the live one, at the same rate; the live e-stop, pause and loop figures stay in every
+message. Motion requests (master, presets, eye rotation, reset) are refused with 409
+during a replay, and starting one stops the virtual master, so that the live twin
+holds still while nobody watches it.
 
 Seams for later work: every API route hangs off one router (`api_router`), so an
 authentication dependency can be added in one place; `create_app(extra_routers=...)`
-mounts further routers (sessions, replay) beside it; the loop's sinks and event
-listeners take a recorder (server/loop.py).
+mounts further routers beside them; the loop's sinks and event listeners take the
+recorder (server/loop.py).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import copy
 import io
 import json
 import logging
@@ -31,7 +43,6 @@ import urllib.error
 import urllib.request
 from collections.abc import AsyncIterator, Sequence
 from concurrent.futures import Future
-from dataclasses import replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -54,11 +65,16 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.concurrency import run_in_threadpool
 
 from controller.params import STRATEGIES
-from controller.scenario import Scenario
+from controller.scenario import Scenario, build_scenario
 from controller.simulation import Simulation
 from server.loop import CommandRejectedError, ControlLoop, Preset, command_dict, paper_presets
-from server.scene import ConsoleScene
-from server.stream import StreamHub, cancel_task
+from server.scene import ConsoleScene, hold_still_for_replay
+from server.stream import SampleBuffer, StreamHub, cancel_task
+from sessions.api import make_router as make_sessions_router
+from sessions.catalogue import default_sessions_dir
+from sessions.console_api import make_console_router
+from sessions.live import LiveRecording
+from sessions.player import ConsolePlayer
 
 log = logging.getLogger(__name__)
 
@@ -88,26 +104,75 @@ def encode_json(value: Any) -> str:
         return json.dumps(json_safe(value), allow_nan=False)
 
 
+def live_scenario(scenario: Scenario, period_s: float) -> Scenario:
+    """The scenario the live twin runs: the loop's period as its step and no scripted
+    eye rotations (the "signal-set" preset plays them). Built from the raw TOML dict, so
+    that `scenario.raw`, which a recording's metadata holds, rebuilds exactly this twin
+    (and a re-simulation of a console session runs at the console's step)."""
+    raw = copy.deepcopy(scenario.raw)
+    raw.setdefault("run", {})["step_s"] = float(period_s)
+    raw["events"] = []
+    return build_scenario(raw)
+
+
+class _ReplayTick:
+    """Stands, in the stream hub's queue, for "send the replay's current frame"."""
+
+
+_REPLAY_TICK = _ReplayTick()
+
+
+class _StreamFeed:
+    """What `WS /api/stream` sends, drained by the hub as it drains a SampleBuffer: the
+    loop's samples, or while a replay is on, a replay tick whenever the loop stepped or
+    the replay moved (so a replay streams at the live rate, and also while the live
+    loop is paused)."""
+
+    def __init__(self, live: SampleBuffer[Any], player: ConsolePlayer) -> None:
+        self.live = live
+        self.player = player
+        self._last_view: tuple[Any, ...] | None = None
+
+    def drain(self) -> list[Any]:
+        live = self.live.drain()
+        view = self.player.view_key()
+        if view is None:
+            self._last_view = None
+            return live
+        if live or view != self._last_view:
+            self._last_view = view
+            return [_REPLAY_TICK]
+        return []
+
+
 class Console:
     """The running console: loop, viser scene and stream hub, started and stopped together.
 
     scenario: the twin's scenario; its step becomes `period_s` (the loop runs the twin in
     real time) and its scripted eye rotations are left to the "signal-set" preset, so the
     live twin starts idle. presets: master presets (default: `paper_presets(scenario)`).
+    sessions_dir: where recordings go and replays come from (default:
+    `sessions.catalogue.default_sessions_dir()`, i.e. $RCM_SESSIONS_DIR or
+    ~/.local/share/rcm-console/sessions); created at the first recording.
     """
 
     def __init__(self, scenario: Scenario, period_s: float = 0.01,
                  presets: dict[str, Preset] | None = None, scene_rate_hz: float = 30.0,
-                 stream_rate_hz: float = 50.0) -> None:
+                 stream_rate_hz: float = 50.0,
+                 sessions_dir: str | Path | None = None) -> None:
         if not 0.001 <= period_s <= 1.0:
             raise ValueError(f"loop period must be in [0.001, 1] s, got {period_s}")
         self.scenario = scenario
-        live = replace(scenario, step_s=float(period_s), events=())
-        self.simulation = Simulation.from_scenario(live)
+        self.simulation = Simulation.from_scenario(live_scenario(scenario, period_s))
         self.loop = ControlLoop(self.simulation,
                                 paper_presets(scenario) if presets is None else presets)
-        self.hub = StreamHub(self.loop.subscribe("stream", maxlen=64), self.encode_state,
-                             stream_rate_hz)
+        self.sessions_dir = Path(sessions_dir).expanduser() if sessions_dir is not None \
+            else default_sessions_dir()
+        self.recording = LiveRecording(self.loop, self.sessions_dir)
+        self.player = ConsolePlayer(self.sessions_dir, is_recording=self._is_recording)
+        self.hub = StreamHub(_StreamFeed(self.loop.subscribe("stream", maxlen=64),
+                                         self.player),
+                             self.encode_message, stream_rate_hz)
         self.scene_rate_hz = scene_rate_hz
         self.viser_server: viser.ViserServer | None = None
         self.scene: ConsoleScene | None = None
@@ -118,8 +183,42 @@ class Console:
             raise RuntimeError("the console is not started")
         return int(self.viser_server.get_port())
 
+    def _is_recording(self, path: Path) -> bool:
+        return path.resolve() in {p.resolve() for p in self.recording.active_paths()}
+
+    def recording_summary(self) -> dict[str, Any]:
+        """The few recording figures every stream message carries."""
+        state = self.recording.state()
+        return {"recording": state["recording"], "file": state["file"],
+                "elapsed_s": state["elapsed_s"], "error": state["error"]}
+
     def encode_state(self, sample: Any) -> str:
         return encode_json(self.loop.state_dict(sample))
+
+    def encode_message(self, item: Any) -> str:
+        """A stream message: the live state of `item` (a loop sample), or for a replay
+        tick, the replayed state (same keys, plus the live e-stop, pause and loop)."""
+        replayed = self.player.current() if isinstance(item, _ReplayTick) else None
+        if replayed is None:
+            sample = None if isinstance(item, _ReplayTick) else item
+            state = self.loop.state_dict(sample)
+            if state is None:
+                return encode_json({"replay": None, "recording": self.recording_summary()})
+            return encode_json({**state, "replay": None,
+                                "recording": self.recording_summary()})
+        status = self.loop.status
+        latest = self.loop.latest
+        sample = replayed["sample"]
+        return encode_json({
+            **sample, "params": replayed["params"], "estop": status.estop,
+            "paused": status.paused, "master_command": sample["master"], "preset": None,
+            "loop": self.loop.stats(),
+            "replay": {**replayed["replay"], "rerun_force_mN": replayed["rerun_force_mN"]},
+            "live": None if latest is None else {"step": latest.step, "t_s": latest.t_s},
+            "recording": self.recording_summary()})
+
+    def hold_still_for_replay(self) -> None:
+        hold_still_for_replay(self.loop)
 
     def start(self) -> None:
         """Start viser (internal port), the scene updater and the control loop."""
@@ -127,11 +226,15 @@ class Console:
         with contextlib.redirect_stdout(io.StringIO()):
             self.viser_server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
         self.scene = ConsoleScene(self.viser_server, self.loop, self.simulation.robot,
-                                  self.simulation.scenario.plant.eye, self.scene_rate_hz)
+                                  self.simulation.scenario.plant.eye, self.scene_rate_hz,
+                                  recording=self.recording, player=self.player)
         self.loop.start()
         self.scene.start()
 
     def stop(self) -> None:
+        # A recording in progress is closed (indexed) while the loop still runs.
+        self.recording.close()
+        self.player.close()
         if self.scene is not None:
             self.scene.stop()
         self.loop.stop()
@@ -207,6 +310,12 @@ def api_router(console: Console) -> APIRouter:
     loop = console.loop
     router = APIRouter(prefix="/api", tags=["console"])
 
+    def refuse_motion_during_replay() -> None:
+        session = console.player.session_id
+        if session is not None:
+            raise HTTPException(409, f"the console is showing a replay of {session!r}; "
+                                "leave it (POST /api/replay/stop) before moving the live twin")
+
     @router.get("/health", summary="liveness and a few counters")
     def health() -> dict[str, Any]:
         latest = loop.latest
@@ -255,15 +364,19 @@ def api_router(console: Console) -> APIRouter:
 
     @router.post("/master", summary="hold a virtual-master command (ends a preset)")
     async def post_master(body: MasterCommandBody) -> dict[str, Any]:
+        if body.theta1_rad_s or body.theta2_rad_s or body.insertion_mm_s:
+            refuse_motion_during_replay()
         return await applied(loop.set_master(body.theta1_rad_s, body.theta2_rad_s,
                                              body.insertion_mm_s, source="api"))
 
     @router.post("/master/preset", summary="play a master preset from now")
     async def post_preset(body: PresetBody) -> dict[str, Any]:
+        refuse_motion_during_replay()
         return await applied(loop.play_preset(body.name, source="api"))
 
     @router.post("/eye-rotation", summary="rotate the eye about its centre from now")
     async def post_eye_rotation(body: EyeRotationBody) -> dict[str, Any]:
+        refuse_motion_during_replay()
         return await applied(loop.rotate_eye(body.angle_rad, body.axis, body.duration_s,
                                              source="api"))
 
@@ -277,6 +390,7 @@ def api_router(console: Console) -> APIRouter:
 
     @router.post("/reset", summary="reset the twin to the scenario's initial state")
     async def post_reset() -> dict[str, Any]:
+        refuse_motion_during_replay()
         return await applied(loop.reset(source="api"))
 
     @router.post("/reset-learning", summary="set the approximator's W and b to zero")
@@ -411,6 +525,10 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = ()) -> Fas
         version="0.1.0", lifespan=lifespan)
     app.state.console = console
     app.include_router(api_router(console))
+    app.include_router(make_sessions_router(console.sessions_dir,
+                                            active_paths=console.recording.active_paths))
+    app.include_router(make_console_router(console.recording, console.player,
+                                           on_replay_start=console.hold_still_for_replay))
     for router in extra_routers:
         app.include_router(router)
 

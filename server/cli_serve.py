@@ -11,6 +11,7 @@ import errno
 import signal
 import socket
 import sys
+from pathlib import Path
 
 from controller.params import STRATEGIES
 from controller.scenario import ScenarioError, load_scenario
@@ -40,6 +41,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        metavar="KEY=VALUE", help="override a scenario value, e.g. beta_mN=50")
     serve.add_argument("--scene-rate", type=float, default=30.0, metavar="HZ",
                        help="3D scene update rate (default 30 Hz)")
+    serve.add_argument("--sessions-dir", type=Path, default=None, metavar="DIR",
+                       help="where recordings go and replays come from (default: "
+                            "$RCM_SESSIONS_DIR, else ~/.local/share/rcm-console/sessions)")
     serve.set_defaults(handler=_serve)
 
 
@@ -95,7 +99,8 @@ def _serve(args: argparse.Namespace) -> int:
     # uvicorn shuts down gracefully on SIGINT/SIGTERM and then re-raises the signal;
     # turn SIGTERM, like Ctrl-C, into an exception so that everything is stopped below.
     signal.signal(signal.SIGTERM, _raise_stop)
-    console = Console(scenario, period_s=args.period, scene_rate_hz=args.scene_rate)
+    console = Console(scenario, period_s=args.period, scene_rate_hz=args.scene_rate,
+                      sessions_dir=args.sessions_dir)
     console.start()
     try:
         port = sock.getsockname()[1]

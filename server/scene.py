@@ -9,9 +9,16 @@ trocar as an arrow coloured by threshold (green below beta, amber above beta, re
 beta + c) and a trail of where the tool axis passed the trocar.
 
 Panel: e-stop and status first, then strategy and parameters, the virtual master and
-its presets, the eye rotation, and run controls. Every control sends its change to the
-loop (server/loop.py) and is re-synchronised from the loop's state, so a change made
-through the API shows here and a rejected change springs back.
+its presets, the eye rotation, run controls, sessions (record, replay) and
+re-simulation. Every control sends its change to the loop (server/loop.py) or to the
+recording and the player (sessions/live.py, sessions/player.py) and is re-synchronised
+from their state, so a change made through the API shows here and a rejected change
+springs back.
+
+Replay: while the player has a session on, the scene poses the twin with the replayed
+samples (and the recorded beta and c colour the arrow), the status says REPLAY and of
+which session, and the motion controls are disabled; the live loop keeps running
+unseen. Leaving the replay shows the live twin again.
 
 Threads: `ConsoleScene.start()` runs its own updater thread at `rate_hz` (30-60 Hz,
 DESIGN.md section 6), separate from the control loop; viser calls the panel callbacks
@@ -42,8 +49,12 @@ from controller.kinematics import HpsmKinematics
 from controller.params import STRATEGIES
 from controller.simulation import Sample
 from controller.twin.eye import EyeParams
-from server.loop import MASTER_MAX_INSERTION_MM_S, ControlLoop, LoopStatus
+from server.loop import MASTER_MAX_INSERTION_MM_S, ControlLoop, LoopStatus, command_dict
 from server.stream import SampleBuffer
+from sessions.live import LiveRecording
+from sessions.player import RESIM_KEYS, ConsolePlayer, PlayerFrame
+from sessions.reader import sample_from_dict
+from sessions.replay import SPEEDS
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +82,24 @@ LEGEND = (
     "**Keyboard** (console page): arrows: theta1 / theta2; W / S: insert / retract; "
     "release to stop; Esc: emergency stop."
 )
+
+
+NO_SESSIONS = "(no sessions yet)"
+AS_RECORDED = "as recorded"
+# How often the panel re-reads the sessions directory for its list (s).
+SESSION_LIST_PERIOD_S = 5.0
+
+
+def speed_label(speed: float) -> str:
+    return f"{speed:g}x"
+
+
+def hold_still_for_replay(loop: ControlLoop) -> None:
+    """Stop the virtual master (and any preset) when a replay takes over the view: the
+    operator no longer sees the live twin, so it must not keep moving."""
+    status = loop.status
+    if status.preset is not None or any(command_dict(status.master).values()):
+        loop.set_master(0.0, 0.0, 0.0, source="replay")
 
 
 def force_colour(force_mN: float, beta_mN: float, c_mN: float) -> tuple[int, int, int]:
@@ -125,6 +154,38 @@ def _circle(radius: float, normal_axis: int, n: int = 72) -> np.ndarray:
     return np.stack([ring[:-1], ring[1:]], axis=1)
 
 
+def resim_text(resim: dict[str, Any]) -> str:
+    """The panel's account of the latest re-simulation: both runs' metrics side by side."""
+    status = resim.get("status")
+    if status == "running":
+        return "re-simulating…"
+    if status == "error":
+        return f"**Re-simulation failed:** {resim.get('error')}"
+    if status != "done" or not resim.get("original") or not resim.get("rerun"):
+        return ""
+    original, rerun = resim["original"], resim["rerun"]
+    changes = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                        for k, v in (resim.get("changes") or {}).items())
+    strategy = resim.get("strategy")
+    what = ", ".join(x for x in (f"strategy={strategy}" if strategy else "", changes) if x)
+    rows = [("strategy", "strategy", "{}"), ("mean |tau| (mN)", "mean_force_mN", "{:.0f}"),
+            ("peak |tau| (mN)", "peak_force_mN", "{:.0f}"),
+            ("theta1 range (rad)", "theta1_range_rad", "{:.3f}"),
+            ("theta2 range (rad)", "theta2_range_rad", "{:.3f}"),
+            ("mean RCM error (mm)", "mean_rcm_error_mm", "{:.3f}"),
+            ("learning steps", "learning_steps", "{}")]
+    lines = [f"**Re-run of {resim.get('session')}** ({what or 'nothing changed'})", "",
+             "| | recorded | re-run |", "|---|---|---|"]
+    for label, key, form in rows:
+        def cell(metrics: dict[str, Any], key: str = key, form: str = form) -> str:
+            value = metrics.get(key)
+            return "–" if value is None else form.format(value)
+        lines.append(f"| {label} | {cell(original)} | {cell(rerun)} |")
+    if resim.get("identical"):
+        lines.append("\nThe re-run reproduces every recorded sample exactly.")
+    return "\n".join(lines)
+
+
 @dataclass
 class _Binding:
     """A panel input kept in step with one value of the loop's state."""
@@ -138,7 +199,9 @@ class ConsoleScene:
     """Builds the scene and panel on `server` and keeps them up to date."""
 
     def __init__(self, server: viser.ViserServer, loop: ControlLoop, robot: HpsmKinematics,
-                 eye: EyeParams, rate_hz: float = 30.0) -> None:
+                 eye: EyeParams, rate_hz: float = 30.0,
+                 recording: LiveRecording | None = None,
+                 player: ConsolePlayer | None = None) -> None:
         if not 1.0 <= rate_hz <= 120.0:
             raise ValueError(f"scene rate must be in [1, 120] Hz, got {rate_hz}")
         self.server = server
@@ -146,12 +209,26 @@ class ConsoleScene:
         self.robot = robot
         self.eye = eye
         self.rate_hz = rate_hz
+        self.recording = recording
+        self.player = player
         self.buffer: SampleBuffer[Sample] = loop.subscribe("scene", maxlen=64)
         self._trail: deque[np.ndarray] = deque(maxlen=TRAIL_POINTS)
         self._last_step = -1
         self._frames = 0
         # The joints (mm) of the pose on display, for status and tests.
         self.displayed_q_mm: np.ndarray | None = None
+        # (session id, sample index) of the replayed pose on display; None when live.
+        self.displayed_replay: tuple[str, int] | None = None
+        self._session_labels: dict[str, str] = {}  # dropdown label -> session id
+        self._sessions_listed_at = -math.inf
+        self._timeline_touched_at = -math.inf
+        self._speed_touched_at = -math.inf
+        self._resim_filled_for: str | None = None
+        self._resim_busy = False
+        # Panel inputs that move the live twin: disabled (or hidden, for button groups,
+        # which viser cannot disable) during a replay.
+        self._motion_controls: list[Any] = []
+        self._motion_groups: list[Any] = []
         self._bindings: list[_Binding] = []
         # Panel inputs by controller parameter name (strategy, beta_mN, ...).
         self.param_controls: dict[str, Any] = {}
@@ -207,15 +284,43 @@ class ConsoleScene:
             "/markers/trail", np.zeros((1, 2, 3)) + trocar, COLOUR_TRAIL, thickness=3.0,
             thickness_units="screen")
 
-    def _update_scene(self, samples: list[Sample]) -> None:
+    def _show_live(self, samples: list[Sample]) -> None:
+        """Pose the twin with the newest live samples (the trail takes all of them)."""
+        if self.displayed_replay is not None:  # back from a replay
+            self._trail.clear()
+            self._last_step = -1
+            self.displayed_replay = None
         sample = samples[-1]
         if sample.step < self._last_step:  # the twin was reset
             self._trail.clear()
         self._last_step = sample.step
         for s in samples:
             self._trail.append(axis_point_nearest(s.gimbal_a_mm, s.tool_axis, s.trocar_mm))
+        params = self.loop.status.params
+        self._draw(sample, params.beta_mN, params.c_mN)
 
-        status = self.loop.status
+    def _show_replay(self, shown: PlayerFrame) -> None:
+        """Pose the twin with the replayed sample; the trail follows the recording."""
+        frame = shown.frame
+        if frame.seeked or self.displayed_replay is None:
+            self._trail.clear()
+            self._last_step = -1
+        new = frame.new_samples[-TRAIL_POINTS:]
+        if not new and self.displayed_replay == (shown.session_id, frame.index):
+            return  # paused: nothing moved
+        for d in new:
+            if d["step"] < self._last_step:  # a reset during the recording
+                self._trail.clear()
+            self._last_step = d["step"]
+            self._trail.append(axis_point_nearest(np.asarray(d["gimbal_a_mm"], dtype=float),
+                                                  np.asarray(d["tool_axis"], dtype=float),
+                                                  np.asarray(d["trocar_mm"], dtype=float)))
+        params = shown.params
+        self._draw(sample_from_dict(frame.sample), float(params.get("beta_mN", 0.0)),
+                   float(params.get("c_mN", 0.0)))
+        self.displayed_replay = (shown.session_id, frame.index)
+
+    def _draw(self, sample: Sample, beta_mN: float, c_mN: float) -> None:
         cfg = self.robot.urdf_configuration(sample.q_mm)[self._urdf_joint_order]
         trocar = sample.trocar_mm
         centre = self.eye.centre_mm
@@ -224,8 +329,8 @@ class ConsoleScene:
         arrow_end = at_trocar + ARROW_MM_PER_MN * force
         if np.linalg.norm(arrow_end - at_trocar) < 1e-3:
             arrow_end = at_trocar + np.array([1e-3, 0.0, 0.0])
-        colour = force_colour(sample.tau_norm_mN, status.params.beta_mN, status.params.c_mN)
-        trail = np.array(self._trail)
+        colour = force_colour(sample.tau_norm_mN, beta_mN, c_mN)
+        trail = np.array(self._trail) if self._trail else at_trocar[None, :]
         segments = np.stack([trail[:-1], trail[1:]], axis=1) if len(trail) > 1 else \
             np.stack([trail, trail], axis=1)
 
@@ -303,6 +408,8 @@ class ConsoleScene:
                 by_label = {labels.get(n, n): n for n in names}
                 group.on_click(lambda event: self._report(
                     self.loop.play_preset(by_label[event.target.value], "panel")))
+                self._motion_groups.append(group)  # button groups cannot be disabled
+            self._motion_controls.extend(self.master_sliders)
 
         with gui.add_folder("Eye"):
             self.eye_angle = gui.add_slider("angle (deg)", -30.0, 30.0, 1.0, 10.0)
@@ -314,18 +421,223 @@ class ConsoleScene:
                 math.radians(float(self.eye_angle.value)),
                 tuple(float(v) for v in self.eye_axis.value),
                 float(self.eye_duration.value), source="panel")))
+            self._motion_controls.append(rotate)
 
         with gui.add_folder("Run"):
             self.pause_button = gui.add_button("Pause")
             self.pause_button.on_click(self._clicked(lambda: self.loop.set_paused(
                 not self.loop.status.paused, source="panel")))
-            gui.add_button("Reset twin").on_click(
-                self._clicked(lambda: self.loop.reset(source="panel")))
+            reset = gui.add_button("Reset twin")
+            reset.on_click(self._clicked(lambda: self.loop.reset(source="panel")))
+            self._motion_controls.append(reset)
             gui.add_button("Reset learning").on_click(
                 self._clicked(lambda: self.loop.reset_learning(source="panel")))
 
+        if self.recording is not None and self.player is not None:
+            self._build_sessions_panel(gui)
+
         with gui.add_folder("Legend", expand_by_default=False):
             gui.add_markdown(LEGEND)
+
+    def _build_sessions_panel(self, gui: Any) -> None:
+        """Record, choose a session, replay it, re-simulate it (sessions/)."""
+        with gui.add_folder("Sessions"):
+            self.record_label = gui.add_text("recording label", "",
+                                             hint="added to the file name (optional)")
+            self.record_button = gui.add_button("Start recording", color="red",
+                                                hint="record the live loop to MCAP")
+            self.record_button.on_click(lambda event: self._session_action(
+                self._toggle_recording))
+            self.record_md = gui.add_markdown("not recording")
+            self.session_dropdown = gui.add_dropdown("session", (NO_SESSIONS,),
+                                                     initial_value=NO_SESSIONS)
+            self.replay_button = gui.add_button("Replay session", hint="show the chosen "
+                                                "session instead of the live twin")
+            self.replay_button.on_click(lambda event: self._session_action(
+                self._start_replay))
+            gui.add_button("Refresh list").on_click(
+                lambda event: self._session_action(self._refresh_sessions))
+            self.replay_md = gui.add_markdown("", visible=False)
+            self.replay_play = gui.add_button("Play replay", visible=False)
+            self.replay_play.on_click(lambda event: self._session_action(
+                self._toggle_play))
+            self.replay_speed = gui.add_dropdown(
+                "speed", tuple(speed_label(v) for v in SPEEDS),
+                initial_value=speed_label(1.0), visible=False)
+            self.replay_speed.on_update(self._speed_changed)
+            self.replay_time = gui.add_slider("time (s)", 0.0, 1.0, 0.01, 0.0, visible=False)
+            self.replay_time.on_update(self._timeline_changed)
+            self.replay_leave = gui.add_button("Leave replay (back to live)", visible=False)
+            self.replay_leave.on_click(lambda event: self._session_action(self.player.stop))
+
+        with gui.add_folder("Re-simulate", expand_by_default=False):
+            gui.add_markdown("Re-run the replayed (or chosen) session's operator inputs "
+                             "with other values; the page overlays the re-run's |tau|.")
+            self.resim_strategy = gui.add_dropdown("strategy (re-run)",
+                                                   (AS_RECORDED, *STRATEGIES),
+                                                   initial_value=AS_RECORDED)
+            # Not "beta (mN)" again: labels name the panel's inputs (and tests find them).
+            labels = {"beta_mN": "beta (re-run, mN)", "c_mN": "c (re-run, mN)",
+                      "l_r": "l_r (re-run)"}
+            self.resim_inputs = {key: gui.add_number(labels[key], 0.0, min=0.0,
+                                                     step=0.1 if key == "l_r" else 5.0)
+                                 for key in RESIM_KEYS}
+            self.resim_button = gui.add_button("Re-simulate")
+            self.resim_button.on_click(lambda event: self._session_action(self._resimulate))
+            self.resim_md = gui.add_markdown("")
+        self._refresh_sessions()
+
+    # ---- sessions panel (callbacks run on viser's threads; they may block briefly) ----
+
+    def _session_action(self, action: Callable[[], Any]) -> None:
+        """Run a sessions request; show a refusal in the panel as the loop's are shown."""
+        try:
+            action()
+        except Exception as exc:  # every refusal is shown; none may kill the callback
+            self._show_notice(f"**Rejected:** {exc}")
+        self._sync_sessions()
+
+    def _show_notice(self, text: str) -> None:
+        self.notice_md.content = text
+        self.notice_md.visible = True
+        self._notice_until = time.monotonic() + 6.0
+
+    def _toggle_recording(self) -> None:
+        assert self.recording is not None
+        if self.recording.recording:
+            self.recording.stop()
+            self._refresh_sessions()
+        else:
+            self.recording.start(str(self.record_label.value))
+
+    def _chosen_session(self) -> str:
+        chosen = self._session_labels.get(str(self.session_dropdown.value))
+        if chosen is None:
+            raise ValueError("choose a session first (record one, or Refresh list)")
+        return chosen
+
+    def _start_replay(self) -> None:
+        assert self.player is not None
+        self.player.start(self._chosen_session())
+        hold_still_for_replay(self.loop)
+
+    def _refresh_sessions(self) -> None:
+        """The dropdown: the readable sessions, newest first, as "id · duration · strategy"."""
+        assert self.player is not None
+        self._sessions_listed_at = time.monotonic()
+        recording = self.recording.active_paths() if self.recording else set()
+        labels: dict[str, str] = {}
+        for entry in self.player.catalogue.list():
+            if entry["status"] != "ok" or \
+                    any(p.name == entry["file"] for p in recording):
+                continue
+            duration = entry["duration_s"] or 0.0
+            labels[f"{entry['id']} · {duration:.1f} s · {entry['strategy']}"] = entry["id"]
+        if labels == self._session_labels:
+            return
+        current = self._session_labels.get(str(self.session_dropdown.value))
+        self._session_labels = labels
+        self.session_dropdown.options = tuple(labels) or (NO_SESSIONS,)
+        keep = next((label for label, sid in labels.items() if sid == current), None)
+        if keep is not None:
+            self.session_dropdown.value = keep
+
+    def _toggle_play(self) -> None:
+        assert self.player is not None
+        if self.player.state()["playing"]:
+            self.player.pause()
+        else:
+            self.player.play()
+
+    def _speed_changed(self, event: viser.GuiEvent) -> None:
+        if event.client is None or self.player is None or not self.player.active:
+            return
+        self._speed_touched_at = time.monotonic()
+        speed = float(str(self.replay_speed.value).rstrip("x"))
+        self._session_action(lambda: self.player.set_speed(speed))  # type: ignore[union-attr]
+
+    def _timeline_changed(self, event: viser.GuiEvent) -> None:
+        if event.client is None or self.player is None or not self.player.active:
+            return
+        self._timeline_touched_at = time.monotonic()
+        position = float(self.replay_time.value)
+        self._session_action(lambda: self.player.seek(position))  # type: ignore[union-attr]
+
+    def _resimulate(self) -> None:
+        """Re-run with the panel's inputs; only values changed from the recorded ones
+        are held (a recorded change of an untouched value still applies)."""
+        assert self.player is not None
+        if not self.player.active:
+            self._start_replay()
+        recorded = (self.player.state()["recorded"] or {}).get("params") or {}
+        changes = {key: float(handle.value) for key, handle in self.resim_inputs.items()
+                   if not math.isclose(float(handle.value), float(recorded.get(key, math.nan)),
+                                       rel_tol=0.0, abs_tol=1e-9)}
+        strategy = str(self.resim_strategy.value)
+        self._resim_busy = True
+        self.resim_button.disabled = True
+        self.resim_md.content = "re-simulating…"
+        try:
+            self.player.resimulate(None, None if strategy == AS_RECORDED else strategy,
+                                   changes)
+        finally:
+            self._resim_busy = False
+            self.resim_button.disabled = False
+
+    def _sync_sessions(self) -> None:
+        """Recording and replay controls from the recording's and the player's state."""
+        if self.recording is None or self.player is None:
+            return
+        rec = self.recording.state()
+        if rec["recording"]:
+            self.record_button.label = "Stop recording"
+            self.record_md.content = (
+                f"● Recording **{rec['file']}** · {rec['elapsed_s']:.1f} s · "
+                f"{rec['samples']} samples" + (f" · {rec['dropped']} dropped"
+                                               if rec["dropped"] else "")
+                + (f"  \n**Error:** {rec['error']}" if rec["error"] else ""))
+        else:
+            self.record_button.label = "Start recording"
+            last = rec["last"]
+            self.record_md.content = "not recording" if last is None else (
+                f"last: **{last['file']}** · {last['duration_s']:.1f} s · "
+                f"{last['samples']} samples"
+                + (f"  \n**Error:** {last['error']}" if last["error"] else ""))
+        if time.monotonic() - self._sessions_listed_at > SESSION_LIST_PERIOD_S:
+            self._refresh_sessions()
+
+        state = self.player.state()
+        active = state["active"]
+        for handle in (self.replay_md, self.replay_play, self.replay_speed,
+                       self.replay_time, self.replay_leave):
+            handle.visible = active
+        for handle in self._motion_controls:
+            handle.disabled = active
+        for handle in self._motion_groups:
+            handle.visible = not active
+        if active:
+            self.replay_play.label = "Pause replay" if state["playing"] else "Play replay"
+            position, duration = state["position_s"], state["duration_s"]
+            self.replay_md.content = (
+                f"**REPLAY** of **{state['session']}**  \n{position:.2f} / {duration:.2f} s"
+                f" · {speed_label(state['speed'])} · "
+                f"{'playing' if state['playing'] else 'paused'}")
+            slider_max = max(duration, 0.01)
+            if self.replay_time.max != slider_max:
+                self.replay_time.max = slider_max
+            if time.monotonic() - self._timeline_touched_at > OPERATOR_HOLD_S:
+                self.replay_time.value = round(min(position, slider_max), 2)
+            if time.monotonic() - self._speed_touched_at > OPERATOR_HOLD_S:
+                self.replay_speed.value = speed_label(state["speed"])
+            if self._resim_filled_for != state["session"]:
+                self._resim_filled_for = state["session"]
+                recorded = (state["recorded"] or {}).get("params") or {}
+                for key, handle in self.resim_inputs.items():
+                    if isinstance(recorded.get(key), int | float):
+                        handle.value = float(recorded[key])
+        self.resim_button.disabled = self._resim_busy
+        if not self._resim_busy:
+            self.resim_md.content = resim_text(state["resim"])
 
     def _bind_param(self, handle: Any, name: str, kind: type) -> None:
         binding = _Binding(handle, lambda s: getattr(s.params, name))
@@ -392,8 +704,30 @@ class ConsoleScene:
         self.pause_button.label = "Resume" if status.paused else "Pause"
         if self.notice_md.visible and time.monotonic() > self._notice_until:
             self.notice_md.visible = False
-        if sample is not None:
+        self._sync_sessions()
+        replay = self.player.state() if self.player is not None else None
+        if replay is not None and replay["active"]:
+            self.status_md.content = self._replay_status_text(replay, status)
+        elif sample is not None:
             self.status_md.content = self._status_text(sample, status)
+
+    def _replay_status_text(self, replay: dict[str, Any], status: LoopStatus) -> str:
+        lines = []
+        if status.estop:
+            lines.append("**EMERGENCY STOP LATCHED** (live twin)")
+        lines.append(f"**REPLAY** of session **{replay['session']}**: the scene shows the "
+                     "recording, the live twin keeps running unseen; motion controls are off")
+        if self.player is not None:
+            current = self.player.current()
+            if current is not None:
+                sample = current["sample"]
+                params = current["params"]
+                lines.append(f"recorded strategy **{sample['strategy']}** · module "
+                             f"**{sample['module']}** · |tau| "
+                             f"**{sample['force_mN']['norm']:.0f} mN** (beta "
+                             f"{params.get('beta_mN', 0):g})")
+        lines.append(f"session time {replay['position_s']:.2f} / {replay['duration_s']:.2f} s")
+        return "  \n".join(lines)
 
     def _status_text(self, sample: Sample, status: LoopStatus) -> str:
         stats = self.loop.stats()
@@ -426,10 +760,16 @@ class ConsoleScene:
         self.loop.remove_sink(self.buffer)
 
     def update(self) -> None:
-        """One frame: poses from the newest samples; the panel every third frame."""
+        """One frame: poses from the newest samples (the replay's while one is on; the
+        live samples are then drained and left unseen); the panel every third frame."""
         samples = self.buffer.drain()
-        if samples:
-            self._update_scene(samples)
+        shown = self.player.frame() if self.player is not None else None
+        if shown is not None:
+            self._show_replay(shown)
+        elif samples:
+            self._show_live(samples)
+        elif self.displayed_replay is not None and self.loop.latest is not None:
+            self._show_live([self.loop.latest])  # left a replay while the loop is paused
         if self._frames % 3 == 0:
             self._sync_panel(samples[-1] if samples else self.loop.latest)
         self._frames += 1

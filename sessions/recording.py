@@ -531,20 +531,23 @@ class Recorder:
             self._order += 1
             return self._order
 
-    def sample(self, sample: Sample | dict[str, Any]) -> None:
-        """Queue one loop sample (never blocks)."""
+    def sample(self, sample: Sample | dict[str, Any], log_time_ns: int | None = None) -> None:
+        """Queue one loop sample (never blocks). log_time_ns: when it happened (ns since
+        the epoch), for a sample held back before the recorder existed; default now."""
         if self._closed:
             return
-        self._samples.put((self._next_order(), time.time_ns(), sample))
+        self._samples.put((self._next_order(),
+                           time.time_ns() if log_time_ns is None else int(log_time_ns), sample))
 
-    def event(self, kind: str, step: int, t_s: float, data: dict[str, Any] | None = None
-              ) -> None:
+    def event(self, kind: str, step: int, t_s: float, data: dict[str, Any] | None = None,
+              log_time_ns: int | None = None) -> None:
         """Queue an event (kinds in sessions.schemas.EVENT_KINDS; raises ValueError on a
-        bad kind or data, before anything is queued)."""
+        bad kind or data, before anything is queued). log_time_ns: as for `sample`."""
         event = make_event(kind, step, t_s, data)
         if self._closed:
             return
-        self._events.append((self._next_order(), time.time_ns(), event))
+        self._events.append((self._next_order(),
+                             time.time_ns() if log_time_ns is None else int(log_time_ns), event))
 
     def _take(self) -> list[tuple[int, int, str, Any]]:
         items = [(order, t, "sample", s) for order, t, s in self._samples.drain()]

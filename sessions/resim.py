@@ -7,11 +7,14 @@ The twin is rebuilt from the recording's metadata: the scenario from its raw TOM
 the twin state snapshot when the recording started mid-run. Then the records are
 replayed in order: an event with step k is applied when the twin is about to take
 step k (params -> `set_params`, eye-rotation -> `rotate_eye`, which starts at the
-twin's current time, reset, reset-learning, strategy; from estop to estop-reset the
-twin is held as the console's loop holds it: zero command, fixed strategy, no
-learning), and each recorded sample's master command drives the step of the same
-number. Steps whose samples the recorder dropped are driven by the last
-master command known (from "master" events or the sample before).
+twin's current time, reset, reset-learning, strategy; from estop, or a safety trip,
+to the operator's reset the twin is held as the console's loop holds it: zero command,
+fixed strategy, no learning), and each recorded sample's master command drives the step
+of the same number. A console session's other steps run through the console's own
+control cycle (server/cycle.py `twin_cycle`, its supervisor clamping only: the trips come
+from the recording), so the supervisor's speed and joint-limit clamps re-run exactly.
+Steps whose samples the recorder dropped are driven by the last master command known
+(from "master" events or the sample before).
 
 The operator's inputs are replayed as recorded (open loop): an operator who would have
 reacted to a different force is not re-simulated; nor is a scripted sweep's reversal.
@@ -41,6 +44,7 @@ from controller.scenario import (
 )
 from controller.simulation import Sample, Simulation
 from controller.step import OperatorCommand
+from server.cycle import twin_cycle
 from sessions.reader import Session, SessionError, load_session, master_command
 from sessions.recording import SessionWriter, session_metadata
 from sessions.snapshot import restore_state
@@ -90,9 +94,10 @@ class ResimResult:
 
 
 def hold_step(sim: Simulation) -> Sample:
-    """One step held by the emergency stop, exactly as the console's control loop takes
-    it (server/loop.py ControlLoop._hold_step): zero command under the fixed strategy
-    (qdot = 0, no learning), the sample labelled with the strategy in force."""
+    """One step held by the emergency stop or a safety trip, exactly as the console's
+    control loop takes it (server/cycle.py, controller/runtime.py `held_output`): zero
+    command under the fixed strategy (qdot = 0, no learning), the sample labelled with
+    the strategy in force."""
     params = sim.params
     sim.params = params.updated(strategy="fixed")
     try:
@@ -199,11 +204,21 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
     # recording of the re-run holds): scripted ones kept, pinned changes left out.
     rerun_events: dict[int, dict[str, Any]] = {}
     held_command = OperatorCommand.zero()
-    stopped = False
+    estopped = False
+    tripped = False  # the console's safety supervisor held the plant
     filled = 0
 
+    # A headless run ("run") had no supervisor; the console's loop clamped every command.
+    cycle = None if meta.get("source") == "run" else twin_cycle(sim, trips=False)
+
     def take_step(command: OperatorCommand) -> Sample:
-        return hold_step(sim) if stopped else sim.step(command)
+        if estopped or tripped:
+            return hold_step(sim)
+        if cycle is None:
+            return sim.step(command)
+        sample = cycle.step(command).sample
+        assert sample is not None  # the twin gives a reading every step
+        return sample
 
     def advance_to(step: int) -> None:
         nonlocal filled
@@ -247,9 +262,17 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
             elif event_kind == "master":
                 held_command = master_command(data)
             elif event_kind == "estop":
-                stopped = True
-            elif event_kind == "estop-reset":
-                stopped = False
+                estopped = True
+            elif event_kind == "estop-reset":  # the operator's reset clears trips too
+                estopped = tripped = False
+            elif event_kind == "safety-trip":
+                tripped = True
+            elif event_kind == "safety-reset":
+                tripped = False
+            elif event_kind == "safety-clamp":
+                pass  # the re-run's cycle clamps where the console's did
+            elif event_kind == "plant-link":
+                pass  # a robot adapter's link: nothing to re-run on the twin
             elif event_kind == "reset":
                 sim.reset()
             elif event_kind == "reset-learning":

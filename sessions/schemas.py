@@ -48,8 +48,16 @@ SCENE_TOPIC = "/scene"
 #   reset-learning {}: Simulation.reset_learning()
 #   strategy      {strategy}: a strategy switch (Simulation.set_params(strategy=...))
 #   pause         {paused}: the loop stopped or resumed stepping (no effect on the twin)
+# The console loop's safety supervisor (server/loop.py, server/safety.py) adds:
+#   safety-trip   {reason, detail, what}: a latched trip; from step k the plant is held as
+#                 for an emergency stop, until the operator's reset ("estop-reset" clears
+#                 the trips too; "safety-reset" says which were cleared)
+#   safety-clamp  {reasons, detail}: a clamp of the command started acting
+#   safety-reset  {cleared}: trips cleared
+#   plant-link    {connected, robot_session, detail}: a robot adapter's link changed
 EVENT_KINDS = ("params", "eye-rotation", "master", "estop", "estop-reset", "reset",
-               "reset-learning", "strategy", "pause")
+               "reset-learning", "strategy", "pause", "safety-trip", "safety-clamp",
+               "safety-reset", "plant-link")
 
 SESSION_METADATA_NAME = "rcm.session"
 SUMMARY_METADATA_NAME = "rcm.session.summary"

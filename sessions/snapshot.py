@@ -5,16 +5,19 @@ parameters rebuild its initial state. The console may start recording at any tim
 though; then `capture_state(sim)` taken between two steps (on the loop thread) holds
 everything `Simulation.step` depends on besides the scenario and the parameters: joints,
 eye state, active eye rotations, noise generator state and the learned W and b.
-`restore_state(sim, state)` puts it back. The snapshot is JSON-ready; arrays that can be
-large (W is 5 x 2 x k) are stored as zlib-compressed raw float64, so they come back
-bit for bit.
+`restore_state(sim, state)` puts it back. The snapshot is JSON-ready; arrays that can
+be large (W is 5 x 2 x k) are stored as zlib-compressed raw float64, so they come back
+bit for bit. On the loop's own thread, `copy_state(sim)` takes the copy in microseconds
+and `encode_state` turns it into the snapshot on another thread, so the loop does not
+spend the milliseconds that packing W takes.
 """
 
 from __future__ import annotations
 
 import base64
+import copy
 import zlib
-from dataclasses import asdict, fields
+from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -60,19 +63,44 @@ def _fields_of(obj: Any, skip: tuple[str, ...] = ()) -> dict[str, Any]:
     return {f.name: _encode(getattr(obj, f.name)) for f in fields(obj) if f.name not in skip}
 
 
-def capture_state(sim: Simulation) -> dict[str, Any]:
-    """Everything that evolves in `sim` between steps, JSON-ready. Call between steps."""
-    plant = sim.plant_state
+@dataclass(frozen=True)
+class TwinState:
+    """A copy of everything `capture_state` encodes, taken in well under a millisecond, so
+    that the control loop's thread only copies and another thread encodes
+    (`encode_state`; packing W takes a few milliseconds)."""
+
+    step_index: int
+    plant: PlantState
+    events: tuple[EyeRotation, ...]
+    rng: dict[str, Any]
+    weights: np.ndarray
+    bias: np.ndarray
+
+
+def copy_state(sim: Simulation) -> TwinState:
+    """The state of `sim` between two steps, copied (cheap; call on the loop thread)."""
+    return TwinState(sim.step_index, copy.deepcopy(sim.plant_state), tuple(sim.events),
+                     sim.rng.bit_generator.state, sim.learning.weights.copy(),
+                     sim.learning.bias.copy())
+
+
+def encode_state(state: TwinState) -> dict[str, Any]:
+    """A `copy_state` copy as the JSON-ready snapshot (any thread)."""
+    plant = state.plant
     return {
         "version": SNAPSHOT_VERSION,
-        "step_index": sim.step_index,
+        "step_index": state.step_index,
         "plant": _fields_of(plant, skip=("eye",)),
         "eye": _fields_of(plant.eye),
-        "events": [{**asdict(e), "axis": list(e.axis)} for e in sim.events],
-        "rng": sim.rng.bit_generator.state,
-        "learning": {"weights": pack_array(sim.learning.weights),
-                     "bias": pack_array(sim.learning.bias)},
+        "events": [{**asdict(e), "axis": list(e.axis)} for e in state.events],
+        "rng": state.rng,
+        "learning": {"weights": pack_array(state.weights), "bias": pack_array(state.bias)},
     }
+
+
+def capture_state(sim: Simulation) -> dict[str, Any]:
+    """Everything that evolves in `sim` between steps, JSON-ready. Call between steps."""
+    return encode_state(copy_state(sim))
 
 
 def restore_state(sim: Simulation, state: dict[str, Any]) -> None:

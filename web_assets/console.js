@@ -1,6 +1,14 @@
 // The console page: status header, e-stop, live uPlot traces fed by WS /api/stream,
 // and the keyboard virtual master (POST /api/master). The 3D scene and the control
 // panel are viser's, embedded from /viser/ on the same origin.
+//
+// Replay: while the console shows a recorded session, each streamed state is the
+// replayed one and carries a `replay` block (session, position, speed, generation). The
+// header turns violet, the replay bar (play/pause, speed, timeline, leave) appears, the
+// keyboard master is off, and the traces show the recording: whenever the generation
+// changes (start, seek, pause, re-simulation done) they are redrawn from
+// GET /api/replay/trace, as they looked live, then extended by the stream. A finished
+// re-simulation adds the re-run's |τ| to the force trace.
 "use strict";
 
 (function () {
@@ -17,7 +25,8 @@
 
   const $ = (id) => document.getElementById(id);
   // moduleCounts: how many streamed states showed each module (idle, robot-caused, ...).
-  const state = { latest: null, messages: 0, connected: false, moduleCounts: {} };
+  // replay: the latest `replay` block (null while live).
+  const state = { latest: null, messages: 0, connected: false, moduleCounts: {}, replay: null };
   // Exposed for tests and for poking at from the browser console.
   window.rcmConsole = state;
 
@@ -25,7 +34,7 @@
 
   const columns = {
     t: [], norm: [], beta: [], betaC: [], a: [], b: [], c: [],
-    q1: [], q2: [], q3: [], q4: [], q5: [], th1: [], th2: [],
+    q1: [], q2: [], q3: [], q4: [], q5: [], th1: [], th2: [], rerun: [],
   };
   state.columns = columns;
 
@@ -41,7 +50,8 @@
       { label: "|τ|", stroke: "#111", width: 2 },
       { label: "β", stroke: "#e6a014", width: 1.5, dash: [6, 4] },
       { label: "β + c", stroke: "#d72828", width: 1.5, dash: [6, 4] },
-    ], ["norm", "beta", "betaC"]),
+      { label: "re-run |τ|", stroke: "#8f3fe0", width: 2, show: false },
+    ], ["norm", "beta", "betaC", "rerun"]),
     chartSpec($("trace-abc"), "τa, τb, τc (sensor frame)", "mN", [
       { label: "τa", stroke: PALETTE[0] }, { label: "τb", stroke: PALETTE[1] },
       { label: "τc", stroke: PALETTE[2] },
@@ -90,11 +100,18 @@
   }
 
   let redrawQueued = false;
+  let rerunShown = false;
   function queueRedraw() {
     if (redrawQueued) return;
     redrawQueued = true;
     requestAnimationFrame(() => {
       redrawQueued = false;
+      // The re-run series shows only when there is a re-run to show.
+      const rerun = columns.rerun.some((v) => v != null);
+      if (rerun !== rerunShown) {
+        rerunShown = rerun;
+        charts[0].plot.setSeries(charts[0].spec.dataKeys.indexOf("rerun") + 1, { show: rerun });
+      }
       for (const { spec, plot } of charts) {
         plot.setData([columns.t, ...spec.dataKeys.map((k) => columns[k])]);
       }
@@ -103,6 +120,14 @@
 
   function clearColumns() {
     for (const key of Object.keys(columns)) columns[key].length = 0;
+  }
+
+  function setColumns(data) {
+    for (const key of Object.keys(columns)) {
+      columns[key].length = 0;
+      for (const v of data[key] || []) columns[key].push(v);
+    }
+    queueRedraw();
   }
 
   function appendSample(s) {
@@ -114,6 +139,7 @@
       t: s.t_s, norm: f.norm, beta: s.params.beta_mN, betaC: s.params.beta_mN + s.params.c_mN,
       a: f.a, b: f.b, c: f.c, q1: s.q_mm[0], q2: s.q_mm[1], q3: s.q_mm[2], q4: s.q_mm[3],
       q5: s.q_mm[4], th1: s.theta_rad[0], th2: s.theta_rad[1],
+      rerun: s.replay ? s.replay.rerun_force_mN : null,
     };
     for (const key of Object.keys(columns)) columns[key].push(row[key]);
     let drop = 0;
@@ -144,10 +170,121 @@
     $("estop-reset").disabled = !s.estop;
     const m = s.master_command;
     const preset = s.preset ? ` · preset ${s.preset}` : "";
-    $("master-readout").textContent =
+    $("master-readout").textContent = s.replay ? "replay: keyboard master off" :
       `master θ1 ${m.theta1_rad_s.toFixed(3)} θ2 ${m.theta2_rad_s.toFixed(3)} rad/s, ` +
       `insertion ${m.insertion_mm_s.toFixed(2)} mm/s${preset}`;
+    const rec = s.recording;
+    $("chip-rec").hidden = !(rec && rec.recording);
+    if (rec && rec.recording) {
+      $("chip-rec").textContent = `● REC ${rec.elapsed_s.toFixed(0)} s`;
+      $("chip-rec").title = `recording the live loop to ${rec.file}`;
+    }
+    showReplay(s.replay);
   }
+
+  // ---- replay ----------------------------------------------------------------------
+
+  const replayView = { generation: null, loading: false, held: [] };
+  let scrubbing = false;
+
+  function fmtS(v) {
+    return v == null ? "–" : v.toFixed(2);
+  }
+
+  function resimNote(resim) {
+    if (!resim || resim.status === "idle") return "";
+    if (resim.status === "running") return "re-simulating…";
+    if (resim.status === "error") return `re-simulation failed: ${resim.error}`;
+    const names = { beta_mN: ["β", " mN"], c_mN: ["c", " mN"], l_r: ["l_r", ""] };
+    const changes = Object.entries(resim.changes || {}).map(([k, v]) =>
+      (names[k] ? `${names[k][0]} ${v}${names[k][1]}` : `${k} ${v}`));
+    if (resim.strategy) changes.unshift(resim.strategy);
+    const o = resim.original, r = resim.rerun;
+    if (!o || !r) return "";
+    return `re-run (${changes.join(", ") || "as recorded"}): mean |τ| ` +
+      `${o.mean_force_mN.toFixed(0)} → ${r.mean_force_mN.toFixed(0)}, peak ` +
+      `${o.peak_force_mN.toFixed(0)} → ${r.peak_force_mN.toFixed(0)} mN`;
+  }
+
+  function showReplay(r) {
+    state.replay = r;
+    document.body.classList.toggle("replaying", !!r);
+    $("replay-bar").hidden = !r;
+    if (!r) return;
+    $("replay-label").textContent = `REPLAY · ${r.session}`;
+    $("replay-label").title = `showing recorded session ${r.session}, not the live twin`;
+    $("replay-play").textContent = r.playing ? "Pause" : "Play";
+    $("replay-clock").textContent = `${fmtS(r.position_s)} / ${fmtS(r.duration_s)} s`;
+    const timeline = $("replay-time");
+    timeline.max = String(r.duration_s);
+    if (!scrubbing) timeline.value = String(r.position_s);
+    const speed = $("replay-speed");
+    if (speed.options.length === 0) {
+      for (const v of r.speeds) speed.add(new Option(`${v}x`, String(v)));
+    }
+    if (document.activeElement !== speed) speed.value = String(r.speed);
+    const note = resimNote(r.resim);
+    $("resim-note").textContent = note;
+    $("resim-note").title = note;
+  }
+
+  // The traces up to the replayed sample, as they looked live; messages that arrive
+  // meanwhile are held and appended after.
+  function loadReplayTrace(r) {
+    replayView.generation = r.generation;
+    replayView.loading = true;
+    replayView.held = [];
+    clearColumns();
+    fetch(`/api/replay/trace?until_index=${r.index}`).then((response) => {
+      if (!response.ok) throw new Error(`trace: ${response.status}`);
+      return response.json();
+    }).then((trace) => {
+      if (replayView.generation !== r.generation) return; // superseded by a newer one
+      setColumns(trace.columns);
+      replayView.loading = false;
+      for (const held of replayView.held) appendSample(held);
+      replayView.held = [];
+    }).catch((err) => {
+      console.warn("replay trace unavailable", err);
+      replayView.loading = false;
+    });
+  }
+
+  function onReplayState(s) {
+    if (s.replay.generation !== replayView.generation) loadReplayTrace(s.replay);
+    if (replayView.loading) replayView.held.push(s);
+    else appendSample(s);
+  }
+
+  function onLiveState(s) {
+    if (replayView.generation !== null) { // back from a replay: live traces afresh
+      replayView.generation = null;
+      replayView.loading = false;
+      clearColumns();
+    }
+    appendSample(s);
+  }
+
+  $("replay-play").addEventListener("click", () =>
+    post(state.replay && state.replay.playing ? "/api/replay/pause" : "/api/replay/play"));
+  $("replay-leave").addEventListener("click", () => post("/api/replay/stop"));
+  $("replay-speed").addEventListener("change", (e) =>
+    post("/api/replay/speed", { speed: Number(e.target.value) }));
+  const timeline = $("replay-time");
+  let lastSeek = 0;
+  timeline.addEventListener("pointerdown", () => { scrubbing = true; });
+  timeline.addEventListener("input", () => {
+    scrubbing = true;
+    const now = performance.now();
+    if (now - lastSeek > 100) { // while dragging, at most ten seeks a second
+      lastSeek = now;
+      post("/api/replay/seek", { time_s: Number(timeline.value) });
+    }
+  });
+  timeline.addEventListener("change", () => {
+    scrubbing = false;
+    post("/api/replay/seek", { time_s: Number(timeline.value) });
+  });
 
   // ---- stream ----------------------------------------------------------------------
 
@@ -164,7 +301,8 @@
       state.messages += 1;
       state.moduleCounts[s.module] = (state.moduleCounts[s.module] || 0) + 1;
       showState(s);
-      appendSample(s);
+      if (s.replay) onReplayState(s);
+      else onLiveState(s);
     };
     socket.onclose = () => {
       state.connected = false;
@@ -225,6 +363,7 @@
     // These keys belong to the master in the console: keep viser's camera keys off them.
     event.preventDefault();
     event.stopPropagation();
+    if (state.replay && down) return; // replay: the master is off (a held key may still end)
     if (down) {
       if (held.has(event.code)) return; // auto-repeat
       held.add(event.code);

@@ -1,0 +1,185 @@
+"""HTTP routes for recording and replaying in the live console (mounted by server/app.py).
+
+Recording (sessions/live.py):
+- GET  /api/recording            the recording in progress (file, elapsed_s, samples,
+                                 dropped) and the previous one (`last`)
+- POST /api/recording/start      body {"label": "..."} (optional): start recording now
+- POST /api/recording/stop       stop it; the file is closed and indexed
+
+Replay (sessions/player.py), one state shared with the panel, the scene and the page:
+- GET  /api/replay               the player (session, position_s, duration_s, playing,
+                                 speed, generation, resim)
+- POST /api/replay/start         body {"session": id}: show that session, paused at 0
+- POST /api/replay/play | pause | stop
+- POST /api/replay/speed         body {"speed": 0.25..8}
+- POST /api/replay/seek          body {"time_s": session time in s}
+- GET  /api/replay/trace         ?until_index=i: the page's trace columns up to sample i
+- POST /api/replay/resim         body {"session"?, "strategy"?, "beta_mN"?, "c_mN"?,
+                                 "l_r"?, "set": ["key=value", ...]}: re-run the replayed
+                                 (or given) session; both runs' metrics
+- GET  /api/replay/resim         the latest re-simulation
+
+Errors: 400 for an invalid session id, 404 for no such session, 409 for a request that
+is not possible now (already recording, no replay on, a re-simulation running, the
+session still being recorded), 422 for a bad value or an unreadable session file, 500
+when the recording cannot be written, 503 if the re-simulation process failed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from typing import Any
+
+from fastapi import APIRouter, HTTPException
+from pydantic import BaseModel, ConfigDict, Field
+
+from sessions.catalogue import InvalidSessionIdError, SessionNotFoundError
+from sessions.live import LiveRecording, RecordingStateError
+from sessions.player import ConsolePlayer, PlayerError
+from sessions.recording import RecordingError
+from sessions.resim_worker import ResimWorkerError
+
+
+class RecordingStart(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    label: str = Field("", max_length=200,
+                       description="added to the file name (letters, digits, - and _ kept)")
+
+
+class ReplayStart(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    session: str = Field(description="a session id from GET /api/sessions")
+
+
+class ReplaySpeed(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    speed: float = Field(description="times real time, 0.25 to 8")
+
+
+class ReplaySeek(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    time_s: float = Field(description="session time (s since the session's first record)")
+
+
+class ReplayResim(BaseModel):
+    """Re-run with another strategy and/or parameters; given keys hold for the whole
+    re-run (recorded changes of them are skipped), as `rcm-console resim`."""
+
+    model_config = ConfigDict(extra="forbid")
+    session: str | None = Field(None, description="default: the session being replayed")
+    strategy: str | None = Field(None, description="default: as recorded")
+    beta_mN: float | None = Field(None, description="robot-caused threshold (mN)")
+    c_mN: float | None = Field(None, description="human-caused margin above beta (mN)")
+    l_r: float | None = Field(None, description="learning rate (the paper's units)")
+    set: list[str] = Field(default_factory=list, description="further key=value overrides")
+
+
+def finite(value: Any) -> Any:
+    """A copy with non-finite floats replaced by None (JSON has no NaN)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite(v) for v in value]
+    return value
+
+
+@contextmanager
+def http_errors() -> Iterator[None]:
+    """Map the sessions errors to HTTP statuses (see the module docstring)."""
+    try:
+        yield
+    except InvalidSessionIdError as exc:
+        raise HTTPException(400, str(exc)) from exc
+    except SessionNotFoundError as exc:
+        raise HTTPException(404, str(exc)) from exc
+    except (PlayerError, RecordingStateError) as exc:
+        raise HTTPException(409, str(exc)) from exc
+    except RecordingError as exc:
+        raise HTTPException(500, str(exc)) from exc
+    except ResimWorkerError as exc:
+        raise HTTPException(503, str(exc)) from exc
+    except ValueError as exc:  # SessionError, ResimError and bad values
+        raise HTTPException(422, str(exc)) from exc
+
+
+def make_console_router(recording: LiveRecording, player: ConsolePlayer,
+                        on_replay_start: Callable[[], None] | None = None) -> APIRouter:
+    """The recording and replay routes. on_replay_start: called after a replay starts
+    (the console stops the virtual master then)."""
+    router = APIRouter(prefix="/api", tags=["sessions"])
+
+    def started(state: dict[str, Any]) -> dict[str, Any]:
+        if on_replay_start is not None:
+            on_replay_start()
+        return state
+
+    @router.get("/recording", summary="the recording in progress and the previous one")
+    def get_recording() -> dict[str, Any]:
+        return finite(recording.state())
+
+    @router.post("/recording/start", summary="start recording the live loop now")
+    def start_recording(body: RecordingStart | None = None) -> dict[str, Any]:
+        with http_errors():
+            return finite(recording.start((body or RecordingStart()).label))
+
+    @router.post("/recording/stop", summary="stop recording; the file is closed and indexed")
+    def stop_recording() -> dict[str, Any]:
+        with http_errors():
+            return finite(recording.stop())
+
+    @router.get("/replay", summary="the replay player")
+    def get_replay() -> dict[str, Any]:
+        return finite(player.state())
+
+    @router.post("/replay/start", summary="replay a session in the console, paused at 0")
+    def start_replay(body: ReplayStart) -> dict[str, Any]:
+        with http_errors():
+            return finite(started(player.start(body.session)))
+
+    @router.post("/replay/play", summary="play the replay (from the start at the end)")
+    def play() -> dict[str, Any]:
+        with http_errors():
+            return finite(player.play())
+
+    @router.post("/replay/pause", summary="pause the replay")
+    def pause() -> dict[str, Any]:
+        with http_errors():
+            return finite(player.pause())
+
+    @router.post("/replay/speed", summary="replay speed, 0.25x to 8x")
+    def speed(body: ReplaySpeed) -> dict[str, Any]:
+        with http_errors():
+            return finite(player.set_speed(body.speed))
+
+    @router.post("/replay/seek", summary="jump to a session time (s)")
+    def seek(body: ReplaySeek) -> dict[str, Any]:
+        with http_errors():
+            return finite(player.seek(body.time_s))
+
+    @router.post("/replay/stop", summary="leave the replay: back to the live twin")
+    def stop_replay() -> dict[str, Any]:
+        return finite(player.stop())
+
+    @router.get("/replay/trace", summary="trace columns up to a sample, as the page draws")
+    def trace(until_index: int | None = None) -> dict[str, Any]:
+        with http_errors():
+            return finite(player.trace(until_index))
+
+    @router.post("/replay/resim", summary="re-simulate the replayed (or given) session")
+    def resim(body: ReplayResim) -> dict[str, Any]:
+        changes = {key: value for key in ("beta_mN", "c_mN", "l_r")
+                   if (value := getattr(body, key)) is not None}
+        with http_errors():
+            if body.session is not None and body.session != player.session_id:
+                started(player.start(body.session))
+            return finite(player.resimulate(None, body.strategy, changes, body.set))
+
+    @router.get("/replay/resim", summary="the latest re-simulation")
+    def get_resim() -> dict[str, Any]:
+        return finite(player.resim_state())
+
+    return router

@@ -1,0 +1,375 @@
+"""The console's replay: one recorded session at a time, shown in place of the live twin.
+
+`ConsolePlayer` is the one replay state that the API (`/api/replay...`), the panel, the
+3D scene and the page's traces share, so that each shows what the others changed:
+
+- control (any thread): `start(session_id)` loads a session from the sessions directory
+  and pauses at its start; `play`, `pause`, `set_speed` (0.25x to 8x), `seek`, `stop`.
+- the scene thread calls `frame()` at each update (the sample to pose the twin with,
+  the samples since the last frame for the trail, the recorded parameters in force);
+- the stream calls `current()` for the page's message (the sample, the parameters,
+  the player's state) and the page calls `trace(until_index)` after a change of
+  `generation` (a start, seek, pause or finished re-simulation) to redraw its traces
+  over the last TRACE_WINDOW_S of twin time, as they looked live;
+- `resimulate(...)` re-runs the session's operator inputs with other parameters in a
+  separate process (sessions/resim_worker.py) and keeps the re-run's |tau| beside each
+  recorded sample, for the overlay on the page's force trace.
+
+Times: `position_s` and `duration_s` are session time (s since the first message of
+the file); the traces' axis is the recorded twin time `t_s`, as live.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from controller.params import STRATEGIES, ControllerParams
+from sessions.catalogue import Catalogue
+from sessions.reader import Session, SessionError, load_session
+from sessions.replay import MAX_SPEED, MIN_SPEED, SPEEDS, Replay, ReplayFrame
+from sessions.resim import ResimError, split_overrides
+from sessions.resim_worker import ResimWorker
+
+# The page's traces show this much twin time (web_assets/console.js TRACE_WINDOW_S).
+TRACE_WINDOW_S = 20.0
+# A trace window of a fast loop is thinned to at most this many points.
+MAX_TRACE_POINTS = 4000
+# The panel's and the API's re-simulation inputs: controller keys a user may change.
+RESIM_KEYS = ("beta_mN", "c_mN", "l_r")
+
+
+class PlayerError(RuntimeError):
+    """A replay request that is not possible now (no replay on, a re-simulation already
+    running, a session still being recorded): HTTP 409."""
+
+
+@dataclass(frozen=True)
+class PlayerFrame:
+    """What the scene shows now: the replay frame, the recorded controller parameters
+    in force at its sample, and which replay (session id, generation) it belongs to."""
+
+    session_id: str
+    generation: int
+    frame: ReplayFrame
+    params: dict[str, Any]
+
+
+def params_timeline(session: Session) -> list[dict[str, Any]]:
+    """The controller parameters in force at each recorded sample: the metadata's,
+    changed by the "params" and "strategy" events in recorded order."""
+    params = dict(session.metadata.get("params") or {})
+    timeline: list[dict[str, Any]] = []
+    for kind, index in session.order:
+        if kind == "sample":
+            timeline.append(params)
+            continue
+        event = session.events[index]
+        data = event.get("data") or {}
+        if event.get("kind") == "params":
+            if isinstance(data.get("params"), dict):
+                params = dict(data["params"])
+            else:
+                changes = data.get("changes") if isinstance(data.get("changes"), dict) \
+                    else {k: v for k, v in data.items() if k != "source"}
+                params = {**params, **changes}
+        elif event.get("kind") == "strategy" and "strategy" in data:
+            params = {**params, "strategy": data["strategy"]}
+    return timeline
+
+
+class _Loaded:
+    """A session on the player."""
+
+    def __init__(self, session_id: str, session: Session, replay: Replay) -> None:
+        self.session_id = session_id
+        self.session = session
+        self.replay = replay
+        self.params = params_timeline(session)
+        self.rerun_force_mN: list[float] | None = None
+
+
+class ConsolePlayer:
+    """The console's one replay (thread-safe).
+
+    is_recording(path): True for the file being recorded now (it cannot be replayed yet).
+    worker: the re-simulation process (one is made when not given; `close()` ends it).
+    """
+
+    def __init__(self, sessions_dir: str | Path,
+                 is_recording: Callable[[Path], bool] = lambda path: False,
+                 worker: ResimWorker | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.catalogue = Catalogue(sessions_dir)
+        self.is_recording = is_recording
+        self.worker = worker or ResimWorker()
+        self.clock = clock
+        self._lock = threading.RLock()
+        self._loaded: _Loaded | None = None
+        self.generation = 0
+        self._resim: dict[str, Any] = {"status": "idle"}
+        self._resim_running = threading.Lock()
+
+    # ---- control -------------------------------------------------------------------
+
+    def start(self, session_id: str) -> dict[str, Any]:
+        """Show session `session_id`, paused at its start. Raises InvalidSessionIdError,
+        SessionNotFoundError, SessionError (unreadable) or PlayerError (being recorded)."""
+        path = self.catalogue.path(session_id)
+        if self.is_recording(path):
+            raise PlayerError(f"session {session_id!r} is being recorded; stop the "
+                              "recording first")
+        session = load_session(path)
+        if not session.samples:
+            raise SessionError(f"{path}: the session has no samples to replay")
+        loaded = _Loaded(session_id, session, Replay(session, self.clock))
+        with self._lock:
+            previous = self._loaded
+            self._loaded = loaded
+            self.generation += 1
+            if previous is None or previous.session_id != session_id:
+                if self._resim.get("status") != "running":
+                    self._resim = {"status": "idle"}
+            else:
+                loaded.rerun_force_mN = previous.rerun_force_mN
+        self.worker.warm()  # a re-simulation is likely next; start its process now
+        return self.state()
+
+    def play(self) -> dict[str, Any]:
+        with self._lock:
+            self._require().replay.clock.play()
+            return self.state()
+
+    def pause(self) -> dict[str, Any]:
+        with self._lock:
+            self._require().replay.clock.pause()
+            self.generation += 1  # the page redraws its traces at full resolution
+            return self.state()
+
+    def set_speed(self, speed: float) -> dict[str, Any]:
+        """ValueError outside 0.25..8."""
+        with self._lock:
+            self._require().replay.clock.set_speed(speed)
+            return self.state()
+
+    def seek(self, position_s: float) -> dict[str, Any]:
+        """Jump to a session time (s; clamped to the session). ValueError if not finite."""
+        if isinstance(position_s, bool) or not isinstance(position_s, int | float) \
+                or not math.isfinite(position_s):
+            raise ValueError(f"seek position must be a finite number of seconds, "
+                             f"got {position_s!r}")
+        with self._lock:
+            self._require().replay.seek(float(position_s))
+            self.generation += 1
+            return self.state()
+
+    def stop(self) -> dict[str, Any]:
+        """Leave the replay (back to the live twin); nothing happens if none is on."""
+        with self._lock:
+            if self._loaded is not None:
+                self._loaded = None
+                self.generation += 1
+            return self.state()
+
+    def close(self) -> None:
+        self.stop()
+        self.worker.close()
+
+    def _require(self) -> _Loaded:
+        if self._loaded is None:
+            raise PlayerError("no replay is on; start one with a session id")
+        return self._loaded
+
+    # ---- reading -------------------------------------------------------------------
+
+    @property
+    def active(self) -> bool:
+        return self._loaded is not None
+
+    @property
+    def session_id(self) -> str | None:
+        loaded = self._loaded
+        return None if loaded is None else loaded.session_id
+
+    def state(self) -> dict[str, Any]:
+        """The player: {active, session, position_s, duration_s, index, samples, playing,
+        speed, ended, generation, speeds, recorded {...}, resim {...}}."""
+        with self._lock:
+            loaded = self._loaded
+            base = {"active": loaded is not None, "generation": self.generation,
+                    "speeds": list(SPEEDS), "min_speed": MIN_SPEED, "max_speed": MAX_SPEED,
+                    "resim": self.resim_state()}
+            if loaded is None:
+                return {**base, "session": None, "position_s": None, "duration_s": None,
+                        "index": None, "samples": 0, "playing": False, "speed": None,
+                        "ended": False, "recorded": None}
+            clock = loaded.replay.clock
+            position = clock.position_s
+            meta = loaded.session.metadata
+            return {**base, "session": loaded.session_id, "position_s": position,
+                    "duration_s": clock.duration_s,
+                    "index": loaded.session.index_at(position),
+                    "samples": len(loaded.session.samples), "playing": clock.playing,
+                    "speed": clock.speed, "ended": clock.at_end,
+                    "recorded": {key: meta.get(key) for key in (
+                        "scenario", "strategy", "created", "label", "source", "seed")}
+                    | {"params": meta.get("params")}}
+
+    def view_key(self) -> tuple[Any, ...] | None:
+        """Changes whenever what the replay shows changes (None when none is on)."""
+        with self._lock:
+            loaded = self._loaded
+            if loaded is None:
+                return None
+            clock = loaded.replay.clock
+            return (self.generation, loaded.session.index_at(clock.position_s),
+                    clock.playing, clock.speed, self._resim.get("status"))
+
+    def frame(self) -> PlayerFrame | None:
+        """The next frame for the scene (one caller only: it advances the frame
+        bookkeeping of `sessions.replay.Replay`); None when no replay is on."""
+        with self._lock:
+            loaded = self._loaded
+            if loaded is None:
+                return None
+            frame = loaded.replay.frame()
+            return PlayerFrame(loaded.session_id, self.generation, frame,
+                               loaded.params[frame.index])
+
+    def current(self) -> dict[str, Any] | None:
+        """For the page's stream: {sample, params, rerun_force_mN, replay}; None when no
+        replay is on."""
+        with self._lock:
+            loaded = self._loaded
+            if loaded is None:
+                return None
+            state = self.state()
+            index = state["index"]
+            rerun = loaded.rerun_force_mN
+            return {"sample": loaded.session.samples[index], "params": loaded.params[index],
+                    "rerun_force_mN": None if rerun is None else rerun[index],
+                    "replay": state}
+
+    def trace(self, until_index: int | None = None,
+              window_s: float = TRACE_WINDOW_S) -> dict[str, Any]:
+        """The page's trace columns over the recorded twin time up to sample
+        `until_index` (default: the current one): at most window_s back and not across
+        a recorded reset, thinned to MAX_TRACE_POINTS. Column names as the page's:
+        t, norm, beta, betaC, a, b, c, q1..q5, th1, th2, and rerun (re-run |tau|, or
+        None). PlayerError when no replay is on, ValueError for a bad index."""
+        if not window_s > 0:
+            raise ValueError(f"window_s must be > 0, got {window_s}")
+        with self._lock:
+            loaded = self._require()
+            samples = loaded.session.samples
+            if until_index is None:
+                until_index = loaded.session.index_at(loaded.replay.clock.position_s)
+            if isinstance(until_index, bool) or not isinstance(until_index, int) \
+                    or not 0 <= until_index < len(samples):
+                raise ValueError(f"until_index must be within 0..{len(samples) - 1}, "
+                                 f"got {until_index!r}")
+            end_t = samples[until_index]["t_s"]
+            first = until_index
+            while first > 0 and samples[first - 1]["t_s"] <= samples[first]["t_s"] \
+                    and end_t - samples[first - 1]["t_s"] <= window_s:
+                first -= 1
+            stride = max(1, -(-(until_index - first + 1) // MAX_TRACE_POINTS))
+            # Thin from the end, so that the newest sample is always in.
+            indices = list(range(until_index, first - 1, -stride))[::-1]
+            rerun = loaded.rerun_force_mN
+            columns: dict[str, list[Any]] = {key: [] for key in (
+                "t", "norm", "beta", "betaC", "a", "b", "c", "q1", "q2", "q3", "q4", "q5",
+                "th1", "th2", "rerun")}
+            for i in indices:
+                s, p = samples[i], loaded.params[i]
+                force = s["force_mN"]
+                row = {"t": s["t_s"], "norm": force["norm"], "beta": p.get("beta_mN"),
+                       "betaC": p.get("beta_mN", 0.0) + p.get("c_mN", 0.0),
+                       "a": force["a"], "b": force["b"], "c": force["c"],
+                       **{f"q{k + 1}": s["q_mm"][k] for k in range(5)},
+                       "th1": s["theta_rad"][0], "th2": s["theta_rad"][1],
+                       "rerun": None if rerun is None else rerun[i]}
+                for key, value in row.items():
+                    columns[key].append(value)
+            return {"session": loaded.session_id, "generation": self.generation,
+                    "until_index": until_index, "columns": columns}
+
+    # ---- re-simulation -----------------------------------------------------------
+
+    def resim_state(self) -> dict[str, Any]:
+        """The latest re-simulation: {status: idle | running | done | error, session,
+        strategy, changes, original, rerun (metrics), identical, notes, error}."""
+        with self._lock:
+            return dict(self._resim)
+
+    def resimulate(self, session_id: str | None = None, strategy: str | None = None,
+                   changes: dict[str, float] | None = None,
+                   overrides: list[str] | None = None) -> dict[str, Any]:
+        """Re-run the replayed session (or `session_id`, which then starts replaying)
+        with `strategy` and controller `changes` (beta_mN, c_mN, l_r) and further
+        `key=value` overrides, and keep the re-run's |tau| for the overlay. Blocks until
+        done; returns resim_state(). ResimError for a bad value (nothing is run),
+        PlayerError if no session is given or a re-simulation is running already."""
+        if session_id is not None and session_id != self.session_id:
+            self.start(session_id)
+        with self._lock:
+            loaded = self._require()
+        overrides = self._resim_overrides(loaded.session, strategy, changes or {},
+                                          list(overrides or []))
+        if not self._resim_running.acquire(blocking=False):
+            raise PlayerError("a re-simulation is running; wait for it to finish")
+        try:
+            request = {"session": loaded.session_id, "strategy": strategy,
+                       "changes": {**(changes or {})}, "overrides": overrides}
+            with self._lock:
+                self._resim = {"status": "running", **request}
+            try:
+                result = self.worker.run(str(loaded.session.path), strategy, overrides)
+            except Exception as exc:
+                with self._lock:
+                    self._resim = {"status": "error", **request, "error": str(exc)}
+                raise
+            overlay = result.pop("overlay")
+            with self._lock:
+                if len(overlay["rerun_force_mN"]) == len(loaded.session.samples):
+                    loaded.rerun_force_mN = list(overlay["rerun_force_mN"])
+                self._resim = {"status": "done", **request, **result}
+                if self._loaded is loaded:
+                    self.generation += 1  # the page redraws its traces with the overlay
+            return self.resim_state()
+        finally:
+            self._resim_running.release()
+
+    @staticmethod
+    def _resim_overrides(session: Session, strategy: str | None, changes: dict[str, Any],
+                         overrides: list[str]) -> list[str]:
+        """The `key=value` overrides for sessions.resim, checked here first so that a
+        bad value is refused at once (ResimError) instead of in the worker."""
+        if strategy is not None and strategy not in STRATEGIES:
+            raise ResimError(f"unknown strategy {strategy!r}; choose one of "
+                             f"{', '.join(STRATEGIES)}")
+        unknown = sorted(set(changes) - set(RESIM_KEYS))
+        if unknown:
+            raise ResimError(f"cannot change {', '.join(unknown)} here; use overrides "
+                             "(key=value)")
+        for key, value in changes.items():
+            if isinstance(value, bool) or not isinstance(value, int | float) \
+                    or not math.isfinite(value):
+                raise ResimError(f"{key} must be a finite number, got {value!r}")
+        texts = [f"{key}={float(value)!r}" for key, value in changes.items()] + overrides
+        controller, _ = split_overrides(texts)
+        try:
+            recorded = ControllerParams(**session.metadata["params"])
+            recorded.updated(**controller, **({} if strategy is None
+                                              else {"strategy": strategy}))
+        except (KeyError, TypeError) as exc:
+            raise SessionError(f"{session.path}: the recorded parameters do not build: "
+                               f"{exc}") from exc
+        except ValueError as exc:
+            raise ResimError(str(exc)) from exc
+        return texts
