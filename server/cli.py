@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "server.cli_reproduce",
     "sessions.cli",
     "server.cli_bench",
+    "server.cli_robot",
 )
 
 

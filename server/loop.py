@@ -395,8 +395,10 @@ class ControlLoop:
         goes out, so a recording holds them in step order); a trip ends the preset and
         zeroes the master, as the emergency stop does."""
         for trip in trips:
+            described = trip.to_dict()
             self._emit("safety-trip", {"reason": trip.reason, "detail": trip.detail,
-                                       "what": trip.to_dict()["what"],
+                                       "what": described["what"],
+                                       "values": described["values"],
                                        "source": "supervisor"}, where=(trip.step, trip.t_s))
         if trips:
             if self._preset_run is not None:

@@ -32,7 +32,7 @@ Units: mN, mm, mm/s, s.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -163,6 +163,8 @@ def _is_number(value: Any) -> bool:
 def with_safety_overrides(raw: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     """A copy of a scenario's raw dict with [safety] values set (validated), so that the
     limits in force travel with the scenario (into recordings' metadata)."""
+    if not overrides:
+        return raw
     safety = {**dict(raw.get("safety", {}) or {}), **overrides}
     SafetyLimits.from_mapping(safety)  # raises SafetyConfigError naming the problem
     return {**raw, "safety": safety}
@@ -171,16 +173,19 @@ def with_safety_overrides(raw: dict[str, Any], overrides: dict[str, Any]) -> dic
 @dataclass(frozen=True)
 class Trip:
     """One trip: why (a key of TRIP_REASONS), when (the step whose command it zeroed,
-    and its time) and a line of detail with the values involved."""
+    and its time), a line of detail, and the values involved (e.g. age_periods,
+    force_mN and limit_mN)."""
 
     reason: str
     step: int
     t_s: float
     detail: str
+    values: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return {"reason": self.reason, "step": self.step, "t_s": self.t_s,
-                "detail": self.detail, "what": TRIP_REASONS[self.reason]}
+                "detail": self.detail, "what": TRIP_REASONS[self.reason],
+                "values": dict(self.values)}
 
 
 @dataclass(frozen=True)
@@ -233,42 +238,49 @@ class Supervisor:
         if not self.trips_enabled:
             return []
         new: list[Trip] = []
-        for reason, detail in self._causes(reading, health):
+        for reason, detail, values in self._causes(reading, health):
             if reason not in self.trips:
-                new.append(self._trip(reason, step, t_s, detail))
+                new.append(self._trip(reason, step, t_s, detail, values))
         restarted = self._restarts_seen is not None and health.restarts > self._restarts_seen
         if restarted and "robot-restarted" not in self.trips:
             new.append(self._trip("robot-restarted", step, t_s,
                                   f"robot session {health.robot_session} "
-                                  f"(restart {health.restarts})"))
+                                  f"(restart {health.restarts})",
+                                  {"robot_session": health.robot_session,
+                                   "restarts": health.restarts}))
         self._restarts_seen = health.restarts
         if not self.motion_allowed:
             self.held_steps += 1
         return new
 
     def _causes(self, reading: PlantReading | None,
-                health: PlantHealth) -> list[tuple[str, str]]:
-        """The trip reasons the plant's state calls for now (restarts aside)."""
-        causes: list[tuple[str, str]] = []
+                health: PlantHealth) -> list[tuple[str, str, dict[str, Any]]]:
+        """The trip reasons the plant's state calls for now (restarts aside), each with
+        its detail line and values."""
+        causes: list[tuple[str, str, dict[str, Any]]] = []
         if not health.connected:
-            causes.append(("disconnected", health.detail or "no link to the plant"))
+            causes.append(("disconnected", health.detail or "no link to the plant", {}))
         if reading is None:
             if health.connected:
-                causes.append(("stale-sensor", "no reading yet"))
+                causes.append(("stale-sensor", "no reading yet", {}))
             return causes
-        if reading.age_periods >= self.limits.max_stale_periods:
+        limit = self.limits.max_stale_periods
+        if reading.age_periods >= limit:
             causes.append(("stale-sensor", f"newest reading {reading.age_periods} periods "
-                                           f"old (limit {self.limits.max_stale_periods})"))
+                                           f"old (limit {limit})",
+                           {"age_periods": reading.age_periods, "limit_periods": limit}))
         force = float(np.linalg.norm(reading.tau_abc_mN))
         if force > self.limits.force_limit_mN:
             causes.append(("force-limit", f"|tau| {force:.0f} mN > "
-                                          f"{self.limits.force_limit_mN:g} mN"))
+                                          f"{self.limits.force_limit_mN:g} mN",
+                           {"force_mN": force, "limit_mN": self.limits.force_limit_mN}))
         if reading.robot_fault:
-            causes.append(("robot-fault", "the robot reports a stop of its own"))
+            causes.append(("robot-fault", "the robot reports a stop of its own", {}))
         return causes
 
-    def _trip(self, reason: str, step: int, t_s: float, detail: str) -> Trip:
-        trip = Trip(reason, int(step), float(t_s), detail)
+    def _trip(self, reason: str, step: int, t_s: float, detail: str,
+              values: dict[str, Any] | None = None) -> Trip:
+        trip = Trip(reason, int(step), float(t_s), detail, dict(values or {}))
         self.trips = {**self.trips, reason: trip}
         self.trip_counts = {**self.trip_counts, reason: self.trip_counts[reason] + 1}
         return trip
@@ -279,7 +291,9 @@ class Supervisor:
         when the command is not a finite 5-vector."""
         qdot = np.asarray(qdot_mm_s, dtype=float)
         if qdot.shape != (5,) or not np.isfinite(qdot).all():
-            return self._trip("invalid-command", step, t_s, f"qdot {qdot.tolist()}")
+            return self._trip("invalid-command", step, t_s, f"qdot {qdot.tolist()}",
+                              {"qdot_mm_s": [v if math.isfinite(v) else None
+                                             for v in qdot.ravel().tolist()]})
         clamps: list[str] = []
         details: list[str] = []
         speed = np.abs(qdot)
@@ -343,7 +357,7 @@ class Supervisor:
         if persisting:
             raise ResetRefusedError(
                 "the safety trip cannot be reset while its cause persists: " +
-                "; ".join(f"{reason} ({detail})" for reason, detail in persisting))
+                "; ".join(f"{reason} ({detail})" for reason, detail, _ in persisting))
         cleared = list(self.trips)
         self.trips = {}
         self.resets += 1
@@ -366,3 +380,23 @@ class Supervisor:
             "limits": {**self.limits.to_dict(), "joint_lower_mm": self.lower_mm.tolist(),
                        "joint_upper_mm": self.upper_mm.tolist()},
         }
+
+
+def split_safety_overrides(texts: list[str]) -> tuple[list[str], dict[str, Any]]:
+    """`--set` texts -> (the others, {safety key: value} for the `safety.KEY=VALUE`
+    ones), so that the supervisor's limits can be set on any scenario. Raises
+    SafetyConfigError for a malformed safety override."""
+    from controller.scenario import ScenarioError, parse_override
+
+    others: list[str] = []
+    safety: dict[str, Any] = {}
+    for text in texts:
+        if not text.strip().startswith("safety."):
+            others.append(text)
+            continue
+        try:
+            key, value = parse_override(text)
+        except ScenarioError as exc:
+            raise SafetyConfigError(str(exc)) from exc
+        safety[key.removeprefix("safety.")] = value
+    return others, safety

@@ -184,12 +184,15 @@ class SceneGeometry:
              "rotation": _rotation_from(np.array([0.0, 0.0, 1.0]), axis)},
             {"timestamp": stamp, "parent_frame_id": "base", "child_frame_id": "eye",
              "translation": _vector3(self.eye_centre_mm),
-             "rotation": _quaternion(np.asarray(sample["eye_rotation"]))},
+             "rotation": _quaternion(np.eye(3) if sample["eye_rotation"] is None  # robot
+                                     else np.asarray(sample["eye_rotation"]))},
         ]
 
     def scene(self, sample: dict[str, Any], log_time_ns: int) -> dict[str, Any]:
         stamp = _timestamp(log_time_ns)
         force = sample["force_mN"]
+        # A robot's samples do not know the trocar (None): draw it at rest.
+        trocar = self.trocar_rest_mm if sample["trocar_mm"] is None else sample["trocar_mm"]
         force_xyz = np.array([force["x"], force["y"], force["z"]], dtype=float)
         force_norm = float(np.linalg.norm(force_xyz))
         # Trocar colour: green when relaxed, red at 1 N and above.
@@ -197,7 +200,7 @@ class SceneGeometry:
         arrows = []
         if force_norm > 1e-9:
             arrows.append({
-                "pose": {"position": _vector3(sample["trocar_mm"]),
+                "pose": {"position": _vector3(trocar),
                          "orientation": _rotation_from(np.array([1.0, 0.0, 0.0]),
                                                        force_xyz / force_norm)},
                 "shaft_length": force_norm * FORCE_ARROW_MM_PER_MN * MM_TO_M,
@@ -219,13 +222,13 @@ class SceneGeometry:
                 "points": [_vector3(sample["gimbal_a_mm"]), _vector3(sample["tip_mm"])],
                 "color": _colour(0.75, 0.75, 0.8), "colors": [], "indices": []}]),
             _entity("trocar", stamp, spheres=[
-                _sphere(sample["trocar_mm"], 1.0, _colour(level, 1.0 - 0.7 * level, 0.2, 0.8))]),
+                _sphere(trocar, 1.0, _colour(level, 1.0 - 0.7 * level, 0.2, 0.8))]),
             _entity("rcm_point", stamp, spheres=[
                 _sphere(sample["rcm_point_mm"], 0.6, _colour(0.2, 0.4, 1.0))]),
             _entity("pivot", stamp, spheres=[] if pivot is None else [
                 _sphere(pivot, 0.5, _colour(1.0, 0.6, 0.1))]),
             _entity("force", stamp, arrows=arrows, texts=[{
-                "pose": {"position": _vector3(np.add(sample["trocar_mm"], (0.0, 0.0, 2.0))),
+                "pose": {"position": _vector3(np.add(trocar, (0.0, 0.0, 2.0))),
                          "orientation": _IDENTITY},
                 "billboard": True, "font_size": 14.0, "scale_invariant": True,
                 "color": _colour(1.0, 1.0, 1.0),

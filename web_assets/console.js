@@ -164,10 +164,15 @@
     force.className = `chip chip-force level-${level}`;
     $("chip-rate").textContent = `loop ${s.loop.rate_hz.toFixed(0)} Hz`;
     $("chip-time").textContent = `t ${s.t_s.toFixed(1)} s`;
-    $("chip-estop").hidden = !s.estop;
+    // The e-stop and the safety supervisor's trips share the alarm chip and the reset.
+    const tripped = s.safety ? s.safety.tripped : [];
+    const alarms = [s.estop ? "E-STOP LATCHED" : "",
+      tripped.length ? `SAFETY TRIP: ${tripped.join(", ")}` : ""].filter(Boolean);
+    $("chip-estop").hidden = !alarms.length;
+    $("chip-estop").textContent = alarms.join(" · ");
     $("chip-paused").hidden = !s.paused;
-    document.body.classList.toggle("estopped", s.estop);
-    $("estop-reset").disabled = !s.estop;
+    document.body.classList.toggle("estopped", alarms.length > 0);
+    $("estop-reset").disabled = !alarms.length;
     const m = s.master_command;
     const preset = s.preset ? ` · preset ${s.preset}` : "";
     $("master-readout").textContent = s.replay ? "replay: keyboard master off" :

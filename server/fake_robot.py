@@ -1,0 +1,405 @@
+"""A fake robot: the digital twin served behind the robot protocol, with fault injection.
+
+`FakeRobot` is what a robot driver does, on the twin: it listens on a UDP port (or
+accepts one TCP client), steps the twin every period with the newest valid command,
+and streams STATE packets and heartbeats to the console (docs/robot-protocol.md).
+Like a driver it keeps a watchdog: without a fresh enabled command (one received within
+`command_timeout_periods`) it holds the joints still and says so in its flags, and it
+stops streaming to a console it has not heard from for `peer_timeout_s`.
+
+Faults (`Faults`, set any time from any thread, or scheduled with `FaultEvent`s relative
+to the first enabled command, "motion start") act on what the robot sends:
+loss (drop each STATE with a probability), delay (hold each STATE back), garbage
+(replace a STATE by random bytes), nan_force, spike_mN (added to the force's a axis),
+silent (send nothing, ignore everything: a pulled cable; over TCP the client is
+dropped), robot_fault (the FAULT flag: a stop of the robot's own); and an eye rotation
+of the twin behind it.
+
+Use `tick()` for exact step-by-step tests, or `run()` / `start()` for real time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import random
+import socket
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from controller.scenario import Scenario
+from controller.simulation import Simulation
+from server import robot_protocol as rp
+from server.plant import TwinPlant
+
+FAULT_KINDS = ("loss", "delay", "garbage", "nan-force", "spike", "silent", "robot-fault",
+               "eye-rotation")
+
+
+@dataclass
+class Faults:
+    """What the fake robot does wrong now (see the module docstring). Units: s, mN."""
+
+    loss: float = 0.0
+    delay_s: float = 0.0
+    garbage: float = 0.0
+    nan_force: bool = False
+    spike_mN: float = 0.0
+    silent: bool = False
+    robot_fault: bool = False
+
+    def clear(self) -> None:
+        for name, value in vars(Faults()).items():
+            setattr(self, name, value)
+
+
+@dataclass(frozen=True)
+class FaultEvent:
+    """One scheduled fault: kind (FAULT_KINDS) with value, from start_s after motion
+    start, for duration_s (None: for good). Values: loss/garbage a probability in
+    [0, 1]; delay s; spike mN; eye-rotation rad (about the base y axis, ramped over
+    duration_s, 0.5 s if none); the others take none."""
+
+    kind: str
+    value: float = 1.0
+    start_s: float = 0.0
+    duration_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in FAULT_KINDS:
+            raise ValueError(f"unknown fault {self.kind!r}; choose one of "
+                             f"{', '.join(FAULT_KINDS)}")
+        if not np.isfinite(self.value) or not np.isfinite(self.start_s) or self.start_s < 0:
+            raise ValueError("a fault's value and start must be finite, start >= 0")
+        if self.duration_s is not None and not self.duration_s > 0:
+            raise ValueError(f"a fault's duration must be > 0 s, got {self.duration_s}")
+        if self.kind in ("loss", "garbage") and not 0 <= self.value <= 1:
+            raise ValueError(f"{self.kind} is a probability in [0, 1], got {self.value}")
+        if self.kind == "delay" and self.value < 0:
+            raise ValueError(f"delay must be >= 0 s, got {self.value}")
+
+
+def parse_fault(text: str) -> FaultEvent:
+    """'KIND[=VALUE][@START_S][+DURATION_S]', e.g. 'spike=2000@1+0.2', 'silent@2',
+    'loss=1@1.5'. ValueError naming the problem."""
+    spec, duration = text, None
+    if "+" in spec:
+        spec, duration_text = spec.rsplit("+", 1)
+        duration = _number(duration_text, text)
+    start = 0.0
+    if "@" in spec:
+        spec, start_text = spec.rsplit("@", 1)
+        start = _number(start_text, text)
+    kind, _, value_text = spec.partition("=")
+    value = _number(value_text, text) if value_text else 1.0
+    return FaultEvent(kind.strip(), value, start, duration)
+
+
+def _number(text: str, whole: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        raise ValueError(f"fault {whole!r}: {text!r} is not a number "
+                         f"(KIND[=VALUE][@START_S][+DURATION_S])") from None
+
+
+class FakeRobot:
+    """The twin of `scenario` behind the protocol on HOST:PORT (port 0: a free one, see
+    `port`). period_s: the robot's control period. Scripted eye rotations of the
+    scenario are left out (inject them as faults); the sensor noise is the scenario's.
+    """
+
+    def __init__(self, scenario: Scenario, port: int = 0, *, host: str = "127.0.0.1",
+                 transport: str = "udp", period_s: float = 0.01,
+                 schedule: tuple[FaultEvent, ...] = (), command_timeout_periods: int = 3,
+                 peer_timeout_s: float = 0.5, seed: int = 0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        if transport not in ("udp", "tcp"):
+            raise ValueError(f"transport must be udp or tcp, got {transport!r}")
+        if not 0.001 <= period_s <= 1.0:
+            raise ValueError(f"period must be in [0.001, 1] s, got {period_s}")
+        self.transport = transport
+        self.period_s = float(period_s)
+        self.sim = Simulation.from_scenario(replace(scenario, step_s=self.period_s,
+                                                    events=()))
+        self.twin = TwinPlant(self.sim)
+        self.faults = Faults()
+        self.schedule = tuple(schedule)
+        self.command_timeout_periods = command_timeout_periods
+        self.peer_timeout_s = peer_timeout_s
+        self.clock = clock
+        self.random = random.Random(seed)
+        self.session = random.SystemRandom().getrandbits(32)
+        self._sequence = 0
+        self._start_s = clock()
+        self._motion_start_s: float | None = None
+        self._applied: set[int] = set()
+        self._ended: set[int] = set()
+        self._console = rp.SequenceTracker()
+        self._command: rp.Command | None = None
+        self._command_age_ticks = 0
+        self._peer: tuple | None = None
+        self._peer_heard_s = -float("inf")
+        self._last_heartbeat_s = -float("inf")
+        self._delayed: deque[tuple[float, bytes]] = deque()
+        self._at_limit = np.zeros(5, dtype=bool)
+        self.ticks = 0
+        self.rejected = dict.fromkeys(rp.REJECT_REASONS, 0)
+        self.states_sent = 0
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        if transport == "udp":
+            self.sock = socket.socket(family, socket.SOCK_DGRAM)
+        else:
+            self.sock = socket.socket(family, socket.SOCK_STREAM)
+            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            self.sock.bind((host, port))
+        except OSError:
+            self.sock.close()
+            raise
+        if transport == "tcp":
+            self.sock.listen(1)
+        self.sock.setblocking(False)
+        self.host = host
+        self.port = int(self.sock.getsockname()[1])
+        self._client: socket.socket | None = None
+        self._frames = rp.FrameReader()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    @property
+    def url(self) -> str:
+        return f"{self.transport}://{self.host}:{self.port}"
+
+    @property
+    def moving(self) -> bool:
+        """The newest command is fresh and enabled (the joints follow it)."""
+        return self._command is not None and self._command.enabled and \
+            self._command_age_ticks <= self.command_timeout_periods
+
+    # ---- one robot period --------------------------------------------------------------
+
+    def tick(self) -> None:
+        """Take in what arrived, step the twin one period with the newest command, send
+        this period's STATE (and a heartbeat when due)."""
+        now = self.clock()
+        self._apply_schedule(now)
+        self._receive(now)
+        self._command_age_ticks += 1
+        moving = self.moving
+        if moving and self._motion_start_s is None:
+            self._motion_start_s = now
+        reading = self.twin.read()
+        force = np.array(reading.tau_abc_mN, dtype=float)
+        if self.faults.spike_mN:
+            force[0] += self.faults.spike_mN
+        if self.faults.nan_force:
+            force[:] = np.nan
+        flags = rp.at_limit_flags(self._at_limit)
+        flags |= rp.STATE_ENABLED if moving else rp.STATE_WATCHDOG
+        if self.faults.robot_fault:
+            flags |= rp.STATE_FAULT
+        state = rp.State(self.session, self._next_sequence(), self._time_us(now),
+                         0 if self._command is None else self._command.sequence, flags,
+                         tuple(float(v) for v in reading.q_mm),
+                         tuple(float(v) for v in force))
+        self._send_state(rp.encode(state), now)
+        if now - self._last_heartbeat_s >= 0.1:
+            self._send(rp.encode(rp.Heartbeat(self.session, self._next_sequence(),
+                                              self._time_us(now),
+                                              round(self.period_s * 1e6))))
+            self._last_heartbeat_s = now
+        self._flush_delayed(now)
+        hold = not moving or self.faults.robot_fault
+        qdot = np.zeros(5) if hold else np.array(self._command.qdot_mm_s)  # type: ignore[union-attr]
+        self._at_limit = self.twin.command(qdot)
+        self.ticks += 1
+
+    def _apply_schedule(self, now: float) -> None:
+        if self._motion_start_s is None:
+            return
+        elapsed = now - self._motion_start_s
+        for i, event in enumerate(self.schedule):
+            if i not in self._applied and elapsed >= event.start_s:
+                self._applied.add(i)
+                self.inject(event.kind, event.value, event.duration_s)
+            if event.duration_s is not None and i not in self._ended and \
+                    elapsed >= event.start_s + event.duration_s:
+                self._ended.add(i)
+                self.clear(event.kind)
+
+    def inject(self, kind: str, value: float = 1.0, duration_s: float | None = None) -> None:
+        """Start one fault now (see FaultEvent for kinds and values)."""
+        FaultEvent(kind, value, 0.0, duration_s)  # validates
+        faults = self.faults
+        if kind == "loss":
+            faults.loss = value
+        elif kind == "delay":
+            faults.delay_s = value
+        elif kind == "garbage":
+            faults.garbage = value
+        elif kind == "nan-force":
+            faults.nan_force = True
+        elif kind == "spike":
+            faults.spike_mN = value
+        elif kind == "silent":
+            faults.silent = True
+            self._drop_client()
+        elif kind == "robot-fault":
+            faults.robot_fault = True
+        elif kind == "eye-rotation":
+            self.sim.rotate_eye(value, (0.0, 1.0, 0.0), duration_s or 0.5)
+
+    def clear(self, kind: str) -> None:
+        """End one fault (an eye rotation stays where it went)."""
+        default = Faults()
+        attribute = {"loss": "loss", "delay": "delay_s", "garbage": "garbage",
+                     "nan-force": "nan_force", "spike": "spike_mN", "silent": "silent",
+                     "robot-fault": "robot_fault"}.get(kind)
+        if attribute is not None:
+            setattr(self.faults, attribute, getattr(default, attribute))
+
+    # ---- I/O ---------------------------------------------------------------------------
+
+    def _receive(self, now: float) -> None:
+        if self.transport == "tcp":
+            self._accept()
+        for data, peer in self._incoming():
+            if self.faults.silent:
+                continue
+            try:
+                packet = rp.decode(data)
+                if isinstance(packet, rp.State):
+                    raise rp.PacketError("malformed", "a console does not send states")
+            except rp.PacketError as exc:
+                self.rejected[exc.reason] += 1
+                continue
+            if not self._console.accept(packet.session, packet.sequence):
+                self.rejected["out-of-order"] += 1
+                continue
+            self._peer, self._peer_heard_s = peer, now
+            if isinstance(packet, rp.Command):
+                self._command = packet
+                self._command_age_ticks = 0
+
+    def _incoming(self) -> list[tuple[bytes, tuple | None]]:
+        packets: list[tuple[bytes, tuple | None]] = []
+        if self.transport == "udp":
+            while True:
+                try:
+                    data, peer = self.sock.recvfrom(rp.MAX_PACKET_SIZE + 64)
+                except (BlockingIOError, OSError):
+                    return packets
+                packets.append((data, peer))
+        if self._client is None:
+            return packets
+        while True:
+            try:
+                data = self._client.recv(65536)
+            except BlockingIOError:
+                return packets
+            except OSError:
+                self._drop_client()
+                return packets
+            if not data:
+                self._drop_client()
+                return packets
+            try:
+                packets.extend((p, None) for p in self._frames.feed(data))
+            except rp.PacketError:
+                self.rejected["malformed"] += 1
+                self._drop_client()
+                return packets
+
+    def _accept(self) -> None:
+        try:
+            client, _ = self.sock.accept()
+        except (BlockingIOError, OSError):
+            return
+        if self.faults.silent:
+            client.close()
+            return
+        self._drop_client()  # a new console replaces the old one
+        client.setblocking(False)
+        client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._client, self._frames = client, rp.FrameReader()
+        self._console = rp.SequenceTracker()
+
+    def _drop_client(self) -> None:
+        if self._client is not None:
+            with contextlib.suppress(OSError):
+                self._client.close()
+        self._client = None
+        self._command = None
+
+    def _send_state(self, data: bytes, now: float) -> None:
+        faults = self.faults
+        if faults.loss and self.random.random() < faults.loss:
+            return
+        if faults.garbage and self.random.random() < faults.garbage:
+            data = self.random.randbytes(len(data))
+        if faults.delay_s > 0:
+            self._delayed.append((now + faults.delay_s, data))
+            return
+        self._send(data)
+        self.states_sent += 1
+
+    def _flush_delayed(self, now: float) -> None:
+        while self._delayed and self._delayed[0][0] <= now:
+            self._send(self._delayed.popleft()[1])
+            self.states_sent += 1
+
+    def _send(self, data: bytes) -> None:
+        if self.faults.silent:
+            return
+        if self.transport == "udp":
+            if self._peer is None or self.clock() - self._peer_heard_s > self.peer_timeout_s:
+                return
+            with contextlib.suppress(OSError):
+                self.sock.sendto(data, self._peer)
+        elif self._client is not None:
+            try:
+                self._client.sendall(rp.frame(data))
+            except (BlockingIOError, OSError):
+                self._drop_client()
+
+    def _next_sequence(self) -> int:
+        self._sequence = (self._sequence + 1) & 0xFFFFFFFF
+        return self._sequence
+
+    def _time_us(self, now: float) -> int:
+        return max(0, round((now - self._start_s) * 1e6))
+
+    # ---- real time ---------------------------------------------------------------------
+
+    def run(self, stop: threading.Event | None = None) -> None:
+        """Tick every period (absolute deadlines) until `stop` is set."""
+        stop = self._stop if stop is None else stop
+        deadline = time.monotonic()
+        while not stop.is_set():
+            self.tick()
+            deadline += self.period_s
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                stop.wait(delay)
+            else:  # late: skip the deadlines already missed rather than burst
+                deadline = time.monotonic()
+
+    def start(self) -> None:
+        """Run on a thread of its own (stop with `close()`)."""
+        self._stop.clear()
+        self._thread = threading.Thread(target=self.run, name="fake-robot", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """Stop the thread (if any) and close the sockets: the robot is gone."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(2.0)
+            self._thread = None
+        self._drop_client()
+        self.sock.close()
