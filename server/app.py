@@ -68,6 +68,7 @@ from controller.params import STRATEGIES
 from controller.scenario import Scenario, build_scenario
 from controller.simulation import Simulation
 from server.loop import CommandRejectedError, ControlLoop, Preset, command_dict, paper_presets
+from server.plant import Plant
 from server.scene import ConsoleScene, hold_still_for_replay
 from server.stream import SampleBuffer, StreamHub, cancel_task
 from sessions.api import make_router as make_sessions_router
@@ -154,18 +155,22 @@ class Console:
     sessions_dir: where recordings go and replays come from (default:
     `sessions.catalogue.default_sessions_dir()`, i.e. $RCM_SESSIONS_DIR or
     ~/.local/share/rcm-console/sessions); created at the first recording.
+    plant: drive this plant (a robot, server/network_plant.py) instead of the twin; the
+    scenario then gives the robot model, the parameters and the safety limits.
     """
 
     def __init__(self, scenario: Scenario, period_s: float = 0.01,
                  presets: dict[str, Preset] | None = None, scene_rate_hz: float = 30.0,
                  stream_rate_hz: float = 50.0,
-                 sessions_dir: str | Path | None = None) -> None:
+                 sessions_dir: str | Path | None = None,
+                 plant: Plant | None = None) -> None:
         if not 0.001 <= period_s <= 1.0:
             raise ValueError(f"loop period must be in [0.001, 1] s, got {period_s}")
         self.scenario = scenario
         self.simulation = Simulation.from_scenario(live_scenario(scenario, period_s))
         self.loop = ControlLoop(self.simulation,
-                                paper_presets(scenario) if presets is None else presets)
+                                paper_presets(scenario) if presets is None else presets,
+                                plant=plant)
         self.sessions_dir = Path(sessions_dir).expanduser() if sessions_dir is not None \
             else default_sessions_dir()
         self.recording = LiveRecording(self.loop, self.sessions_dir)

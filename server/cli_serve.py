@@ -1,6 +1,7 @@
 """`rcm-console serve` (also plain `rcm-console`): the live console in one process.
 
-Starts the control loop on the twin, the viser scene on an internal port and FastAPI
+Starts the control loop on the twin (or, with `--robot udp://HOST:P`, on a robot over
+the network: server/network_plant.py), the viser scene on an internal port and FastAPI
 under uvicorn on HOST:PORT, prints the one URL to open and runs until Ctrl-C.
 """
 
@@ -11,6 +12,7 @@ import errno
 import signal
 import socket
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from controller.params import STRATEGIES
@@ -41,6 +43,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        metavar="KEY=VALUE", help="override a scenario value, e.g. beta_mN=50")
     serve.add_argument("--scene-rate", type=float, default=30.0, metavar="HZ",
                        help="3D scene update rate (default 30 Hz)")
+    serve.add_argument("--robot", default=None, metavar="udp://HOST:P|tcp://HOST:P",
+                       help="drive a robot over the network (docs/robot-protocol.md, e.g. "
+                            "rcm-console fake-robot) instead of the twin; motion waits for "
+                            "the robot and an operator reset")
+    serve.add_argument("--force-limit", type=float, default=None, metavar="MN",
+                       help="the safety supervisor's hard limit on |tau| in mN (default: "
+                            "the scenario's safety.force_limit_mN, else 1500); other "
+                            "limits with --set safety.KEY=VALUE")
     serve.add_argument("--sessions-dir", type=Path, default=None, metavar="DIR",
                        help="where recordings go and replays come from (default: "
                             "$RCM_SESSIONS_DIR, else ~/.local/share/rcm-console/sessions)")
@@ -75,13 +85,28 @@ def _serve(args: argparse.Namespace) -> int:
         return fail(f"--period must be in [0.001, 1] s, got {args.period}")
     if not 1.0 <= args.scene_rate <= 120.0:
         return fail(f"--scene-rate must be in [1, 120] Hz, got {args.scene_rate}")
-    overrides = list(args.overrides)
+    from server.safety import SafetyConfigError, split_safety_overrides, with_safety_overrides
+    try:
+        overrides, safety = split_safety_overrides(list(args.overrides))
+    except SafetyConfigError as exc:
+        return fail(str(exc))
+    if args.force_limit is not None:
+        safety["force_limit_mN"] = args.force_limit
     if args.strategy:
         overrides.append(f"controller.strategy={args.strategy}")
     try:
         scenario = load_scenario(args.scenario, overrides)
-    except ScenarioError as exc:
+        # The limits travel in the scenario, so recordings hold the ones in force.
+        scenario = replace(scenario, raw=with_safety_overrides(scenario.raw, safety))
+    except (ScenarioError, SafetyConfigError) as exc:
         return fail(str(exc))
+    plant = None
+    if args.robot is not None:
+        from server.network_plant import NetworkPlant
+        try:
+            plant = NetworkPlant.for_scenario(args.robot, args.period, scenario)
+        except ValueError as exc:
+            return fail(str(exc))
     try:
         sock = bind_listening_socket(args.host, args.port)
     except OSError as exc:
@@ -100,12 +125,15 @@ def _serve(args: argparse.Namespace) -> int:
     # turn SIGTERM, like Ctrl-C, into an exception so that everything is stopped below.
     signal.signal(signal.SIGTERM, _raise_stop)
     console = Console(scenario, period_s=args.period, scene_rate_hz=args.scene_rate,
-                      sessions_dir=args.sessions_dir)
+                      sessions_dir=args.sessions_dir, plant=plant)
     console.start()
     try:
         port = sock.getsockname()[1]
         print(f"rcm-console: {scenario.name}, loop period {args.period * 1000:g} ms; "
               f"open {console_url(args.host, port)}  (Ctrl-C stops)", flush=True)
+        if plant is not None:
+            print(f"rcm-console: driving the robot at {plant.address}; motion stays held "
+                  f"until it answers and an operator resets", flush=True)
         config = uvicorn.Config(create_app(console), log_level="warning",
                                 timeout_graceful_shutdown=3, ws_max_size=16 * 1024 * 1024)
         uvicorn.Server(config).run(sockets=[sock])

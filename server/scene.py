@@ -295,7 +295,8 @@ class ConsoleScene:
             self._trail.clear()
         self._last_step = sample.step
         for s in samples:
-            self._trail.append(axis_point_nearest(s.gimbal_a_mm, s.tool_axis, s.trocar_mm))
+            self._trail.append(axis_point_nearest(s.gimbal_a_mm, s.tool_axis,
+                                                  self._trocar_of(s.trocar_mm)))
         params = self.loop.status.params
         self._draw(sample, params.beta_mN, params.c_mN)
 
@@ -314,15 +315,21 @@ class ConsoleScene:
             self._last_step = d["step"]
             self._trail.append(axis_point_nearest(np.asarray(d["gimbal_a_mm"], dtype=float),
                                                   np.asarray(d["tool_axis"], dtype=float),
-                                                  np.asarray(d["trocar_mm"], dtype=float)))
+                                                  self._trocar_of(d["trocar_mm"])))
         params = shown.params
         self._draw(sample_from_dict(frame.sample), float(params.get("beta_mN", 0.0)),
                    float(params.get("c_mN", 0.0)))
         self.displayed_replay = (shown.session_id, frame.index)
 
+    def _trocar_of(self, trocar_mm: Any) -> np.ndarray:
+        """A sample's trocar (mm), or the eye's rest trocar for a robot's sample (None:
+        only the twin knows where the trocar is)."""
+        return np.asarray(self.eye.trocar_mm if trocar_mm is None else trocar_mm,
+                          dtype=float)
+
     def _draw(self, sample: Sample, beta_mN: float, c_mN: float) -> None:
         cfg = self.robot.urdf_configuration(sample.q_mm)[self._urdf_joint_order]
-        trocar = sample.trocar_mm
+        trocar = self._trocar_of(sample.trocar_mm)
         centre = self.eye.centre_mm
         at_trocar = axis_point_nearest(sample.gimbal_a_mm, sample.tool_axis, trocar)
         force = np.asarray(sample.tau_xyz_mN, dtype=float)
@@ -336,7 +343,8 @@ class ConsoleScene:
 
         with self.server.atomic():
             self.urdf.update_cfg(cfg)
-            self.eye_frame.wxyz = vtf.SO3.from_matrix(sample.eye_rotation).wxyz
+            self.eye_frame.wxyz = vtf.SO3.from_matrix(
+                np.eye(3) if sample.eye_rotation is None else sample.eye_rotation).wxyz
             self.cannula.position = tuple(trocar)
             self.cannula.wxyz = rotation_z_to(trocar - centre)
             self.trocar_centre.position = tuple(trocar)
@@ -700,7 +708,7 @@ class ConsoleScene:
             elif handle.value == value:
                 continue
             handle.value = value
-        self.estop_reset_button.disabled = not status.estop
+        self.estop_reset_button.disabled = not status.estop and not status.tripped
         self.pause_button.label = "Resume" if status.paused else "Pause"
         if self.notice_md.visible and time.monotonic() > self._notice_until:
             self.notice_md.visible = False
@@ -734,6 +742,9 @@ class ConsoleScene:
         lines = []
         if status.estop:
             lines.append("**EMERGENCY STOP LATCHED**: zero joint velocity, no learning")
+        if status.tripped:
+            lines.append(f"**SAFETY TRIP: {', '.join(status.tripped)}**: motion held until "
+                         "Reset")
         if status.paused:
             lines.append("**Paused**")
         preset = f" · preset **{status.preset}**" if status.preset else ""
