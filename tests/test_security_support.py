@@ -1,0 +1,169 @@
+"""Shared helpers for the access-control, hardening and load tests (no tests here): a
+console with an operator token served in this process, and a headless viser client
+that speaks viser's websocket protocol through the console's /viser proxy."""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import msgspec
+import uvicorn
+import viser
+import websockets.sync.client as ws_client
+import zstandard
+from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
+
+from controller.scenario import load_scenario
+from server.app import Console, create_app
+from server.auth import OperatorAccess, OperatorToken
+from server.cli_serve import bind_listening_socket
+
+TOKEN = "test-operator-token-7f3a"
+BEARER = {"Authorization": f"Bearer {TOKEN}"}
+
+
+class Served:
+    """A started Console behind uvicorn on a free 127.0.0.1 port."""
+
+    def __init__(self, console: Console, url: str) -> None:
+        self.console = console
+        self.url = url
+        self.ws_url = url.replace("http://", "ws://")
+        self.http = httpx.Client(base_url=url, timeout=30, trust_env=False)
+
+
+@contextlib.contextmanager
+def served_console(sessions_dir: Path, token: str | None = TOKEN,
+                   period_s: float = 0.01) -> Iterator[Served]:
+    access = OperatorAccess(None if token is None else OperatorToken(token))
+    console = Console(load_scenario("phantom-master-slave"), period_s=period_s,
+                      sessions_dir=sessions_dir, access=access)
+    console.start()
+    sock = bind_listening_socket("127.0.0.1", 0)
+    uv = uvicorn.Server(uvicorn.Config(create_app(console), log_level="warning"))
+    thread = threading.Thread(target=uv.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 20
+        while not uv.started and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert uv.started, "uvicorn did not start"
+        served = Served(console, f"http://127.0.0.1:{sock.getsockname()[1]}")
+        yield served
+        served.http.close()
+    finally:
+        uv.should_exit = True
+        thread.join(10)
+        console.stop()
+        sock.close()
+
+
+def wait_for(condition: Callable[[], Any], timeout_s: float = 15.0, what: str = "") -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what or 'a condition'}")
+
+
+def encode(message: Message) -> bytes:
+    """A client-to-server viser message as viser's client sends it (plain msgpack)."""
+    return msgspec.msgpack.encode(message.as_serializable_dict())
+
+
+def decode_frame(frame: bytes) -> list[dict[str, Any]]:
+    """The messages of one server-to-client viser frame: two little-endian uint64 sizes,
+    the zstd-compressed msgpack, then raw binary buffers (viser/infra/_infra.py)."""
+    size = int.from_bytes(frame[0:8], "little")
+    compressed = int.from_bytes(frame[8:16], "little")
+    inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + compressed],
+                                                    max_output_size=size)
+    return list(msgspec.msgpack.decode(inner)["messages"])
+
+
+CAMERA = ViewerCameraMessage(
+    wxyz=(1.0, 0.0, 0.0, 0.0), position=(30.0, -40.0, 20.0), fov=1.0, near=0.5,
+    far=5000.0, image_height=600, image_width=800, look_at=(0.0, 0.0, 0.0),
+    up_direction=(0.0, 0.0, 1.0))
+
+
+class ViserTestClient:
+    """A browser's viser connection without the browser: it sends its camera (viser
+    counts a client, and takes its GUI input, only after that) and collects every
+    message the server sends it on a background thread."""
+
+    def __init__(self, ws_url: str) -> None:
+        self.socket = ws_client.connect(
+            f"{ws_url}/viser", subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            open_timeout=10, max_size=None, proxy=None)
+        self.messages: list[dict[str, Any]] = []
+        self.frames = 0
+        self.closed: BaseException | None = None
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+        self.send(CAMERA)
+
+    def _read(self) -> None:
+        try:
+            while True:
+                frame = self.socket.recv()
+                assert isinstance(frame, bytes)
+                decoded = decode_frame(frame)
+                with self._lock:
+                    self.messages.extend(decoded)
+                    self.frames += 1
+        except Exception as exc:  # the connection ended: keep why, for the test
+            self.closed = exc
+
+    def send(self, message: Message) -> None:
+        self.socket.send(encode(message))
+
+    def send_raw(self, data: bytes | str) -> None:
+        self.socket.send(data)
+
+    def set_value(self, handle: Any, value: Any) -> None:
+        """What the browser sends when its user changes (or clicks) this input."""
+        self.send(GuiUpdateMessage(handle._impl.uuid, {"value": value}))
+
+    def received(self, predicate: Callable[[dict[str, Any]], bool]) -> list[dict[str, Any]]:
+        with self._lock:
+            return [m for m in self.messages if predicate(m)]
+
+    def disabled_updates(self, uuid: str) -> list[bool]:
+        """The `disabled` states this client was sent for one GUI element, in order."""
+        return [m["updates"]["disabled"] for m in self.received(
+            lambda m: m.get("type") == "GuiUpdateMessage" and m.get("uuid") == uuid
+            and "disabled" in m.get("updates", {}))]
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self.socket.close()
+        self._thread.join(5)
+
+
+def panel_widgets(console: Console, known: set[int]) -> Any:
+    """The access widgets (server side) of the viser client that connected after the
+    clients in `known` (client ids)."""
+    access = console.scene.panel_access  # type: ignore[union-attr]
+
+    def new_client() -> Any:
+        with access._lock:
+            fresh = [cid for cid in access._clients if cid not in known]
+            return access._clients[max(fresh)] if fresh else None
+
+    return wait_for(new_client, 15, "the viser client's access widgets")
+
+
+def known_clients(console: Console) -> set[int]:
+    access = console.scene.panel_access  # type: ignore[union-attr]
+    with access._lock:
+        return set(access._clients)
