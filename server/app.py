@@ -45,29 +45,49 @@ from collections.abc import AsyncIterator, Sequence
 from concurrent.futures import Future
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import viser
 import websockets
 import websockets.asyncio.client
 from fastapi import (
     APIRouter,
+    Depends,
     FastAPI,
     HTTPException,
     Request,
     WebSocket,
     WebSocketDisconnect,
 )
-from fastapi.responses import FileResponse, RedirectResponse, Response
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from starlette.concurrency import run_in_threadpool
 
-from controller.params import STRATEGIES
+from controller.params import AIRS_VARIANTS, STRATEGIES
 from controller.scenario import Scenario, build_scenario
 from controller.simulation import Simulation
-from server.loop import CommandRejectedError, ControlLoop, Preset, command_dict, paper_presets
+from server.auth import (
+    OPEN_ACCESS,
+    OperatorAccess,
+    document_operator_security,
+    operator_router,
+    require_operator_for_changes,
+    stream_message_refusal,
+    viser_message_refusal,
+)
+from server.loop import (
+    MASTER_MAX_INSERTION_MM_S,
+    MASTER_MAX_THETA_RAD_S,
+    CommandRejectedError,
+    ControlLoop,
+    Preset,
+    command_dict,
+    paper_presets,
+)
 from server.plant import Plant
 from server.scene import ConsoleScene, hold_still_for_replay
 from server.stream import SampleBuffer, StreamHub, cancel_task
@@ -163,10 +183,11 @@ class Console:
                  presets: dict[str, Preset] | None = None, scene_rate_hz: float = 30.0,
                  stream_rate_hz: float = 50.0,
                  sessions_dir: str | Path | None = None,
-                 plant: Plant | None = None) -> None:
+                 access: OperatorAccess = OPEN_ACCESS, plant: Plant | None = None) -> None:
         if not 0.001 <= period_s <= 1.0:
             raise ValueError(f"loop period must be in [0.001, 1] s, got {period_s}")
         self.scenario = scenario
+        self.access = access
         self.simulation = Simulation.from_scenario(live_scenario(scenario, period_s))
         self.loop = ControlLoop(self.simulation,
                                 paper_presets(scenario) if presets is None else presets,
@@ -232,7 +253,8 @@ class Console:
             self.viser_server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
         self.scene = ConsoleScene(self.viser_server, self.loop, self.simulation.robot,
                                   self.simulation.scenario.plant.eye, self.scene_rate_hz,
-                                  recording=self.recording, player=self.player)
+                                  recording=self.recording, player=self.player,
+                                  access=self.access)
         self.loop.start()
         self.scene.start()
 
@@ -254,45 +276,87 @@ class Console:
 
 # ---- request bodies ---------------------------------------------------------------
 
-class ParamsUpdate(BaseModel):
-    """A partial change of controller parameters (units in the names)."""
+# Every body forbids unknown keys and non-finite numbers and states each value's unit and
+# range in the OpenAPI schema; a body outside them gets 422 and changes nothing. The
+# ranges are wide bounds of sense: the twin's own checks (controller/params.py, the
+# loop) still apply within them.
+BODY_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    model_config = ConfigDict(extra="forbid")
-    strategy: str | None = Field(None, description=f"one of {', '.join(STRATEGIES)}")
-    beta_mN: float | None = Field(None, description="robot-caused threshold (mN)")
-    c_mN: float | None = Field(None, description="human-caused margin above beta (mN)")
-    l_r: float | None = Field(None, description="learning rate (the paper's units)")
-    airs_C: float | None = Field(None, description="AIRS deceleration (1 = 100 %)")
+
+class ParamsUpdate(BaseModel):
+    """A partial change of controller parameters (units in the names); keys left out or
+    null keep their value."""
+
+    model_config = BODY_CONFIG
+    strategy: Literal[STRATEGIES] | None = Field(  # type: ignore[valid-type]
+        None, description="fixed (kappa = 0), adaptive (the paper's), airs (Eq. 26-27)")
+    beta_mN: float | None = Field(None, ge=0.0, le=10_000.0,
+                                  description="robot-caused threshold on |tau| (mN)")
+    c_mN: float | None = Field(None, ge=0.0, le=10_000.0,
+                               description="human-caused margin above beta (mN)")
+    l_r: float | None = Field(None, ge=0.0, le=100.0,
+                              description="learning rate (the paper's units, dimensionless)")
+    airs_C: float | None = Field(None, ge=0.0, le=10.0,
+                                 description="AIRS deceleration proportion (1 = 100 %)")
     thetadot_max_rad_s: float | None = Field(
-        None, description="human-caused module's maximum rate per axis (rad/s)")
-    rcm_depth_mm: float | None = Field(None, description="RCM in use below gimbal A (mm)")
-    airs_variant: str | None = Field(None, description="'stall' or 'literal'")
-    lr_unit_mm_per_mN_rad2: float | None = Field(None, description="one unit of l_r")
-    rotation_deadband_rad_s: float | None = None
-    max_kappa_step_mm_per_rad: float | None = None
+        None, ge=0.0, le=1.0,
+        description="human-caused module's maximum rate per axis (rad/s)")
+    rcm_depth_mm: float | None = Field(
+        None, gt=0.0, lt=100.0,
+        description="RCM in use, this far below gimbal A on the tool axis (mm)")
+    airs_variant: Literal[AIRS_VARIANTS] | None = Field(  # type: ignore[valid-type]
+        None, description="stall (motion into force stops) or literal (Eq. 27 as printed)")
+    lr_unit_mm_per_mN_rad2: float | None = Field(
+        None, ge=0.0, le=1.0, description="the twin's value of one unit of l_r "
+                                          "(mm / (mN rad^2))")
+    rotation_deadband_rad_s: float | None = Field(
+        None, ge=0.0, le=0.1,
+        description="|thetadot_hat| above this counts as a rotation command (rad/s)")
+    max_kappa_step_mm_per_rad: float | None = Field(
+        None, ge=0.0, le=1000.0,
+        description="bound on the change of |kappa| per step (mm/rad); 0 = no bound")
 
 
 class MasterCommandBody(BaseModel):
-    """The virtual master's command, held until changed (rad/s, rad/s, mm/s)."""
+    """The virtual master's command, held until changed; keys left out are 0."""
 
-    model_config = ConfigDict(extra="forbid")
-    theta1_rad_s: float = 0.0
-    theta2_rad_s: float = 0.0
-    insertion_mm_s: float = 0.0
+    model_config = BODY_CONFIG
+    theta1_rad_s: float = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
+                                description="rotation rate about the RCM, theta1 (rad/s)")
+    theta2_rad_s: float = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
+                                description="rotation rate about the RCM, theta2 (rad/s)")
+    insertion_mm_s: float = Field(0.0, ge=-MASTER_MAX_INSERTION_MM_S,
+                                  le=MASTER_MAX_INSERTION_MM_S,
+                                  description="insertion speed along the tool (mm/s), "
+                                              "positive inwards")
 
 
 class PresetBody(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    name: str = Field(description="a preset name from GET /api/master")
+    model_config = BODY_CONFIG
+    name: str = Field(min_length=1, max_length=64,
+                      description="a preset name from GET /api/master")
+
+
+AxisComponent = Annotated[float, Field(ge=-1000.0, le=1000.0)]
 
 
 class EyeRotationBody(BaseModel):
-    """Turn the eye about its centre, from now (base frame)."""
+    """Turn the eye about its centre, from now (base frame, z up)."""
 
-    model_config = ConfigDict(extra="forbid")
-    angle_rad: float = Field(description="rotation angle (rad), within +-pi/2")
-    axis: tuple[float, float, float] = Field((0.0, 1.0, 0.0), description="rotation axis")
-    duration_s: float = Field(0.5, description="ramp duration (s), >= 0")
+    model_config = BODY_CONFIG
+    angle_rad: float = Field(ge=-math.pi / 2, le=math.pi / 2,
+                             description="rotation angle (rad), within +-pi/2")
+    axis: tuple[AxisComponent, AxisComponent, AxisComponent] = Field(
+        (0.0, 1.0, 0.0), description="rotation axis through the eye centre (base frame; "
+                                     "any non-zero length, components within +-1000)")
+    duration_s: float = Field(0.5, ge=0.0, le=60.0,
+                              description="ramp duration (s), 0 for a step")
+
+    @model_validator(mode="after")
+    def _axis_not_zero(self) -> EyeRotationBody:
+        if math.hypot(*self.axis) < 1e-6:
+            raise ValueError("axis must be a non-zero vector")
+        return self
 
 
 # ---- the app ----------------------------------------------------------------------
@@ -335,7 +399,8 @@ def api_router(console: Console) -> APIRouter:
         return {"scenario": console.scenario.name,
                 "description": console.scenario.description,
                 "period_s": loop.period_s, "strategies": list(STRATEGIES),
-                "presets": {name: p.description for name, p in loop.presets.items()}}
+                "presets": {name: p.description for name, p in loop.presets.items()},
+                "operator_token_required": console.access.required}
 
     @router.get("/state", summary="the latest sample, estop, params and loop stats")
     def state() -> Response:
@@ -358,7 +423,7 @@ def api_router(console: Console) -> APIRouter:
 
     @router.put("/params", summary="change some controller parameters (422 on bad input)")
     async def put_params(body: ParamsUpdate) -> dict[str, Any]:
-        changes = body.model_dump(exclude_unset=True)
+        changes = body.model_dump(exclude_none=True)
         return await applied(loop.set_params(changes, source="api"))
 
     @router.get("/master", summary="the held master command, the preset playing, presets")
@@ -434,10 +499,17 @@ def _log_unexpected(exc: BaseException | None, what: str) -> None:
 
 
 async def _until_disconnect(websocket: WebSocket) -> None:
+    """Read (and drop) what a stream client sends until it goes; a message that is too
+    large closes this client's socket (server/auth.py `stream_message_refusal`)."""
     with contextlib.suppress(WebSocketDisconnect):
         while True:
             message = await websocket.receive()
             if message["type"] == "websocket.disconnect":
+                return
+            refusal = stream_message_refusal(message)
+            if refusal is not None:
+                log.warning("stream client refused: %s", refusal.reason)
+                await websocket.close(code=refusal.code, reason=refusal.reason)
                 return
 
 
@@ -489,15 +561,21 @@ async def _proxy_viser_socket(websocket: WebSocket, port: int) -> None:
             else:
                 await websocket.send_text(message)
 
+    refused = []
+
     async def upstream_pump() -> None:
+        # Each browser message is checked before viser sees it (server/auth.py): a
+        # malformed or oversized one ends this browser's connection only.
         while True:
             message = await websocket.receive()
             if message["type"] == "websocket.disconnect":
                 return
-            if message.get("bytes") is not None:
-                await upstream.send(message["bytes"])
-            elif message.get("text") is not None:
-                await upstream.send(message["text"])
+            refusal = viser_message_refusal(message)
+            if refusal is not None:
+                log.warning("3D scene client refused: %s", refusal.reason)
+                refused.append(refusal)
+                return
+            await upstream.send(message["bytes"])
 
     tasks = [asyncio.create_task(downstream()), asyncio.create_task(upstream_pump())]
     await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
@@ -505,8 +583,11 @@ async def _proxy_viser_socket(websocket: WebSocket, port: int) -> None:
         _log_unexpected(await cancel_task(task), "viser proxy")
     await upstream.close()
     code = upstream.close_code if upstream.close_code not in (None, 1005, 1006) else 1000
+    reason = upstream.close_reason or ""
+    if refused:
+        code, reason = refused[0].code, refused[0].reason
     with contextlib.suppress(Exception):
-        await websocket.close(code=code, reason=upstream.close_reason or "")
+        await websocket.close(code=code, reason=reason)
 
 
 def create_app(console: Console, extra_routers: Sequence[APIRouter] = ()) -> FastAPI:
@@ -527,9 +608,22 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = ()) -> Fas
         description="Operator console and digital twin for online RCM adjustment "
                     "(Xia et al.). Units: mm, mN, rad, s; frames: base (z up) unless "
                     "'abc' (force sensor).",
-        version="0.1.0", lifespan=lifespan)
+        version="0.1.0", lifespan=lifespan,
+        # One gate for every route, including routers mounted below and later: with an
+        # operator token, a change without it gets 401 (server/auth.py).
+        dependencies=[Depends(require_operator_for_changes)])
     app.state.console = console
+    app.state.operator_access = console.access
+    document_operator_security(app)
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # The 422 detail echoes the input, which may hold NaN or Infinity (Python's JSON
+        # parser takes them): the answer must still be valid JSON, not a 500.
+        return JSONResponse(status_code=422,
+                            content={"detail": json_safe(jsonable_encoder(exc.errors()))})
     app.include_router(api_router(console))
+    app.include_router(operator_router())
     app.include_router(make_sessions_router(console.sessions_dir,
                                             active_paths=console.recording.active_paths))
     app.include_router(make_console_router(console.recording, console.player,

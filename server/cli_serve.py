@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import os
 import signal
 import socket
 import sys
@@ -31,7 +32,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     serve.add_argument("--scenario", default="phantom-master-slave",
                        help="built-in name or path to a .toml file "
                             "(default: phantom-master-slave)")
-    serve.add_argument("--host", default="127.0.0.1", help="address to listen on")
+    serve.add_argument("--host", default="127.0.0.1",
+                       help="address to listen on (default 127.0.0.1, this machine only; "
+                            "any other address needs an operator token)")
+    serve.add_argument("--token", default=None, metavar="TOKEN",
+                       help="operator token: with one, every change (parameters, master, "
+                            "reset, recording, ...) needs it, as 'Authorization: Bearer "
+                            "TOKEN' or entered in the panel; viewing and the emergency stop "
+                            "stay open. Prefer the RCM_CONSOLE_TOKEN environment variable "
+                            "(a command line is visible to other users of the machine)")
     serve.add_argument("--port", type=int, default=8000,
                        help="port to listen on (default 8000; 0 picks a free one)")
     serve.add_argument("--period", type=float, default=DEFAULT_PERIOD_S, metavar="SECONDS",
@@ -107,6 +116,15 @@ def _serve(args: argparse.Namespace) -> int:
             plant = NetworkPlant.for_scenario(args.robot, args.period, scenario)
         except ValueError as exc:
             return fail(str(exc))
+    from server.auth import TOKEN_ENV, TokenError, is_loopback_host, token_from_options
+    try:
+        token = token_from_options(args.token, os.environ)
+    except TokenError as exc:
+        return fail(str(exc))
+    if token is None and not is_loopback_host(args.host):
+        return fail(f"refusing to listen on {args.host} without an operator token: anyone "
+                    f"who can reach it could move the robot; set {TOKEN_ENV} (or pass "
+                    f"--token), or listen on 127.0.0.1")
     try:
         sock = bind_listening_socket(args.host, args.port)
     except OSError as exc:
@@ -119,18 +137,23 @@ def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from server.app import Console, create_app
+    from server.auth import OperatorAccess
 
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     # uvicorn shuts down gracefully on SIGINT/SIGTERM and then re-raises the signal;
     # turn SIGTERM, like Ctrl-C, into an exception so that everything is stopped below.
     signal.signal(signal.SIGTERM, _raise_stop)
     console = Console(scenario, period_s=args.period, scene_rate_hz=args.scene_rate,
-                      sessions_dir=args.sessions_dir, plant=plant)
+                      sessions_dir=args.sessions_dir, access=OperatorAccess(token),
+                      plant=plant)
     console.start()
     try:
         port = sock.getsockname()[1]
         print(f"rcm-console: {scenario.name}, loop period {args.period * 1000:g} ms; "
               f"open {console_url(args.host, port)}  (Ctrl-C stops)", flush=True)
+        if token is not None:
+            print("rcm-console: changes need the operator token; viewing and the "
+                  "emergency stop are open to everyone", flush=True)
         if plant is not None:
             print(f"rcm-console: driving the robot at {plant.address}; motion stays held "
                   f"until it answers and an operator resets", flush=True)

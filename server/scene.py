@@ -49,6 +49,7 @@ from controller.kinematics import HpsmKinematics
 from controller.params import STRATEGIES
 from controller.simulation import Sample
 from controller.twin.eye import EyeParams
+from server.auth import OPEN_ACCESS, OperatorAccess, PanelAccess
 from server.loop import MASTER_MAX_INSERTION_MM_S, ControlLoop, LoopStatus, command_dict
 from server.stream import SampleBuffer
 from sessions.live import LiveRecording
@@ -201,7 +202,8 @@ class ConsoleScene:
     def __init__(self, server: viser.ViserServer, loop: ControlLoop, robot: HpsmKinematics,
                  eye: EyeParams, rate_hz: float = 30.0,
                  recording: LiveRecording | None = None,
-                 player: ConsolePlayer | None = None) -> None:
+                 player: ConsolePlayer | None = None,
+                 access: OperatorAccess = OPEN_ACCESS) -> None:
         if not 1.0 <= rate_hz <= 120.0:
             raise ValueError(f"scene rate must be in [1, 120] Hz, got {rate_hz}")
         self.server = server
@@ -237,6 +239,10 @@ class ConsoleScene:
         self._thread: threading.Thread | None = None
         self._build_scene()
         self._build_panel()
+        # With an operator token, every control but the e-stop is locked for viewers
+        # until they enter the token in the panel (server/auth.py).
+        self.panel_access = PanelAccess(server, access, open_controls=[self.estop_button],
+                                        place_after=self.estop_reset_button)
 
     # ---- scene -----------------------------------------------------------------------
 
