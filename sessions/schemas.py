@@ -73,6 +73,13 @@ def _vector(n: int, description: str) -> dict[str, Any]:
             "description": description}
 
 
+def _or_null(schema: dict[str, Any]) -> dict[str, Any]:
+    """A value only the twin knows: null in a robot's samples (controller/runtime.py
+    RobotSample)."""
+    return {"anyOf": [schema, {"type": "null"}],
+            "description": schema["description"] + " (null for a robot: twin only)"}
+
+
 def _object(properties: dict[str, Any], description: str) -> dict[str, Any]:
     return {"type": "object", "description": description, "properties": properties,
             "required": list(properties)}
@@ -92,21 +99,24 @@ SAMPLE_SCHEMA: dict[str, Any] = {
             "y": _number("base frame y, mN"), "z": _number("base frame z, mN"),
             "norm": _number("|tau|, mN"),
         }, "measured trocar force tau_abc, tau_xyz and |tau|"),
-        "true_force_mN": _vector(3, "noise-free force of the trocar on the tool, mN"),
+        "true_force_mN": _or_null(_vector(3, "noise-free force of the trocar on the tool, "
+                                          "mN")),
         "theta_rad": _vector(2, "RCM angles theta1, theta2, rad"),
         "theta_rate_rad_s": _vector(2, "commanded angle rates after the strategy, rad/s"),
         "rcm_point_mm": _vector(3, "RCM point in use, mm"),
         "pivot_mm": {"anyOf": [_vector(3, "effective pivot, mm"), {"type": "null"}],
                      "description": "effective pivot of the commanded motion, mm "
                                     "(null when the axis does not rotate)"},
-        "trocar_mm": _vector(3, "true trocar centre, mm"),
+        "trocar_mm": _or_null(_vector(3, "true trocar centre, mm")),
         "tip_mm": _vector(3, "tool tip, mm"),
         "gimbal_a_mm": _vector(3, "lower gimbal A, mm"),
         "tool_axis": _vector(3, "unit tool axis (pointing into the eye)"),
-        "rcm_error_mm": _number("lateral distance from the tool axis to the trocar, mm"),
-        "eye_rotation": {"type": "array", "minItems": 3, "maxItems": 3,
-                         "items": _vector(3, "row"),
-                         "description": "eye orientation, 3x3 rotation matrix (rows)"},
+        "rcm_error_mm": _or_null(_number("lateral distance from the tool axis to the "
+                                         "trocar, mm")),
+        "eye_rotation": _or_null({"type": "array", "minItems": 3, "maxItems": 3,
+                                  "items": _vector(3, "row"),
+                                  "description": "eye orientation, 3x3 rotation matrix "
+                                                 "(rows)"}),
         "master": _object({
             "theta1_rad_s": _number("commanded theta1 rate, rad/s"),
             "theta2_rad_s": _number("commanded theta2 rate, rad/s"),
