@@ -625,7 +625,8 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = ()) -> Fas
     app.include_router(api_router(console))
     app.include_router(operator_router())
     app.include_router(make_sessions_router(console.sessions_dir,
-                                            active_paths=console.recording.active_paths))
+                                            active_paths=console.recording.active_paths,
+                                            worker=console.player.worker))
     app.include_router(make_console_router(console.recording, console.player,
                                            on_replay_start=console.hold_still_for_replay))
     for router in extra_routers:

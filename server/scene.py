@@ -636,7 +636,7 @@ class ConsoleScene:
                 f"**REPLAY** of **{state['session']}**  \n{position:.2f} / {duration:.2f} s"
                 f" · {speed_label(state['speed'])} · "
                 f"{'playing' if state['playing'] else 'paused'}")
-            slider_max = max(duration, 0.01)
+            slider_max = max(math.ceil(duration * 100.0) / 100.0, 0.01)  # its label: 2 digits
             if self.replay_time.max != slider_max:
                 self.replay_time.max = slider_max
             if time.monotonic() - self._timeline_touched_at > OPERATOR_HOLD_S:

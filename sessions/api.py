@@ -16,43 +16,52 @@
 Errors: 400 for an id that is not a plain session name (ids cannot leave the
 directory) or a bad re-simulation request, 404 for no such session, 409 for deleting a
 session being recorded, 422 for a file that is not a readable session (the detail says
-why, for example that it needs `rcm-console sessions recover`). Starting and stopping a
-recording belongs to the console's loop: it names the file with
-`sessions.catalogue.new_session_path(sessions_dir, label)` and drives a
-`sessions.recording.Recorder`.
+why, for example that it needs `rcm-console sessions recover`), 503 if the
+re-simulation process failed. Recording and replaying in the live console are
+sessions/console_api.py's routes.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 
+from controller.params import STRATEGIES
 from sessions.catalogue import (
     Catalogue,
     InvalidSessionIdError,
     SessionNotFoundError,
 )
 from sessions.reader import SessionError
+from sessions.resim_worker import ResimWorker, ResimWorkerError, resim_summary
 
 
 class ResimRequest(BaseModel):
     """A re-simulation: another strategy and/or `key=value` overrides (as the CLI)."""
 
-    strategy: str | None = None
-    set: list[str] = Field(default_factory=list)
+    model_config = ConfigDict(extra="forbid")
+    strategy: Literal[STRATEGIES] | None = Field(  # type: ignore[valid-type]
+        None, description="fixed, adaptive or airs; default: as recorded")
+    set: list[Annotated[str, Field(max_length=200)]] = Field(
+        default_factory=list, max_length=32,
+        description="key=value overrides, as `rcm-console resim --set` (beta_mN=50, ...)")
 
 
 def make_router(sessions_dir: Path,
-                active_paths: Callable[[], Iterable[Path]] | None = None) -> APIRouter:
+                active_paths: Callable[[], Iterable[Path]] | None = None,
+                worker: ResimWorker | None = None) -> APIRouter:
     """Routes over the sessions in `sessions_dir` (which need not exist yet).
 
     active_paths: returns the files being recorded right now; they are listed with
     status "recording" and cannot be deleted.
+    worker: where re-simulations run; the live console passes its worker process, so
+    that a re-simulation never holds the GIL against its control loop (default: in the
+    request's thread).
     """
     catalogue = Catalogue(sessions_dir)
     router = APIRouter()
@@ -106,15 +115,18 @@ def make_router(sessions_dir: Path,
 
     @router.post("/api/sessions/{session_id}/resim")
     def resim(session_id: str, request: ResimRequest) -> dict[str, Any]:
-        from sessions.resim import ResimError, metrics, resimulate
+        from sessions.resim import ResimError
 
         path = path_of(session_id)
         try:
-            result = resimulate(path, request.strategy, request.set)
+            if worker is None:
+                return resim_summary(str(path), request.strategy, request.set)
+            return worker.run(str(path), request.strategy, request.set)
         except ResimError as exc:
             raise HTTPException(status_code=400, detail=str(exc)) from exc
         except SessionError as exc:
             raise HTTPException(status_code=422, detail=str(exc)) from exc
-        return {**metrics(result), "overlay": result.force_overlay()}
+        except ResimWorkerError as exc:
+            raise HTTPException(status_code=503, detail=str(exc)) from exc
 
     return router

@@ -30,50 +30,67 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, ConfigDict, Field
 
+from controller.params import STRATEGIES
 from sessions.catalogue import InvalidSessionIdError, SessionNotFoundError
 from sessions.live import LiveRecording, RecordingStateError
 from sessions.player import ConsolePlayer, PlayerError
 from sessions.recording import RecordingError
+from sessions.replay import MAX_SPEED, MIN_SPEED
 from sessions.resim_worker import ResimWorkerError
+
+# Bodies refuse unknown keys and non-finite numbers, and state each value's range in the
+# OpenAPI schema (wide bounds of sense; the player's and the twin's checks still apply).
+BODY_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
+SESSION_ID = Field(max_length=200, description="a session id from GET /api/sessions")
+Override = Annotated[str, Field(max_length=200)]
 
 
 class RecordingStart(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = BODY_CONFIG
     label: str = Field("", max_length=200,
                        description="added to the file name (letters, digits, - and _ kept)")
 
 
 class ReplayStart(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    session: str = Field(description="a session id from GET /api/sessions")
+    model_config = BODY_CONFIG
+    session: str = SESSION_ID
 
 
 class ReplaySpeed(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    speed: float = Field(description="times real time, 0.25 to 8")
+    model_config = BODY_CONFIG
+    speed: float = Field(ge=MIN_SPEED, le=MAX_SPEED,
+                         description=f"times real time, {MIN_SPEED:g} to {MAX_SPEED:g}")
 
 
 class ReplaySeek(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    time_s: float = Field(description="session time (s since the session's first record)")
+    model_config = BODY_CONFIG
+    time_s: float = Field(ge=-1e7, le=1e7, description="session time (s since the "
+                          "session's first record); clamped to the session")
 
 
 class ReplayResim(BaseModel):
     """Re-run with another strategy and/or parameters; given keys hold for the whole
     re-run (recorded changes of them are skipped), as `rcm-console resim`."""
 
-    model_config = ConfigDict(extra="forbid")
-    session: str | None = Field(None, description="default: the session being replayed")
-    strategy: str | None = Field(None, description="default: as recorded")
-    beta_mN: float | None = Field(None, description="robot-caused threshold (mN)")
-    c_mN: float | None = Field(None, description="human-caused margin above beta (mN)")
-    l_r: float | None = Field(None, description="learning rate (the paper's units)")
-    set: list[str] = Field(default_factory=list, description="further key=value overrides")
+    model_config = BODY_CONFIG
+    session: str | None = Field(None, max_length=200,
+                                description="a session id; default: the one replayed")
+    strategy: Literal[STRATEGIES] | None = Field(  # type: ignore[valid-type]
+        None, description="fixed, adaptive or airs; default: as recorded")
+    beta_mN: float | None = Field(None, ge=0.0, le=10_000.0,
+                                  description="robot-caused threshold on |tau| (mN)")
+    c_mN: float | None = Field(None, ge=0.0, le=10_000.0,
+                               description="human-caused margin above beta (mN)")
+    l_r: float | None = Field(None, ge=0.0, le=100.0,
+                              description="learning rate (the paper's units)")
+    set: list[Override] = Field(default_factory=list, max_length=32,
+                                description="further key=value overrides, as "
+                                            "`rcm-console resim --set`")
 
 
 def finite(value: Any) -> Any:

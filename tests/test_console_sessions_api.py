@@ -155,6 +155,10 @@ def test_resimulating_a_console_session(server: Server, recorded: dict[str, Any]
     server.ok("/api/replay/start", {"session": recorded["id"]})
     same = server.ok("/api/replay/resim", {})
     assert same["status"] == "done" and same["identical"] is True, same
+    # The catalogue's own route runs in the console's re-simulation process too.
+    catalogue = server.ok(f"/api/sessions/{recorded['id']}/resim", {})
+    assert catalogue["identical"] is True
+    assert len(catalogue["overlay"]["rerun_force_mN"]) == same["original"]["steps"]
     other = server.ok("/api/replay/resim", {"beta_mN": 20.0})
     assert other["status"] == "done" and other["identical"] is False
     assert other["changes"] == {"beta_mN": 20.0}
