@@ -6,15 +6,20 @@ event-listener methods). The loop's thread is never kept waiting on a file:
 
 - start: the file is named and created here (`new_session_path`); then, on the loop
   thread between two steps, one request copies the twin's state (`copy_state`, about
-  0.1 ms) and plugs in a `_Tap`, which from that step on keeps every sample and event
-  with the wall-clock time it arrived. Back on the caller's thread the snapshot is
-  encoded, the `Recorder` opens the file and writes its metadata, and the tap hands it
-  what it kept (with the original times) and forwards everything after that.
+  0.1 ms) and the parameters in force, and plugs in a `_Tap`, which from that step on
+  keeps every sample and event with the wall-clock time it arrived. Back on the
+  caller's thread the snapshot is encoded, the `Recorder` opens the file and writes its
+  metadata, and the tap hands it what it kept (with the original times) and forwards
+  everything after that.
 - stop: one request on the loop thread unplugs the tap; the recorder is then closed (its
   queue written, summary and index added) on the caller's thread.
 
 The file of the recording in progress is in `active_paths()`, so the catalogue lists it
 as "recording" (it has no index until it is closed) and refuses to delete it.
+
+A loop that drives a robot (no twin: `loop.sim` is None) is recorded the same way,
+without a twin snapshot: its metadata names the plant, and a re-simulation of it starts
+the twin from the scenario's initial state (sessions/resim.py says so in its notes).
 """
 
 from __future__ import annotations
@@ -41,7 +46,9 @@ LOOP_TIMEOUT_S = 3.0
 class ControlLoopLike(Protocol):
     """What a live recording needs of the control loop (server/loop.py ControlLoop)."""
 
-    sim: Any
+    sim: Any  # the twin (controller.simulation.Simulation), or None on a robot plant
+    scenario: Any
+    status: Any  # .params: the controller parameters in force
     running: bool
 
     def submit(self, change: Any) -> Any: ...
@@ -236,25 +243,27 @@ class LiveRecording:
     def _begin(self, path: Path, label: str) -> _Active:
         tap = _Tap()
         loop = self.loop
-        if getattr(loop, "sim", None) is None:
-            # A session holds the twin's scenario, seed and state, so that it can be
-            # re-simulated; a robot plant has none of them.
-            raise RecordingError("recording needs the digital twin as the loop's plant; "
-                                 "this console drives another plant")
 
-        def plug_in() -> tuple[TwinState, Any]:
+        def plug_in() -> tuple[TwinState | None, Any]:
             # On the loop thread, between two steps: the state the first recorded step
             # starts from, and the tap, in the same request so that no step falls between.
-            state = copy_state(loop.sim)
+            sim = loop.sim
+            state = None if sim is None else copy_state(sim)
+            params = loop.status.params if sim is None else sim.params
             loop.add_sink(tap)
             loop.add_event_listener(tap.event)
-            return state, loop.sim.params
+            return state, params
 
         twin_state, params = self._on_loop(plug_in)
-        sim = loop.sim
         try:
-            metadata = session_metadata(sim.scenario, params, sim.seed, source="console",
-                                        label=label, initial_state=encode_state(twin_state))
+            if loop.sim is not None:
+                metadata = session_metadata(
+                    loop.sim.scenario, params, loop.sim.seed, source="console", label=label,
+                    initial_state=encode_state(twin_state) if twin_state else None)
+            else:
+                plant = getattr(getattr(loop, "plant", None), "kind", "robot")
+                metadata = session_metadata(loop.scenario, params, loop.scenario.seed,
+                                            source="console", label=label, plant=plant)
             recorder = Recorder(path, metadata)
         except BaseException:
             self._on_loop(lambda: self._unplug(tap))

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from controller.scenario import load_scenario
 from controller.simulation import Simulation
+from controller.step import OperatorCommand
 from server.loop import ControlLoop, paper_presets
 from sessions.live import LiveRecording, RecordingStateError, _Tap
 from sessions.reader import load_session
@@ -105,12 +107,47 @@ def test_the_tap_hands_over_what_came_before_the_recorder_in_order() -> None:
     assert tap.skipped_events == 1
 
 
-def test_a_loop_without_the_twin_is_refused_and_no_file_is_left(tmp_path: Path) -> None:
-    class RobotLoop:  # a loop on a robot plant: no twin to snapshot
+def test_a_loop_on_a_robot_is_recorded_without_a_twin_snapshot(tmp_path: Path) -> None:
+    scenario = load_scenario("phantom-master-slave")
+    source = Simulation.from_scenario(scenario)  # stands in for the robot's readings
+
+    class RobotLoop:
+        """What LiveRecording uses of a ControlLoop on a robot plant: no twin."""
+
         sim = None
         running = False
 
-    recording = LiveRecording(RobotLoop(), tmp_path)  # type: ignore[arg-type]
-    with pytest.raises(RecordingError, match="digital twin"):
-        recording.start("robot")
-    assert list(tmp_path.iterdir()) == [] and not recording.recording
+        def __init__(self) -> None:
+            self.scenario = scenario
+            self.status = type("Status", (), {"params": scenario.controller})()
+            self.plant = type("Plant", (), {"kind": "udp"})()
+            self.sinks: list = []
+            self.listeners: list = []
+
+        def submit(self, change: object) -> None:
+            raise AssertionError("a loop without its thread runs changes directly")
+
+        def add_sink(self, sink: object) -> None:
+            self.sinks.append(sink)
+
+        def remove_sink(self, sink: object) -> None:
+            self.sinks.remove(sink)
+
+        def add_event_listener(self, listener: object) -> None:
+            self.listeners.append(listener)
+
+        def remove_event_listener(self, listener: object) -> None:
+            self.listeners.remove(listener)
+
+    loop = RobotLoop()
+    recording = LiveRecording(loop, tmp_path)  # type: ignore[arg-type]
+    state = recording.start("robot")
+    samples = [source.step(OperatorCommand(np.array([0.02, 0.0]), 0.0)) for _ in range(12)]
+    for sample in samples:
+        for sink in loop.sinks:
+            sink.sample(sample)
+    recording.stop()
+    assert loop.sinks == [] and loop.listeners == []
+    session = load_session(tmp_path / state["file"])
+    assert session.metadata["plant"] == "udp" and "initial_state" not in session.metadata
+    assert session.samples == [s.to_dict() for s in samples]
