@@ -185,6 +185,13 @@ class ConsolePlayer:
             raise PlayerError("no replay is on; start one with a session id")
         return self._loaded
 
+    def _settle(self, loaded: _Loaded) -> None:
+        """A replay that played to the end pauses there (Play then starts it over)."""
+        clock = loaded.replay.clock
+        if clock.playing and clock.at_end:
+            clock.pause()
+            self.generation += 1
+
     # ---- reading -------------------------------------------------------------------
 
     @property
@@ -208,6 +215,7 @@ class ConsolePlayer:
                 return {**base, "session": None, "position_s": None, "duration_s": None,
                         "index": None, "samples": 0, "playing": False, "speed": None,
                         "ended": False, "recorded": None}
+            self._settle(loaded)
             clock = loaded.replay.clock
             position = clock.position_s
             meta = loaded.session.metadata
@@ -226,6 +234,7 @@ class ConsolePlayer:
             loaded = self._loaded
             if loaded is None:
                 return None
+            self._settle(loaded)
             clock = loaded.replay.clock
             return (self.generation, loaded.session.index_at(clock.position_s),
                     clock.playing, clock.speed, self._resim.get("status"))
@@ -237,6 +246,7 @@ class ConsolePlayer:
             loaded = self._loaded
             if loaded is None:
                 return None
+            self._settle(loaded)
             frame = loaded.replay.frame()
             return PlayerFrame(loaded.session_id, self.generation, frame,
                                loaded.params[frame.index])

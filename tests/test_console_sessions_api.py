@@ -271,3 +271,16 @@ def test_replay_requests_that_cannot_be_served(server: Server) -> None:
     assert server.http.get("/api/replay/trace").status_code == 409
     assert server.post("/api/replay/resim", {}).status_code == 409
     assert server.post("/api/replay/stop").status_code == 200  # nothing on: no error
+
+
+def test_a_replay_pauses_at_its_end_and_plays_again_from_the_start(
+        server: Server, recorded: dict[str, Any]) -> None:
+    state = server.ok("/api/replay/start", {"session": recorded["id"]})
+    server.ok("/api/replay/speed", {"speed": 8})
+    server.ok("/api/replay/seek", {"time_s": state["duration_s"] - 0.5})
+    server.ok("/api/replay/play")
+    ended = wait_for(lambda: (s := server.get("/api/replay"))["ended"] and s)
+    assert not ended["playing"] and ended["position_s"] == ended["duration_s"]
+    assert ended["index"] == ended["samples"] - 1
+    again = server.ok("/api/replay/play")
+    assert again["playing"] and again["position_s"] < 1.0 and not again["ended"]
