@@ -9,7 +9,7 @@ stops streaming to a console it has not heard from for `peer_timeout_s`.
 
 Faults (`Faults`, set any time from any thread, or scheduled with `FaultEvent`s relative
 to the first enabled command, "motion start") act on what the robot sends:
-loss (drop each STATE with a probability), delay (hold each STATE back), garbage
+loss (drop each STATE with a probability), delay (hold back all it sends), garbage
 (replace a STATE by random bytes), nan_force, spike_mN (added to the force's a axis),
 silent (send nothing, ignore everything: a pulled cable; over TCP the client is
 dropped), robot_fault (the FAULT flag: a stop of the robot's own); and an eye rotation
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import random
+import select
 import socket
 import threading
 import time
@@ -145,11 +146,15 @@ class FakeRobot:
         self._peer: tuple | None = None
         self._peer_heard_s = -float("inf")
         self._last_heartbeat_s = -float("inf")
-        self._delayed: deque[tuple[float, bytes]] = deque()
+        # Held back by the delay fault: (release time, bytes, for a STATE whether it is
+        # clean and its sequence; None, 0 for a heartbeat).
+        self._delayed: deque[tuple[float, bytes, bool | None, int]] = deque()
         self._at_limit = np.zeros(5, dtype=bool)
         self.ticks = 0
         self.rejected = dict.fromkeys(rp.REJECT_REASONS, 0)
         self.states_sent = 0
+        # Sequence of the newest STATE sent as it was sampled (not garbled, no NaN).
+        self.last_clean_state: int | None = None
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         if transport == "udp":
             self.sock = socket.socket(family, socket.SOCK_DGRAM)
@@ -207,11 +212,16 @@ class FakeRobot:
                          0 if self._command is None else self._command.sequence, flags,
                          tuple(float(v) for v in reading.q_mm),
                          tuple(float(v) for v in force))
-        self._send_state(rp.encode(state), now)
+        self._send_state(rp.encode(state), now, clean=not self.faults.nan_force,
+                         sequence=state.sequence)
         if now - self._last_heartbeat_s >= 0.1:
-            self._send(rp.encode(rp.Heartbeat(self.session, self._next_sequence(),
-                                              self._time_us(now),
-                                              round(self.period_s * 1e6))))
+            heartbeat = rp.encode(rp.Heartbeat(self.session, self._next_sequence(),
+                                               self._time_us(now),
+                                               round(self.period_s * 1e6)))
+            if self.faults.delay_s > 0:  # a slow link delays everything
+                self._delayed.append((now + self.faults.delay_s, heartbeat, None, 0))
+            else:
+                self._send(heartbeat)
             self._last_heartbeat_s = now
         self._flush_delayed(now)
         hold = not moving or self.faults.robot_fault
@@ -278,7 +288,7 @@ class FakeRobot:
             except rp.PacketError as exc:
                 self.rejected[exc.reason] += 1
                 continue
-            if not self._console.accept(packet.session, packet.sequence):
+            if not self._console.accept(packet.session, packet.sequence, type(packet)):
                 self.rejected["out-of-order"] += 1
                 continue
             self._peer, self._peer_heard_s = peer, now
@@ -336,36 +346,52 @@ class FakeRobot:
         self._client = None
         self._command = None
 
-    def _send_state(self, data: bytes, now: float) -> None:
+    def _send_state(self, data: bytes, now: float, clean: bool, sequence: int) -> None:
         faults = self.faults
         if faults.loss and self.random.random() < faults.loss:
             return
         if faults.garbage and self.random.random() < faults.garbage:
-            data = self.random.randbytes(len(data))
+            data, clean = self.random.randbytes(len(data)), False
         if faults.delay_s > 0:
-            self._delayed.append((now + faults.delay_s, data))
+            self._delayed.append((now + faults.delay_s, data, clean, sequence))
             return
-        self._send(data)
-        self.states_sent += 1
+        self._send_counted(data, clean, sequence)
 
     def _flush_delayed(self, now: float) -> None:
         while self._delayed and self._delayed[0][0] <= now:
-            self._send(self._delayed.popleft()[1])
-            self.states_sent += 1
+            _, data, clean, sequence = self._delayed.popleft()
+            if clean is None:
+                self._send(data)
+            else:
+                self._send_counted(data, clean, sequence)
 
-    def _send(self, data: bytes) -> None:
-        if self.faults.silent:
+    def _send_counted(self, data: bytes, clean: bool, sequence: int) -> None:
+        if not self._send(data):
             return
+        self.states_sent += 1
+        if clean:
+            self.last_clean_state = sequence
+
+    def _send(self, data: bytes) -> bool:
+        """Send to the console, if there is one to send to; True if handed over."""
+        if self.faults.silent:
+            return False
         if self.transport == "udp":
             if self._peer is None or self.clock() - self._peer_heard_s > self.peer_timeout_s:
-                return
-            with contextlib.suppress(OSError):
-                self.sock.sendto(data, self._peer)
-        elif self._client is not None:
+                return False
             try:
-                self._client.sendall(rp.frame(data))
-            except (BlockingIOError, OSError):
-                self._drop_client()
+                self.sock.sendto(data, self._peer)
+            except OSError:
+                return False
+            return True
+        if self._client is None:
+            return False
+        try:
+            self._client.sendall(rp.frame(data))
+        except (BlockingIOError, OSError):
+            self._drop_client()
+            return False
+        return True
 
     def _next_sequence(self) -> int:
         self._sequence = (self._sequence + 1) & 0xFFFFFFFF
@@ -373,6 +399,27 @@ class FakeRobot:
 
     def _time_us(self, now: float) -> int:
         return max(0, round((now - self._start_s) * 1e6))
+
+    def poll(self) -> None:
+        """Take in whatever has arrived (tick() starts with this)."""
+        self._receive(self.clock())
+
+    @property
+    def has_console(self) -> bool:
+        """A console to hear from: a UDP peer or a TCP client (and not silent)."""
+        peer = self._peer if self.transport == "udp" else self._client
+        return peer is not None and not self.faults.silent
+
+    @property
+    def newest_command_sequence(self) -> int | None:
+        return None if self._command is None else self._command.sequence
+
+    def wait_for_data(self, timeout_s: float) -> bool:
+        """Block up to timeout_s until a packet (or, over TCP, a connection) is waiting
+        (for tick-by-tick tests; `run` never calls it)."""
+        sock = self._client if self._client is not None else self.sock
+        readable, _, _ = select.select([sock], [], [], timeout_s)
+        return bool(readable)
 
     # ---- real time ---------------------------------------------------------------------
 

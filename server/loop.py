@@ -489,6 +489,9 @@ class ControlLoop:
             raise CommandRejectedError(
                 "motion is stopped by the safety supervisor (" +
                 ", ".join(self.supervisor.trips) + "); reset it first")
+        health = self.plant.health()
+        if not health.connected:
+            raise CommandRejectedError(f"the plant is not connected: {health.detail}")
 
     def _require_twin(self, what: str) -> Simulation:
         if self.sim is None:

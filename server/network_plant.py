@@ -115,12 +115,14 @@ class _UdpLink:
                 self.detail = exc.strerror or str(exc)
                 return packets
 
-    def send(self, data: bytes) -> None:
+    def send(self, data: bytes) -> bool:
         try:
             self.sock.send(data)
         except OSError as exc:
             self.send_errors += 1
             self.detail = exc.strerror or str(exc)
+            return False
+        return True
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -136,8 +138,10 @@ class _TcpLink:
     MAX_BACKOFF_S = 2.0
     MAX_PENDING_BYTES = 64 * 1024
 
-    def __init__(self, family: int, sockaddr: tuple) -> None:
+    def __init__(self, family: int, sockaddr: tuple,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.family, self.sockaddr = family, sockaddr
+        self.clock = clock  # the plant's: reconnects are scheduled on it
         self.sock: socket.socket | None = None
         self.connecting = False
         self.connected = False
@@ -201,21 +205,21 @@ class _TcpLink:
             except BlockingIOError:
                 return packets
             except OSError as exc:
-                self._drop(time.monotonic(), exc.strerror or str(exc))
+                self._drop(self.clock(), exc.strerror or str(exc))
                 return packets
             if not data:
-                self._drop(time.monotonic(), "closed by the robot")
+                self._drop(self.clock(), "closed by the robot")
                 return packets
             try:
                 packets.extend(self.frames.feed(data))
             except rp.PacketError:
                 self.stream_errors += 1
-                self._drop(time.monotonic(), "stream out of step")
+                self._drop(self.clock(), "stream out of step")
                 return packets
 
-    def send(self, data: bytes) -> None:
+    def send(self, data: bytes) -> bool:
         if not self.connected or self.sock is None:
-            return
+            return False
         self.pending += rp.frame(data)
         try:
             sent = self.sock.send(self.pending)
@@ -224,10 +228,12 @@ class _TcpLink:
             pass
         except OSError as exc:
             self.send_errors += 1
-            self._drop(time.monotonic(), exc.strerror or str(exc))
-            return
+            self._drop(self.clock(), exc.strerror or str(exc))
+            return False
         if len(self.pending) > self.MAX_PENDING_BYTES:  # the robot does not read
-            self._drop(time.monotonic(), "the robot stopped reading")
+            self._drop(self.clock(), "the robot stopped reading")
+            return False
+        return True
 
     def fileno(self) -> int:
         return -1 if self.sock is None else self.sock.fileno()
@@ -262,7 +268,7 @@ class NetworkPlant:
         self.clock = clock
         family, sockaddr = resolve(self.address)
         self.link: _UdpLink | _TcpLink = _UdpLink(family, sockaddr) \
-            if self.kind == "udp" else _TcpLink(family, sockaddr)
+            if self.kind == "udp" else _TcpLink(family, sockaddr, clock)
         self.session = random.SystemRandom().getrandbits(32)
         self._sequence = 0
         self._start_s = clock()
@@ -274,6 +280,8 @@ class NetworkPlant:
         self._last_valid_s: float | None = None
         self._last_heartbeat_s = -float("inf")
         self.robot_period_s: float | None = None
+        # Sequence of the last COMMAND handed to the socket (for tests and tools).
+        self.last_command_sent: int | None = None
         self.received = 0
         self.sent = 0
         self.rejected = dict.fromkeys(rp.REJECT_REASONS, 0)
@@ -301,10 +309,7 @@ class NetworkPlant:
         return self._tick * self.period_s
 
     def read(self) -> PlantReading | None:
-        now = self.clock()
-        self.link.poll(now)
-        for data in self.link.receive():
-            self._take(data, now)
+        now = self.poll()
         if now - self._last_heartbeat_s >= self.heartbeat_period_s:
             self._send(rp.Heartbeat(self.session, self._next_sequence(), self._time_us(now),
                                     round(self.period_s * 1e6)))
@@ -323,9 +328,10 @@ class NetworkPlant:
     def command(self, qdot_mm_s: np.ndarray) -> np.ndarray:
         qdot = np.asarray(qdot_mm_s, dtype=float) if self.enabled else np.zeros(5)
         sequence = self._next_sequence()
-        self._send(rp.Command(self.session, sequence, self._time_us(self.clock()),
-                              rp.COMMAND_ENABLE if self.enabled else 0,
-                              tuple(float(v) for v in qdot)))
+        if self._send(rp.Command(self.session, sequence, self._time_us(self.clock()),
+                                 rp.COMMAND_ENABLE if self.enabled else 0,
+                                 tuple(float(v) for v in qdot))):
+            self.last_command_sent = sequence
         self._sent_at_tick[sequence] = self._tick
         if len(self._sent_at_tick) > _COMMAND_MEMORY:
             self._sent_at_tick.popitem(last=False)
@@ -368,6 +374,19 @@ class NetworkPlant:
 
     # ---- helpers -------------------------------------------------------------------------
 
+    def poll(self) -> float:
+        """Take in whatever has arrived (read() starts with this); returns the time."""
+        now = self.clock()
+        self.link.poll(now)
+        for data in self.link.receive():
+            self._take(data, now)
+        return now
+
+    @property
+    def newest_state_sequence(self) -> int | None:
+        """Sequence of the newest valid STATE taken in (for tests and tools)."""
+        return None if self._newest is None else self._newest.sequence
+
     @property
     def connected(self) -> bool:
         """The link is up and something valid arrived within the disconnect timeout."""
@@ -391,9 +410,11 @@ class NetworkPlant:
     def _time_us(self, now_s: float) -> int:
         return max(0, round((now_s - self._start_s) * 1e6))
 
-    def _send(self, packet: rp.Packet) -> None:
-        self.link.send(rp.encode(packet))
+    def _send(self, packet: rp.Packet) -> bool:
+        if not self.link.send(rp.encode(packet)):
+            return False
         self.sent += 1
+        return True
 
     def _reject(self, reason: str) -> None:
         self.rejected[reason] += 1
@@ -410,7 +431,7 @@ class NetworkPlant:
         except rp.PacketError as exc:
             self._reject(exc.reason)
             return
-        if not self._robot.accept(packet.session, packet.sequence):
+        if not self._robot.accept(packet.session, packet.sequence, type(packet)):
             self._reject("out-of-order")
             return
         self.received += 1

@@ -215,28 +215,44 @@ class FrameReader:
             yield packet
 
 
+def _ahead(sequence: int, than: int) -> int:
+    """How far sequence is ahead of `than`, modulo 2**32 (0: the same; >= 2**31: behind)."""
+    return (sequence - than) & 0xFFFFFFFF
+
+
 class SequenceTracker:
-    """Accepts packets of one peer in order: a new session starts over; within a
-    session a sequence at or below the newest accepted is out of order (a duplicate or
-    a late packet); gaps are counted as missed. Sequences are u32 and wrap."""
+    """Keeps the packets of one peer in order. A new session starts over. Each packet
+    type is kept in order on its own: a packet at or below the newest of its type is
+    out of order (a duplicate or late); a newer heartbeat does not make a late STATE
+    obsolete. Gaps in the shared sequence count as missed (until the packet turns up).
+    Sequences are u32 and wrap."""
 
     def __init__(self) -> None:
         self.session: int | None = None
-        self.newest: int | None = None
+        self.newest: int | None = None  # of any type
+        self._newest_of: dict[type, int] = {}
         self.missed = 0
         self.sessions_seen = 0
 
-    def accept(self, session: int, sequence: int) -> bool:
-        """True if the packet is the newest so far (and record it); False if it is out
-        of order. A new session is always accepted."""
+    def accept(self, session: int, sequence: int, kind: type = object) -> bool:
+        """True if the packet is the newest of its kind (and record it); False if it is
+        out of order. A new session is always accepted."""
         if session != self.session:
             self.session, self.newest = session, sequence
+            self._newest_of = {kind: sequence}
             self.sessions_seen += 1
             return True
         assert self.newest is not None
-        ahead = (sequence - self.newest) & 0xFFFFFFFF
-        if ahead == 0 or ahead >= 0x80000000:
-            return False
-        self.missed += ahead - 1
-        self.newest = sequence
+        ahead = _ahead(sequence, self.newest)
+        if 0 < ahead < 0x80000000:
+            self.missed += ahead - 1
+            self.newest = sequence
+        elif ahead and self.missed:
+            self.missed -= 1  # a late packet: it was not missed after all
+        newest_of_kind = self._newest_of.get(kind)
+        if newest_of_kind is not None:
+            ahead = _ahead(sequence, newest_of_kind)
+            if ahead == 0 or ahead >= 0x80000000:
+                return False
+        self._newest_of[kind] = sequence
         return True

@@ -1,0 +1,396 @@
+"""Fault injection through the fake robot, over real loopback sockets (UDP and TCP).
+
+Console loop and fake robot are stepped tick by tick, alternately, on one clock that
+the test advances one period per tick, so that every bound is counted in periods,
+exactly: each test injects one fault mid-motion and asserts that commanded motion stops
+within its bound, that the loop keeps serving its state, and that the recording holds
+the trip. Packets travel through the kernel; only the clock is the test's.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from controller.scenario import Scenario, build_scenario, load_scenario
+from controller.simulation import Sample, Simulation
+from server import robot_protocol as rp
+from server.fake_robot import FakeRobot
+from server.loop import ControlLoop
+from server.network_plant import NetworkPlant
+from server.safety import SafetyLimits
+from sessions.reader import load_session
+from sessions.recording import Recorder, session_metadata
+
+PERIOD_S = 0.01
+STALE = 3  # the default bound, in periods
+
+
+class Clock:
+    """A monotonic clock the test advances (s)."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def live(scenario: Scenario) -> Scenario:
+    raw = copy.deepcopy(scenario.raw)
+    raw.setdefault("run", {})["step_s"] = PERIOD_S
+    raw["events"] = []
+    return build_scenario(raw)
+
+
+class Rig:
+    """A fake robot, the console's loop on a network plant talking to it, a recorder."""
+
+    def __init__(self, path: Path, transport: str, overrides: tuple[str, ...] = ()) -> None:
+        self.clock = Clock()
+        self.scenario = live(load_scenario("phantom-master-slave", list(overrides)))
+        self.transport = transport
+        self.robot = self._new_robot(0)
+        sim = Simulation.from_scenario(self.scenario)
+        self.plant = NetworkPlant(self.robot.url, PERIOD_S, sim.robot.joint_lower_mm,
+                                  sim.robot.joint_upper_mm,
+                                  SafetyLimits.from_scenario_raw(self.scenario.raw),
+                                  clock=self.clock)
+        self.loop = ControlLoop(sim, plant=self.plant)
+        self.path = path
+        self.recorder = Recorder(path, session_metadata(self.scenario, sim.params, sim.seed,
+                                                        source="robot"))
+        self.loop.add_sink(self.recorder)
+        self.loop.add_event_listener(self.recorder.event)
+        self.events: list[tuple[str, int, dict[str, Any]]] = []
+        self.loop.add_event_listener(lambda kind, step, t_s, data:
+                                     self.events.append((kind, step, data)))
+        self.robot_alive = True
+
+    def _new_robot(self, port: int) -> FakeRobot:
+        return FakeRobot(self.scenario, port, transport=self.transport, period_s=PERIOD_S,
+                         clock=self.clock, seed=3)
+
+    def period(self) -> Sample | None:
+        """One robot period, then one console period; the clock moves on by one.
+
+        Loopback delivery is quick but not instant: before each side's step, wait for
+        the packet the other side has just sent, so that every run counts the same.
+        """
+        if self.robot_alive:
+            before = self.robot.last_clean_state
+            self.robot.tick()
+            state = self.robot.last_clean_state
+            if state != before:
+                arrive(lambda: self.plant.newest_state_sequence == state, self.plant.poll,
+                       self.plant.wait_for_data)
+        sample = self.loop.tick()
+        command = self.plant.last_command_sent
+        if self.robot_alive and command is not None:
+            self.robot.poll()  # (over TCP this accepts a new connection)
+            if self.robot.has_console:
+                arrive(lambda: self.robot.newest_command_sequence == command,
+                       self.robot.poll, self.robot.wait_for_data)
+        self.clock.now += PERIOD_S
+        return sample
+
+    def periods(self, n: int) -> list[Sample]:
+        return [s for s in (self.period() for _ in range(n)) if s is not None]
+
+    def reset(self) -> dict[str, Any]:
+        future = self.loop.estop_reset()
+        self.period()
+        return future.result(timeout=0)
+
+    def start_moving(self) -> list[Sample]:
+        """Connect, reset, and move the master until the joints follow."""
+        for _ in range(50):
+            self.period()
+            if self.plant.connected and self.loop.safety_state["plant"]["connected"]:
+                break
+        self.periods(3)  # acks of our commands come back: the readings are fresh
+        self.reset()
+        master = self.loop.set_master(0.05, 0.0, 0.1)
+        moving = self.periods(10)
+        master.result(timeout=0)
+        assert all(np.any(s.qdot_cmd_mm_s != 0.0) for s in moving[1:])
+        return moving
+
+    def trips(self) -> list[tuple[int, str, dict[str, Any]]]:
+        return [(step, data["reason"], data) for kind, step, data in self.events
+                if kind == "safety-trip"]
+
+    def restart_robot(self) -> None:
+        self.robot = self._new_robot(self.plant.address.port)
+        self.robot_alive = True
+
+    def kill_robot(self) -> None:
+        self.robot.close()
+        self.robot_alive = False
+
+    def close(self) -> list[dict[str, Any]]:
+        """Stop everything; the recorded events."""
+        self.loop.stop()
+        if self.robot_alive:
+            self.robot.close()
+        self.recorder.close()
+        return load_session(self.path).events
+
+
+def arrive(arrived: Callable[[], bool], take_in: Callable[[], Any],
+           wait: Callable[[float], bool], timeout_s: float = 5.0) -> None:
+    """Wait (on the socket, not a clock) until a packet sent over the loopback is in."""
+    deadline = time.monotonic() + timeout_s
+    take_in()
+    while not arrived():
+        assert time.monotonic() < deadline, "a packet sent over the loopback never came"
+        wait(0.05)
+        take_in()
+
+
+@pytest.fixture(params=["udp", "tcp"])
+def rig(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[Rig]:
+    rig = Rig(tmp_path / "robot.mcap", request.param)
+    yield rig
+    if not rig.recorder.closed:
+        rig.close()
+
+
+def periods_until_still(rig: Rig, limit: int = 50) -> tuple[int, list[Sample]]:
+    """Run until a sample commands zero; (how many periods that took, the samples)."""
+    samples: list[Sample] = []
+    for n in range(1, limit + 1):
+        sample = rig.period()
+        assert sample is not None
+        samples.append(sample)
+        if np.all(sample.qdot_cmd_mm_s == 0.0):
+            return n, samples
+    raise AssertionError(f"motion did not stop within {limit} periods")
+
+
+def assert_still_serving(rig: Rig) -> None:
+    """The loop goes on stepping and its state (what /api/state serves) is there."""
+    before = rig.loop.steps
+    rig.periods(3)
+    assert rig.loop.steps == before + 3
+    state = json.loads(json.dumps(rig.loop.state_dict()))
+    assert state["safety"]["tripped"] and not state["safety"]["motion_enabled"]
+
+
+def recorded(events: list[dict[str, Any]], reason: str) -> list[dict[str, Any]]:
+    return [e for e in events if e["kind"] == "safety-trip" and e["data"]["reason"] == reason]
+
+
+# ---- the faults ------------------------------------------------------------------------
+
+def test_motion_follows_the_commands_over_the_socket(rig: Rig) -> None:
+    moving = rig.start_moving()
+    assert rig.robot.moving
+    assert moving[-1].trocar_mm is None and moving[-1].to_dict()["trocar_mm"] is None
+    # The console's joints are the robot twin's, exactly as it reported them (it
+    # samples its state, sends it, then applies the command).
+    reported = rig.robot.sim.plant_state.q_mm.copy()
+    sample = rig.period()
+    np.testing.assert_array_equal(sample.q_mm, reported)
+    assert np.any(sample.q_mm != moving[0].q_mm)
+    counters = rig.loop.safety_state["plant"]["counters"]
+    assert counters["received"] > 0 and sum(counters["rejected"].values()) == 0
+    events = rig.close()
+    assert [e["kind"] for e in events][:1] == ["safety-trip"]  # held until connected
+
+
+def test_total_packet_loss_stops_motion_within_3_periods(rig: Rig) -> None:
+    rig.start_moving()
+    rig.robot.inject("loss", 1.0)
+    periods, samples = periods_until_still(rig)
+    assert periods == STALE
+    assert [r for _, r, _ in rig.trips()][-1] == "stale-sensor"
+    assert rig.trips()[-1][2]["values"]["age_periods"] == STALE
+    assert rig.trips()[-1][0] == samples[-1].step
+    assert_still_serving(rig)
+    assert recorded(rig.close(), "stale-sensor")
+
+
+def test_partial_loss_stops_only_after_3_periods_without_data(tmp_path: Path) -> None:
+    rig = Rig(tmp_path / "loss.mcap", "udp")
+    rig.start_moving()
+    rig.robot.inject("loss", 0.4)
+    lost_in_a_row = 0
+    gaps = []
+    for _ in range(400):
+        sent = rig.robot.states_sent
+        sample = rig.period()
+        lost_in_a_row = 0 if rig.robot.states_sent > sent else lost_in_a_row + 1
+        if np.all(sample.qdot_cmd_mm_s == 0.0):
+            break
+        gaps.append(lost_in_a_row)
+    else:
+        raise AssertionError("40 % loss never left the console 3 periods without data")
+    assert lost_in_a_row == STALE  # it stopped at the third period without data ...
+    assert max(gaps) < STALE and max(gaps) >= 1  # ... and not for shorter gaps
+    assert rig.loop.safety_state["plant"]["counters"]["missed"] > 0
+    assert recorded(rig.close(), "stale-sensor")
+
+
+def test_a_delay_beyond_the_bound_stops_motion_and_a_short_one_does_not(rig: Rig) -> None:
+    rig.start_moving()
+    rig.robot.inject("delay", PERIOD_S)  # one period late: still within the bound
+    still = rig.periods(40)
+    assert all(np.any(s.qdot_cmd_mm_s != 0.0) for s in still)
+    rig.robot.inject("delay", 10 * PERIOD_S)  # from now on, ten periods late
+    periods, _ = periods_until_still(rig)
+    assert periods <= STALE
+    trip = rig.trips()[-1]
+    assert trip[1] == "stale-sensor" and trip[2]["values"]["age_periods"] >= STALE
+    assert_still_serving(rig)
+    assert recorded(rig.close(), "stale-sensor")
+
+
+def test_garbage_is_rejected_counted_and_stops_motion_within_3_periods(rig: Rig) -> None:
+    rig.start_moving()
+    rig.robot.inject("garbage", 1.0)
+    periods, _ = periods_until_still(rig)
+    rejected = rig.loop.safety_state["plant"]["counters"]["rejected"]
+    assert periods == STALE
+    assert rejected["malformed"] + rejected["checksum"] + rejected["version"] >= STALE
+    assert_still_serving(rig)
+    assert recorded(rig.close(), "stale-sensor")
+
+
+def test_a_nan_force_is_never_used_and_stops_motion_within_3_periods(rig: Rig) -> None:
+    rig.start_moving()
+    rig.robot.inject("nan-force")
+    periods, samples = periods_until_still(rig)
+    assert periods == STALE
+    assert all(np.isfinite(s.tau_abc_mN).all() for s in samples)
+    assert rig.loop.safety_state["plant"]["counters"]["rejected"]["non-finite"] >= STALE
+    assert_still_serving(rig)
+    assert recorded(rig.close(), "stale-sensor")
+
+
+def test_a_force_spike_above_the_limit_stops_motion_within_one_period(rig: Rig) -> None:
+    moving = rig.start_moving()
+    limit = rig.loop.supervisor.limits.force_limit_mN
+    assert all(s.tau_norm_mN < limit for s in moving)
+    rig.robot.inject("spike", 2 * limit)
+    periods, samples = periods_until_still(rig)
+    assert periods == 1  # the first reading above the limit already commands zero
+    assert samples[-1].tau_norm_mN > limit and not samples[-1].learning
+    assert rig.trips()[-1][:2] == (samples[-1].step, "force-limit")
+    assert rig.loop.estop_reset() is not None
+    rig.period()
+    assert rig.loop.status.tripped == ("force-limit",)  # refused while the force is high
+    rig.robot.clear("spike")
+    rig.periods(2)
+    assert rig.reset()["cleared"] == ["force-limit"]
+    assert recorded(rig.close(), "force-limit")
+
+
+def test_the_robots_own_stop_trips_within_one_period(rig: Rig) -> None:
+    rig.start_moving()
+    rig.robot.inject("robot-fault")
+    periods, _ = periods_until_still(rig)
+    assert periods == 1
+    assert rig.trips()[-1][1] == "robot-fault"
+    assert recorded(rig.close(), "robot-fault")
+
+
+def test_a_disconnect_mid_motion_stops_it_and_the_reconnect_waits_for_a_reset(
+        rig: Rig) -> None:
+    rig.start_moving()
+    rig.robot.inject("silent")  # a pulled cable: nothing in, nothing out
+    periods, _ = periods_until_still(rig)
+    # TCP sees the connection go at once; UDP sees the data go stale.
+    assert periods == (1 if rig.transport == "tcp" else STALE)
+    rig.periods(int(0.6 / PERIOD_S))  # longer than the disconnect timeout
+    assert "disconnected" in rig.loop.status.tripped
+    refused = rig.loop.estop_reset()
+    rig.period()
+    assert refused.exception() is not None  # not while the robot is away
+    rig.robot.clear("silent")  # the cable is back
+    rig.periods(int(3.0 / PERIOD_S) if rig.transport == "tcp" else 20)
+    assert rig.loop.safety_state["plant"]["connected"]
+    held = rig.periods(20)
+    assert all(np.all(s.qdot_cmd_mm_s == 0.0) for s in held)  # connected, still held
+    assert set(rig.reset()["cleared"]) >= {"disconnected"}
+    master = rig.loop.set_master(0.05, 0.0, 0.0)
+    moving = rig.periods(5)
+    master.result(timeout=0)
+    assert any(np.any(s.qdot_cmd_mm_s != 0.0) for s in moving)
+    events = rig.close()
+    assert recorded(events, "disconnected")
+    assert [e["data"]["connected"] for e in events if e["kind"] == "plant-link"][-2:] == \
+        [False, True]
+
+
+def test_a_robot_killed_and_restarted_needs_a_reset_before_it_moves(rig: Rig) -> None:
+    rig.start_moving()
+    rig.kill_robot()
+    periods, _ = periods_until_still(rig)
+    assert periods <= STALE
+    assert_still_serving(rig)
+    rig.restart_robot()
+    rig.periods(int(3.0 / PERIOD_S) if rig.transport == "tcp" else 20)
+    state = rig.loop.safety_state
+    assert state["plant"]["connected"] and state["plant"]["restarts"] == 1
+    assert "robot-restarted" in state["tripped"]
+    assert not rig.robot.moving  # the new robot got only disabled commands
+    rig.reset()
+    master = rig.loop.set_master(0.05, 0.0, 0.0)
+    rig.periods(5)
+    master.result(timeout=0)
+    assert rig.robot.moving
+    events = rig.close()
+    assert recorded(events, "robot-restarted") and recorded(events, "stale-sensor")
+
+
+def test_single_bad_packets_are_rejected_and_counted_without_stopping(tmp_path: Path
+                                                                      ) -> None:
+    rig = Rig(tmp_path / "bad.mcap", "udp")
+    rig.start_moving()
+    robot, peer = rig.robot, rig.robot._peer
+    q = tuple(float(v) for v in robot.sim.plant_state.q_mm)
+    outside = (float(rig.loop.robot.joint_upper_mm[0]) + 5.0, *q[1:])
+    bad = [
+        rp.encode(rp.State(robot.session, robot._sequence + 1, 0, 0, 0, outside,
+                           (0.0, 0.0, 0.0))),                      # out of range
+        rp.encode(rp.State(robot.session, 1, 0, 0, 0, q, (0.0, 0.0, 0.0))),  # old
+        rp.encode(rp.Command(robot.session, robot._sequence + 2, 0, 1, (0.0,) * 5)),
+        b"RM\x02" + bytes(93),                                      # another version
+    ]
+    for data in bad:
+        robot.sock.sendto(data, peer)
+    moving = rig.periods(10)
+    assert all(np.any(s.qdot_cmd_mm_s != 0.0) for s in moving)
+    assert all(np.abs(s.q_mm - q).max() < 1.0 for s in moving)  # never used
+    rejected = rig.loop.safety_state["plant"]["counters"]["rejected"]
+    assert rejected["out-of-range"] == 1 and rejected["out-of-order"] >= 1
+    assert rejected["malformed"] >= 1 and rejected["version"] == 1
+    assert rig.loop.supervisor.motion_allowed
+    rig.close()
+
+
+def test_a_robot_session_is_a_valid_recording(tmp_path: Path) -> None:
+    rig = Rig(tmp_path / "valid.mcap", "udp")
+    rig.start_moving()
+    rig.robot.inject("spike", 5000.0)
+    rig.periods(3)
+    rig.close()
+    session = load_session(tmp_path / "valid.mcap")
+    assert session.samples and session.samples[-1]["trocar_mm"] is None
+    assert {"safety-trip", "safety-reset", "plant-link", "master"} <= \
+        {e["kind"] for e in session.events}
+    with open(tmp_path / "valid.mcap", "rb") as stream:
+        for schema, _, message in make_reader(stream).iter_messages():
+            jsonschema.Draft202012Validator(json.loads(schema.data)).validate(
+                json.loads(message.data))
+    assert session.sample_objects()[-1].to_dict() == session.samples[-1]
