@@ -1,0 +1,172 @@
+"""The issue's "done when", with real processes: `rcm-console serve --robot` against
+`rcm-console fake-robot`. Killing the robot mid-motion stops commanded motion and shows
+the trip in /api/state while the server keeps serving; restarting it and resetting
+resumes; a force above the hard limit stops motion. (The bounds in periods are counted
+exactly in tests/test_robot_faults.py; here the clocks are real.)"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import httpx
+import pytest
+
+PERIOD_S = 0.02  # both sides; a little slack for a loaded test machine
+
+
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def rcm(*args: str) -> subprocess.Popen[str]:
+    return subprocess.Popen([sys.executable, "-m", "server.cli", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def stop(process: subprocess.Popen[str]) -> str:
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(20)
+        except subprocess.TimeoutExpired:
+            process.kill()
+    out, _ = process.communicate()
+    return out
+
+
+def wait_for(condition: Callable[[], Any], what: str, timeout_s: float = 20.0) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            value = condition()
+        except httpx.HTTPError:
+            value = None
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class Robot:
+    def __init__(self, transport: str, port: int, *faults: str) -> None:
+        self.process = rcm("fake-robot", "--port", str(port), "--transport", transport,
+                           "--period", str(PERIOD_S), *[f"--fault={f}" for f in faults])
+        line = self.process.stdout.readline()  # type: ignore[union-attr]
+        assert "fake-robot:" in line and f"{transport}://127.0.0.1:{port}" in line, line
+
+    def kill(self) -> None:
+        self.process.kill()  # SIGKILL: the robot is gone, no goodbye
+        self.process.wait(10)
+        self.process.communicate()
+
+
+@pytest.fixture(params=["udp", "tcp"])
+def setup(request: pytest.FixtureRequest) -> Iterator[tuple[str, int, httpx.Client]]:
+    transport = request.param
+    robot_port = free_port(socket.SOCK_DGRAM if transport == "udp" else socket.SOCK_STREAM)
+    web_port = free_port(socket.SOCK_STREAM)
+    server = rcm("serve", "--robot", f"{transport}://127.0.0.1:{robot_port}", "--port",
+                 str(web_port), "--period", str(PERIOD_S))
+    http = httpx.Client(base_url=f"http://127.0.0.1:{web_port}", timeout=10,
+                        trust_env=False)
+    try:
+        wait_for(lambda: http.get("/api/health").status_code == 200, "the server")
+        yield transport, robot_port, http
+    finally:
+        http.close()
+        out = stop(server)
+        assert "Traceback" not in out, out
+
+
+def state(http: httpx.Client) -> dict[str, Any]:
+    response = http.get("/api/state")
+    assert response.status_code == 200, response.text
+    return response.json()
+
+
+def moving(http: httpx.Client) -> bool:
+    return any(v != 0.0 for v in state(http)["qdot_cmd_mm_s"])
+
+
+def connect_and_move(http: httpx.Client) -> None:
+    wait_for(lambda: http.get("/api/state").status_code == 200 and
+             state(http)["safety"]["plant"]["connected"], "the robot's first state")
+    # Motion waits for an operator reset; it is accepted once the data is fresh.
+    wait_for(lambda: http.post("/api/estop/reset").status_code == 200 and
+             state(http)["safety"]["motion_enabled"], "the reset to be accepted")
+    assert http.post("/api/master", json={"theta1_rad_s": 0.05,
+                                          "insertion_mm_s": 0.1}).status_code == 200
+    wait_for(lambda: moving(http), "motion")
+
+
+def test_kill_restart_reset_and_the_force_limit_end_to_end(setup) -> None:
+    transport, port, http = setup
+    assert http.post("/api/master", json={"theta1_rad_s": 0.05}).status_code == 409
+    robot = Robot(transport, port)
+    try:
+        connect_and_move(http)
+        robot.kill()
+        tripped = wait_for(lambda: state(http)["safety"]["tripped"], "a trip")
+        assert set(tripped) & {"stale-sensor", "disconnected"}
+        now = state(http)
+        assert not moving(http) and not now["safety"]["motion_enabled"]
+        stale = [t for t in now["safety"]["trips"] if t["reason"] == "stale-sensor"]
+        if stale and now["loop"]["overruns"] == 0:  # the loop kept time: exactly at 3
+            assert stale[0]["values"]["age_periods"] == 3
+        assert http.get("/api/health").json()["status"] == "ok"  # still serving
+        assert http.post("/api/estop/reset").status_code == 409  # robot still away
+        assert http.post("/api/master", json={"theta1_rad_s": 0.05}).status_code == 409
+
+        robot = Robot(transport, port)  # restarted
+        wait_for(lambda: "robot-restarted" in state(http)["safety"]["tripped"],
+                 "the restart to be seen")
+        time.sleep(5 * PERIOD_S)
+        assert not moving(http)  # reconnected, but held until the operator resets
+        connect_and_move(http)
+        robot.kill()
+
+        # A force above the hard limit (a spike the robot's sensor reports).
+        limit = state(http)["safety"]["limits"]["force_limit_mN"]
+        robot = Robot(transport, port, f"spike={2 * limit:g}@0.5")
+        connect_and_move(http)
+        trip = wait_for(lambda: [t for t in state(http)["safety"]["trips"]
+                                 if t["reason"] == "force-limit"], "the force trip")[0]
+        assert trip["values"]["force_mN"] > limit
+        assert not moving(http)
+        assert http.get("/api/health").json()["status"] == "ok"
+    finally:
+        robot.kill()
+
+
+def test_fake_robot_command_line_errors_are_one_line() -> None:
+    port = free_port(socket.SOCK_DGRAM)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", port))
+        result = subprocess.run([sys.executable, "-m", "server.cli", "fake-robot", "--port",
+                                 str(port)], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "already in use" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    for args, words in ((["--port", "0"], "--port"), (["--port", "9", "--fault", "x"],
+                                                      "unknown fault"),
+                        (["--port", "9", "--period", "5"], "--period"),
+                        (["--port", "9", "--set", "nope=1"], "unknown key")):
+        result = subprocess.run([sys.executable, "-m", "server.cli", "fake-robot", *args],
+                                capture_output=True, text=True, timeout=60)
+        assert result.returncode == 2 and words in result.stderr, result.stderr
+    for args, words in ((["--robot", "udp://127.0.0.1"], "robot address"),
+                        (["--robot", "http://x:1"], "udp:// or tcp://"),
+                        (["--force-limit", "-5"], "force_limit_mN"),
+                        (["--set", "safety.nope=1"], "unknown safety key")):
+        result = subprocess.run([sys.executable, "-m", "server.cli", "serve", "--port", "0",
+                                 *args], capture_output=True, text=True, timeout=60)
+        assert result.returncode == 2 and words in result.stderr, result.stderr
