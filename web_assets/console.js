@@ -167,9 +167,10 @@
     // The e-stop and the safety supervisor's trips share the alarm chip and the reset.
     const tripped = s.safety ? s.safety.tripped : [];
     const alarms = [s.estop ? "E-STOP LATCHED" : "",
-      tripped.length ? `SAFETY TRIP: ${tripped.join(", ")}` : ""].filter(Boolean);
+      tripped.length ? "SAFETY TRIP" : ""].filter(Boolean);
     $("chip-estop").hidden = !alarms.length;
     $("chip-estop").textContent = alarms.join(" · ");
+    $("chip-estop").title = tripped.length ? `safety trip: ${tripped.join(", ")}` : "";
     $("chip-paused").hidden = !s.paused;
     document.body.classList.toggle("estopped", alarms.length > 0);
     $("estop-reset").disabled = !alarms.length;
