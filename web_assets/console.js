@@ -317,14 +317,70 @@
     };
   }
 
+  // ---- operator token --------------------------------------------------------------
+  // With a token set on the server, every change needs it (server/auth.py); viewing and
+  // the emergency stop do not. The page keeps the operator's token for this tab only
+  // (sessionStorage) and sends it with each request. The 3D panel asks for it itself.
+
+  const TOKEN_KEY = "rcmConsoleOperatorToken";
+  const OPERATOR_STATES = {
+    viewer: "viewer", operator: "operator", wrong: "wrong token", needed: "token needed",
+  };
+
+  function operatorToken() {
+    try {
+      return sessionStorage.getItem(TOKEN_KEY) || "";
+    } catch (err) {
+      return "";
+    }
+  }
+
+  function authHeaders() {
+    const token = operatorToken();
+    return token ? { Authorization: `Bearer ${token}` } : {};
+  }
+
+  function showOperator(kind) {
+    const chip = $("operator-state");
+    chip.textContent = OPERATOR_STATES[kind];
+    chip.className = `chip operator-${kind}`;
+    state.operator = kind;
+  }
+
+  async function checkToken() {
+    const answer = await fetch("/api/operator", { headers: authHeaders() })
+      .then((r) => r.json()).catch(() => null);
+    if (!answer) return;
+    $("operator").hidden = !answer.token_required;
+    if (!answer.token_required) return;
+    showOperator(answer.operator ? "operator" : operatorToken() ? "wrong" : "viewer");
+  }
+
+  const tokenField = $("operator-token");
+  tokenField.value = operatorToken();
+  tokenField.addEventListener("change", () => {
+    const token = tokenField.value.trim();
+    try {
+      if (token) sessionStorage.setItem(TOKEN_KEY, token);
+      else sessionStorage.removeItem(TOKEN_KEY);
+    } catch (err) {
+      console.warn("cannot keep the operator token in this tab", err);
+    }
+    checkToken();
+  });
+  tokenField.addEventListener("keydown", (event) => {
+    if (event.key === "Enter") tokenField.blur(); // blur commits the field: "change"
+  });
+
   // ---- requests --------------------------------------------------------------------
 
   async function post(path, body) {
     const response = await fetch(path, {
       method: "POST",
-      headers: { "Content-Type": "application/json" },
+      headers: { "Content-Type": "application/json", ...authHeaders() },
       body: body === undefined ? undefined : JSON.stringify(body),
     });
+    if (response.status === 401) showOperator("needed");
     if (!response.ok) {
       const detail = await response.json().catch(() => ({}));
       console.warn(`${path}: ${response.status}`, detail.detail);
@@ -407,6 +463,7 @@
     $("scenario").textContent = `· ${info.scenario}`;
     $("chip-rate").title = `control loop rate; period ${(info.period_s * 1000).toFixed(0)} ms`;
   }).catch(() => {});
+  checkToken();
   buildCharts();
   connect();
 })();
