@@ -6,6 +6,7 @@ exactly in tests/test_robot_faults.py; here the clocks are real.)"""
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -17,6 +18,7 @@ from typing import Any
 
 import httpx
 import pytest
+import websockets.sync.client as ws_client
 
 PERIOD_S = 0.02  # both sides; a little slack for a loaded test machine
 
@@ -65,9 +67,10 @@ class Robot:
         assert "fake-robot:" in line and f"{transport}://127.0.0.1:{port}" in line, line
 
     def kill(self) -> None:
+        if self.process.returncode is not None:
+            return
         self.process.kill()  # SIGKILL: the robot is gone, no goodbye
-        self.process.wait(10)
-        self.process.communicate()
+        self.process.communicate(timeout=10)
 
 
 @pytest.fixture(params=["udp", "tcp"])
@@ -124,6 +127,11 @@ def test_kill_restart_reset_and_the_force_limit_end_to_end(setup) -> None:
         if stale and now["loop"]["overruns"] == 0:  # the loop kept time: exactly at 3
             assert stale[0]["values"]["age_periods"] == 3
         assert http.get("/api/health").json()["status"] == "ok"  # still serving
+        stream_url = str(http.base_url).replace("http://", "ws://").rstrip("/") + \
+            "/api/stream"
+        with ws_client.connect(stream_url, open_timeout=10, proxy=None) as stream:
+            streamed = json.loads(stream.recv(timeout=10))  # the stream says so too
+        assert set(streamed["safety"]["tripped"]) == set(state(http)["safety"]["tripped"])
         assert http.post("/api/estop/reset").status_code == 409  # robot still away
         assert http.post("/api/master", json={"theta1_rad_s": 0.05}).status_code == 409
 
