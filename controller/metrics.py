@@ -22,7 +22,8 @@ def run_metrics(samples: Sequence[Sample], after_s: float | None = None) -> dict
         raise ValueError("a run with no samples has no metrics")
     force = np.array([s.tau_norm_mN for s in samples])
     theta = np.array([s.theta_rad for s in samples])
-    error = np.array([s.rcm_error_mm for s in samples])
+    # The RCM error is known only to the twin; a robot's samples leave it None.
+    errors = [s.rcm_error_mm for s in samples if s.rcm_error_mm is not None]
     out: dict[str, Any] = {
         "steps": len(samples),
         "duration_s": samples[-1].t_s + (samples[1].t_s - samples[0].t_s
@@ -31,8 +32,8 @@ def run_metrics(samples: Sequence[Sample], after_s: float | None = None) -> dict
         "peak_force_mN": float(force.max()),
         "theta1_range_rad": float(np.ptp(theta[:, 0])),
         "theta2_range_rad": float(np.ptp(theta[:, 1])),
-        "mean_rcm_error_mm": float(error.mean()),
-        "max_rcm_error_mm": float(error.max()),
+        "mean_rcm_error_mm": float(np.mean(errors)) if errors else None,
+        "max_rcm_error_mm": float(np.max(errors)) if errors else None,
         "learning_steps": int(sum(s.learning for s in samples)),
         "robot_caused_steps": int(sum(s.module == "robot-caused" for s in samples)),
         "human_caused_steps": int(sum(s.module == "human-caused" for s in samples)),

@@ -16,14 +16,14 @@ supervisor check the command, send it to the plant. This module holds the middle
 - `assemble_sample`: the `Sample` of one step from the reading, the controller's
   output and the command sent. For the twin it equals `Simulation.step`'s sample bit
   for bit; for a plant that does not know the true force, trocar, eye rotation and RCM
-  error, it is a `RobotSample`, whose dict holds None there.
+  error, those fields are None (controller.simulation.TWIN_ONLY_FIELDS).
 
 Units: mm, mN, rad, s; base frame (z up) unless a name says abc (sensor frame).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,11 +34,8 @@ from controller.kinematics import HpsmKinematics
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator, bandwidth_eq25
 from controller.scenario import Scenario
-from controller.simulation import Sample, Simulation, pivot_point
+from controller.simulation import TWIN_ONLY_FIELDS, Sample, Simulation, pivot_point
 from controller.step import LearningState, OperatorCommand, StepOutput, controller_step
-
-# Sample fields only a simulated plant knows; None in a RobotSample's dict.
-TWIN_ONLY_FIELDS = ("true_force_mN", "trocar_mm", "rcm_error_mm", "eye_rotation")
 
 
 def approximator_for(scenario: Scenario, robot: HpsmKinematics) -> RbfApproximator:
@@ -160,22 +157,6 @@ class TwinTruth:
     eye_rotation: np.ndarray
 
 
-@dataclass(frozen=True)
-class RobotSample(Sample):
-    """A sample of a plant that measures only joints and force: the TWIN_ONLY_FIELDS
-    are None, and None in `to_dict()` too (the sessions schema allows it)."""
-
-    def to_dict(self) -> dict[str, Any]:
-        # Sample.to_dict converts every array field; give it stand-ins for the unknown
-        # ones and put None back in their place.
-        stand_ins = {"true_force_mN": np.zeros(3), "trocar_mm": np.zeros(3),
-                     "rcm_error_mm": 0.0, "eye_rotation": np.eye(3)}
-        values = {f.name: getattr(self, f.name) for f in fields(Sample)} | stand_ins
-        out = Sample(**values).to_dict()
-        out.update(dict.fromkeys(TWIN_ONLY_FIELDS))
-        return out
-
-
 def assemble_sample(step: int, t_s: float, q_mm: np.ndarray, tau_abc_mN: np.ndarray,
                     output: StepOutput, qdot_sent_mm_s: np.ndarray,
                     runtime: ControllerRuntime, command: OperatorCommand,
@@ -197,6 +178,6 @@ def assemble_sample(step: int, t_s: float, q_mm: np.ndarray, tau_abc_mN: np.ndar
         module=output.module, learning=output.learning, kappa_norm=output.kappa_norm,
         at_limit=at_limit)
     if truth is None:
-        return RobotSample(**common, **dict.fromkeys(TWIN_ONLY_FIELDS))  # type: ignore[arg-type]
+        return Sample(**common, **dict.fromkeys(TWIN_ONLY_FIELDS))
     return Sample(**common, true_force_mN=truth.true_force_mN, trocar_mm=truth.trocar_mm,
                   rcm_error_mm=truth.rcm_error_mm, eye_rotation=truth.eye_rotation)

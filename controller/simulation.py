@@ -23,10 +23,21 @@ from controller.scenario import Scenario
 from controller.step import LearningState, OperatorCommand, controller_step
 from controller.twin.plant import EyeRotation, PlantState, advance, observe
 
+# Fields only a simulated plant knows; a robot's samples hold None there.
+TWIN_ONLY_FIELDS = ("true_force_mN", "trocar_mm", "rcm_error_mm", "eye_rotation")
+
+
+def _optional_list(value: np.ndarray | None) -> list[Any] | None:
+    return None if value is None else value.tolist()
+
 
 @dataclass(frozen=True)
 class Sample:
-    """One loop sample. Units in the names; frames: base unless `abc` (sensor)."""
+    """One loop sample. Units in the names; frames: base unless `abc` (sensor).
+
+    true_force_mN, trocar_mm, rcm_error_mm and eye_rotation are known only to the twin
+    (TWIN_ONLY_FIELDS): None for a plant that measures only joints and force.
+    """
 
     step: int
     t_s: float
@@ -35,17 +46,17 @@ class Sample:
     tau_abc_mN: np.ndarray
     tau_xyz_mN: np.ndarray
     tau_norm_mN: float
-    true_force_mN: np.ndarray
+    true_force_mN: np.ndarray | None
     theta_rad: np.ndarray
     theta_rate_rad_s: np.ndarray
     rcm_point_mm: np.ndarray
     pivot_mm: np.ndarray | None
-    trocar_mm: np.ndarray
+    trocar_mm: np.ndarray | None
     tip_mm: np.ndarray
     gimbal_a_mm: np.ndarray
     tool_axis: np.ndarray
-    rcm_error_mm: float
-    eye_rotation: np.ndarray
+    rcm_error_mm: float | None
+    eye_rotation: np.ndarray | None
     master: OperatorCommand
     strategy: str
     module: str
@@ -64,17 +75,17 @@ class Sample:
             "force_mN": {"a": tau_abc[0], "b": tau_abc[1], "c": tau_abc[2],
                          "x": tau_xyz[0], "y": tau_xyz[1], "z": tau_xyz[2],
                          "norm": self.tau_norm_mN},
-            "true_force_mN": self.true_force_mN.tolist(),
+            "true_force_mN": _optional_list(self.true_force_mN),
             "theta_rad": self.theta_rad.tolist(),
             "theta_rate_rad_s": self.theta_rate_rad_s.tolist(),
             "rcm_point_mm": self.rcm_point_mm.tolist(),
             "pivot_mm": None if self.pivot_mm is None else self.pivot_mm.tolist(),
-            "trocar_mm": self.trocar_mm.tolist(),
+            "trocar_mm": _optional_list(self.trocar_mm),
             "tip_mm": self.tip_mm.tolist(),
             "gimbal_a_mm": self.gimbal_a_mm.tolist(),
             "tool_axis": self.tool_axis.tolist(),
             "rcm_error_mm": self.rcm_error_mm,
-            "eye_rotation": self.eye_rotation.tolist(),
+            "eye_rotation": _optional_list(self.eye_rotation),
             "master": {"theta1_rad_s": float(self.master.theta_rad_s[0]),
                        "theta2_rad_s": float(self.master.theta_rad_s[1]),
                        "insertion_mm_s": float(self.master.insertion_mm_s)},

@@ -95,7 +95,9 @@ def format_summary(m: dict[str, Any]) -> str:
     lines += [
         f"  theta1 range       {m['theta1_range_rad']:.4f} rad",
         f"  theta2 range       {m['theta2_range_rad']:.4f} rad",
-        f"  mean RCM error     {m['mean_rcm_error_mm']:.3f} mm (lateral, at the trocar)",
+        "  mean RCM error     " + ("n/a (a robot does not know the true trocar)"
+                                  if m["mean_rcm_error_mm"] is None else
+                                  f"{m['mean_rcm_error_mm']:.3f} mm (lateral, at the trocar)"),
         f"  learning steps     {m['learning_steps']} (robot-caused {m['robot_caused_steps']},"
         f" human-caused {m['human_caused_steps']})",
     ]

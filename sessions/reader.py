@@ -26,7 +26,6 @@ from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
 from mcap.records import Message
 
-from controller.runtime import RobotSample
 from controller.simulation import Sample
 from controller.step import OperatorCommand
 from sessions.schemas import (
@@ -62,25 +61,24 @@ def _twin_only(value: Any) -> np.ndarray | None:
 
 def sample_from_dict(d: dict[str, Any]) -> Sample:
     """Rebuild a Sample from its dict (the inverse of Sample.to_dict()); a robot's
-    sample (no true force, trocar, eye rotation) comes back as a RobotSample."""
+    sample (no true force, trocar, eye rotation) comes back with None there."""
     force = d["force_mN"]
     master = d["master"]
-    kind = RobotSample if d["trocar_mm"] is None else Sample
-    return kind(
+    return Sample(
         step=d["step"], t_s=d["t_s"], q_mm=np.array(d["q_mm"], dtype=float),
         qdot_cmd_mm_s=np.array(d["qdot_cmd_mm_s"], dtype=float),
         tau_abc_mN=np.array([force["a"], force["b"], force["c"]], dtype=float),
         tau_xyz_mN=np.array([force["x"], force["y"], force["z"]], dtype=float),
-        tau_norm_mN=force["norm"], true_force_mN=_twin_only(d["true_force_mN"]),  # type: ignore[arg-type]
+        tau_norm_mN=force["norm"], true_force_mN=_twin_only(d["true_force_mN"]),
         theta_rad=np.array(d["theta_rad"], dtype=float),
         theta_rate_rad_s=np.array(d["theta_rate_rad_s"], dtype=float),
         rcm_point_mm=np.array(d["rcm_point_mm"], dtype=float),
         pivot_mm=None if d["pivot_mm"] is None else np.array(d["pivot_mm"], dtype=float),
-        trocar_mm=_twin_only(d["trocar_mm"]),  # type: ignore[arg-type]
+        trocar_mm=_twin_only(d["trocar_mm"]),
         tip_mm=np.array(d["tip_mm"], dtype=float),
         gimbal_a_mm=np.array(d["gimbal_a_mm"], dtype=float),
         tool_axis=np.array(d["tool_axis"], dtype=float), rcm_error_mm=d["rcm_error_mm"],
-        eye_rotation=_twin_only(d["eye_rotation"]),  # type: ignore[arg-type]
+        eye_rotation=_twin_only(d["eye_rotation"]),
         master=master_command(master), strategy=d["strategy"], module=d["module"],
         learning=d["learning"], kappa_norm=d["kappa_norm"],
         at_limit=np.array(d["at_limit"], dtype=bool),

@@ -74,8 +74,8 @@ def _vector(n: int, description: str) -> dict[str, Any]:
 
 
 def _or_null(schema: dict[str, Any]) -> dict[str, Any]:
-    """A value only the twin knows: null in a robot's samples (controller/runtime.py
-    RobotSample)."""
+    """A value only the twin knows: null in a robot's samples
+    (controller.simulation.TWIN_ONLY_FIELDS)."""
     return {"anyOf": [schema, {"type": "null"}],
             "description": schema["description"] + " (null for a robot: twin only)"}
 
