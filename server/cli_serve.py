@@ -137,7 +137,7 @@ def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from server.app import Console, create_app
-    from server.auth import OperatorAccess
+    from server.auth import MAX_VISER_CLIENT_MESSAGE_BYTES, OperatorAccess
 
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     # uvicorn shuts down gracefully on SIGINT/SIGTERM and then re-raises the signal;
@@ -157,8 +157,11 @@ def _serve(args: argparse.Namespace) -> int:
         if plant is not None:
             print(f"rcm-console: driving the robot at {plant.address}; motion stays held "
                   f"until it answers and an operator resets", flush=True)
+        # Browsers send small messages only (server/auth.py): a larger one is refused by
+        # the protocol layer before it is buffered.
         config = uvicorn.Config(create_app(console), log_level="warning",
-                                timeout_graceful_shutdown=3, ws_max_size=16 * 1024 * 1024)
+                                timeout_graceful_shutdown=3,
+                                ws_max_size=MAX_VISER_CLIENT_MESSAGE_BYTES)
         uvicorn.Server(config).run(sockets=[sock])
     except (KeyboardInterrupt, _StopRequestedError):
         pass  # the normal way to stop a server

@@ -16,8 +16,12 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+import websockets
+import websockets.sync.client as ws_client
 from test_console_cli import CONSOLE, RunningConsole, run_console
 from test_security_support import TOKEN
+
+from server.auth import CLOSE_MESSAGE_TOO_BIG, MAX_VISER_CLIENT_MESSAGE_BYTES
 
 
 def without_token() -> dict[str, str]:
@@ -89,6 +93,28 @@ def test_with_a_token_on_loopback_a_change_needs_it(tmp_path: Path,
     out = console.stdout_path.read_text()
     assert "changes need the operator token" in out
     assert TOKEN not in out + console.stderr_path.read_text()
+
+
+def test_served_websockets_refuse_large_messages(tmp_path: Path) -> None:
+    console = RunningConsole(tmp_path, "serve", "--port", "0", "--sessions-dir",
+                             str(tmp_path / "sessions"))
+    url = console.url.replace("http://", "ws://") + "api/stream"
+    try:
+        with ws_client.connect(url, proxy=None, max_size=None) as bystander, \
+                ws_client.connect(url, proxy=None, max_size=None) as flooding:
+            # Past the protocol layer's limit: refused before it is all buffered.
+            flooding.send(b"\0" * (MAX_VISER_CLIENT_MESSAGE_BYTES + 1))
+            with pytest.raises(websockets.exceptions.ConnectionClosed) as closed:
+                while True:
+                    flooding.recv(timeout=10)
+            assert closed.value.rcvd is not None
+            assert closed.value.rcvd.code == CLOSE_MESSAGE_TOO_BIG
+            first = json.loads(bystander.recv(timeout=10))["step"]
+            for _ in range(5):
+                last = json.loads(bystander.recv(timeout=10))["step"]
+            assert last > first
+    finally:
+        assert console.interrupt() == 0
 
 
 # Run inside the namespace: serve on 0.0.0.0 with the token, try a change without and

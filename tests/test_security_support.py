@@ -5,6 +5,7 @@ that speaks viser's websocket protocol through the console's /viser proxy."""
 from __future__ import annotations
 
 import contextlib
+import socket
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -40,12 +41,18 @@ class Served:
 
 @contextlib.contextmanager
 def served_console(sessions_dir: Path, token: str | None = TOKEN,
-                   period_s: float = 0.01) -> Iterator[Served]:
+                   period_s: float = 0.01,
+                   send_buffer_bytes: int | None = None) -> Iterator[Served]:
+    """send_buffer_bytes: a fixed kernel send buffer for every connection (they inherit
+    the listening socket's), instead of Linux's autotuned one of up to megabytes, so
+    that a client that stops reading backs the server up within seconds."""
     access = OperatorAccess(None if token is None else OperatorToken(token))
     console = Console(load_scenario("phantom-master-slave"), period_s=period_s,
                       sessions_dir=sessions_dir, access=access)
     console.start()
     sock = bind_listening_socket("127.0.0.1", 0)
+    if send_buffer_bytes is not None:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer_bytes)
     uv = uvicorn.Server(uvicorn.Config(create_app(console), log_level="warning"))
     thread = threading.Thread(target=uv.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
@@ -95,15 +102,29 @@ CAMERA = ViewerCameraMessage(
     up_direction=(0.0, 0.0, 1.0))
 
 
+def small_socket(ws_url: str, receive_buffer_bytes: int) -> socket.socket:
+    """A TCP connection to the server of ws_url with a small receive buffer."""
+    host, port = ws_url.removeprefix("ws://").split("/")[0].split(":")
+    sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, receive_buffer_bytes)
+    sock.connect((host, int(port)))
+    return sock
+
+
 class ViserTestClient:
     """A browser's viser connection without the browser: it sends its camera (viser
     counts a client, and takes its GUI input, only after that) and collects every
     message the server sends it on a background thread."""
 
-    def __init__(self, ws_url: str) -> None:
+    def __init__(self, ws_url: str, receive_buffer_bytes: int | None = None,
+                 max_queue: int | None = 16) -> None:
+        # A small receive buffer (and queue) makes a client that stops reading back the
+        # server up within a few frames (the slow-consumer tests).
+        sock = None if receive_buffer_bytes is None else small_socket(ws_url,
+                                                                      receive_buffer_bytes)
         self.socket = ws_client.connect(
             f"{ws_url}/viser", subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
-            open_timeout=10, max_size=None, proxy=None)
+            open_timeout=10, max_size=None, proxy=None, sock=sock, max_queue=max_queue)
         self.messages: list[dict[str, Any]] = []
         self.frames = 0
         self.closed: BaseException | None = None
@@ -144,7 +165,13 @@ class ViserTestClient:
             lambda m: m.get("type") == "GuiUpdateMessage" and m.get("uuid") == uuid
             and "disabled" in m.get("updates", {}))]
 
+    def stop_reading(self) -> None:
+        """Stop taking frames, as a stalled browser would (its socket backs up)."""
+        self._lock.acquire()
+
     def close(self) -> None:
+        if self._lock.locked():
+            self._lock.release()
         with contextlib.suppress(Exception):
             self.socket.close()
         self._thread.join(5)
