@@ -112,6 +112,7 @@ class StreamHub:
         self.rate_hz = rate_hz
         self._slots: set[_LatestSlot] = set()
         self.messages_sent = 0
+        self._dropped_by_departed = 0
 
     @property
     def clients(self) -> int:
@@ -119,8 +120,9 @@ class StreamHub:
 
     @property
     def client_dropped(self) -> int:
-        """Messages superseded before a client took them, summed over live clients."""
-        return sum(slot.dropped for slot in self._slots)
+        """Messages superseded before a client took them, summed over every client since
+        the hub started (those that have left included): what slow clients lost."""
+        return self._dropped_by_departed + sum(slot.dropped for slot in self._slots)
 
     async def run(self) -> None:
         """Drain the loop's buffer at rate_hz and offer the newest state to clients."""
@@ -145,6 +147,7 @@ class StreamHub:
                 self.messages_sent += 1
         finally:
             self._slots.discard(slot)
+            self._dropped_by_departed += slot.dropped
 
 
 async def cancel_task(task: asyncio.Task[Any]) -> BaseException | None:

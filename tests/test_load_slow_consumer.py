@@ -89,6 +89,7 @@ def test_a_stalled_stream_client_costs_one_message_and_its_drops_are_counted(
         stalled.socket.close()
         reader.close()
     wait_for(lambda: hub.clients == 0, 10, "the clients to be gone")
+    assert hub.client_dropped >= dropped[-1]  # what a client lost stays counted
 
 
 def test_a_stalled_scene_client_does_not_grow_the_server(served: Served) -> None:
