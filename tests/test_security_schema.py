@@ -64,14 +64,6 @@ def value_problems(schema: dict[str, Any], name: str, prop: dict[str, Any]) -> l
     return problems
 
 
-# Bodies of the sessions routes (sessions/api.py, sessions/console_api.py, owned by the
-# sessions work) that do not state every range yet; asked for in issue 7's report. They
-# are still validated by the routes themselves (the run below finds no 5xx in them).
-RANGES_PENDING_IN_SESSIONS = frozenset({
-    "post /api/sessions/{session_id}/resim", "post /api/replay/start",
-    "post /api/replay/speed", "post /api/replay/seek", "post /api/replay/resim"})
-
-
 def body_problems(schema: dict[str, Any]) -> dict[str, list[str]]:
     """For each operation with a JSON body ("method path"): what its schema leaves out."""
     found: dict[str, list[str]] = {}
@@ -96,14 +88,11 @@ def body_problems(schema: dict[str, Any]) -> dict[str, list[str]]:
 
 def test_every_request_body_states_units_and_ranges(tmp_path: Path) -> None:
     found = body_problems(openapi_schema(tmp_path))
+    # The console's own bodies, the sessions' and the replay's are all there.
     assert {"put /api/params", "post /api/master", "post /api/eye-rotation",
-            "post /api/master/preset", "post /api/recording/start"} <= set(found)
-    pending = {op: problems for op, problems in found.items()
-               if op in RANGES_PENDING_IN_SESSIONS and problems}
-    print("\nranges still to state in sessions/:", *(f"\n  {op}: {', '.join(p)}"
-                                                   for op, p in pending.items()))
-    assert {op: problems for op, problems in found.items()
-            if op not in RANGES_PENDING_IN_SESSIONS and problems} == {}
+            "post /api/master/preset", "post /api/recording/start", "post /api/replay/seek",
+            "post /api/sessions/{session_id}/resim"} <= set(found)
+    assert {op: problems for op, problems in found.items() if problems} == {}
 
 
 # ---- rejected input ----------------------------------------------------------------
@@ -127,6 +116,11 @@ INVALID_BODIES: dict[str, list[Any]] = {
         {"angle_rad": 0.1, "axis": [1, 0]}, {"angle_rad": 0.1, "axis": [1, 0, 0, 0]},
         {"angle_rad": 0.1, "axis": [1e6, 0, 0]}, {"angle_rad": 0.1, "duration_s": -1},
         {"angle_rad": 0.1, "duration_s": 3600}, {"axis": [0, 1, 0]}, {}],
+    "POST /api/recording/start": [{"label": 3}, {"label": "x" * 201}, {"file": "a"}],
+    "POST /api/replay/start": [{}, {"session": 7}, {"session": "x", "extra": 1}],
+    "POST /api/replay/speed": [{"speed": 100.0}, {"speed": 0.0}, {"speed": "fast"}, {}],
+    "POST /api/replay/seek": [{"time_s": 1e9}, {"time_s": "later"}, {}],
+    "POST /api/replay/resim": [{"beta_mN": -5.0}, {"strategy": "magic"}, {"l_r": 1e6}],
 }
 # Raw JSON with non-finite numbers (Python's parser takes NaN and Infinity).
 NON_FINITE = {
@@ -169,9 +163,10 @@ def test_rejected_input_changes_nothing(served: Served) -> None:
                 response = served.http.request(method, path, content=text, headers={
                     **BEARER, "Content-Type": "application/json"})
                 assert response.status_code == 422, (route, text, response.text)
-        for method, path, body in (("POST", "/api/recording/start", {"label": 3}),
-                                   ("POST", "/api/replay/start", {"session": "../../etc"}),
-                                   ("POST", "/api/replay/speed", {"speed": "fast"}),
+        # Refused by the routes themselves (400, 404 or 409): not a 5xx, nothing done.
+        for method, path, body in (("POST", "/api/replay/start", {"session": "../../etc"}),
+                                   ("POST", "/api/replay/play", None),
+                                   ("POST", "/api/recording/stop", None),
                                    ("DELETE", "/api/sessions/..%2F..%2Fetc", None)):
             response = served.http.request(method, path, json=body, headers=BEARER)
             assert 400 <= response.status_code < 500, (path, response.text)
