@@ -6,7 +6,7 @@ Base frame: x, y horizontal, z up, origin at the lower gimbal A at home. Everyth
 here is in millimetres and radians; the URDF is in metres (as the format asks) and
 the conversion happens only inside this module.
 
-Joint vector q = [q1, q2, q3, q4, q5] in mm (DESIGN.md section 3, an assumption):
+Joint vector q = [q1, q2, q3, q4, q5] in mm (an assumption, docs/assumptions.md):
 lower gimbal A = (q1, q2, 0), upper gimbal B = (q3, q4, h), tool axis
 t = (A - B) / |A - B| (pointing down, into the eye), insertion q5 slides the tool
 along t, tip = A + (d0 + q5) t.

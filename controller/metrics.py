@@ -1,4 +1,4 @@
-"""Run metrics (DESIGN.md section 5), computed from a run's samples.
+"""Run metrics (defined in docs/assumptions.md), computed from a run's samples.
 
 Forces are the sensor's |tau| (what the paper plots), in mN. Angle ranges are
 max - min over the run, in rad; relative metrics (force reduction, angle range in

@@ -12,7 +12,7 @@ AIRS_VARIANTS = ("stall", "literal")
 # The paper merges the unknown trocar stiffness lambda into l_r (Eq. 23). The twin needs
 # l_r in physical units, mm / (mN rad^2); this is what one unit of the paper's l_r is
 # worth. Chosen so that l_r = 1..4 sit in the low-gain regime where the paper's trends
-# appear on the phantom (DESIGN.md section 7; calibration in docs/assumptions.md).
+# appear on the phantom (calibration in docs/assumptions.md).
 # Scenario files set it per tissue, since the stiffness merged into it differs.
 DEFAULT_LR_UNIT = 0.0002
 

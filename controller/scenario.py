@@ -28,7 +28,7 @@ class ScenarioError(ValueError):
     """A scenario cannot be found, parsed or validated; the message names the problem."""
 
 
-_SECTIONS = ("run", "robot", "controller", "rbf", "eye", "sensor", "master")
+_SECTIONS = ("run", "robot", "controller", "rbf", "eye", "sensor", "master", "safety")
 
 
 @dataclass(frozen=True)
@@ -85,8 +85,10 @@ def resolve_path(name_or_path: str) -> Path:
     if builtin.is_file():
         return builtin
     path = Path(name_or_path)
-    if path.suffix == ".toml" and path.is_file():
-        return path
+    if path.suffix == ".toml":
+        if path.is_file():
+            return path
+        raise ScenarioError(f"scenario file {name_or_path!r} not found")
     raise ScenarioError(f"unknown scenario {name_or_path!r}; built-in: "
                         f"{', '.join(builtin_names())} (or a path to a .toml file)")
 

@@ -92,7 +92,8 @@ def target_verdict(key: str, value: float) -> str:
         return ""
     op, bound = TARGETS[key]
     ok = value <= bound if op == "<=" else value >= bound
-    return f"target {op} {bound:g}: {'met' if ok else 'NOT met'}"
+    shown = f"{bound:.1%}" if key == "loop_overrun_fraction" else f"{bound:g}"
+    return f"target {op} {shown}: {'met' if ok else 'NOT met'}"
 
 
 def format_table(results: dict[str, Any]) -> str:
@@ -110,7 +111,7 @@ def format_table(results: dict[str, Any]) -> str:
              f"{results['loop_recording_dropped']} recorded samples dropped", ""]
     for key, unit in rows:
         value = results[key]
-        shown = f"{value:.4%}" if key == "loop_overrun_fraction" else f"{value:,.1f} {unit}"
+        shown = f"{value:.2%}" if key == "loop_overrun_fraction" else f"{value:,.1f} {unit}"
         lines.append(f"  {key:28s} {shown:>20s}   {target_verdict(key, value)}")
     return "\n".join(lines)
 

@@ -33,7 +33,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     scenarios = subparsers.add_parser("scenarios", help="list or print built-in scenarios")
     sub = scenarios.add_subparsers(dest="scenarios_command", required=True,
-                                   parser_class=ArgumentParser)
+                                   metavar="{list,show}", parser_class=ArgumentParser)
     sub.add_parser("list", help="list built-in scenarios").set_defaults(handler=_list)
     show = sub.add_parser("show", help="print a scenario's TOML")
     show.add_argument("name")
@@ -90,6 +90,8 @@ def format_summary(m: dict[str, Any]) -> str:
         f"  mean |tau|         {m['mean_force_mN']:.1f} mN",
         f"  peak |tau|         {m['peak_force_mN']:.1f} mN",
     ]
+    if "recording" in m:
+        lines.append(f"  recorded to        {m['recording']}")
     if "peak_force_after_mN" in m:
         lines.append(f"  peak after event   {m['peak_force_after_mN']:.1f} mN")
     lines += [

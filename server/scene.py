@@ -21,7 +21,7 @@ which session, and the motion controls are disabled; the live loop keeps running
 unseen. Leaving the replay shows the live twin again.
 
 Threads: `ConsoleScene.start()` runs its own updater thread at `rate_hz` (30-60 Hz,
-DESIGN.md section 6), separate from the control loop; viser calls the panel callbacks
+viser batches messages per 1/60 s), separate from the control loop; viser calls the panel callbacks
 on its own threads and they only queue requests on the loop.
 """
 

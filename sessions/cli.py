@@ -19,7 +19,7 @@ from server.cli_common import ArgumentParser, fail
 def register(subparsers: argparse._SubParsersAction) -> None:
     sessions = subparsers.add_parser("sessions", help="list, inspect or recover recordings")
     sub = sessions.add_subparsers(dest="sessions_command", required=True,
-                                  parser_class=ArgumentParser)
+                                  metavar="{list,inspect,recover}", parser_class=ArgumentParser)
 
     listing = sub.add_parser("list", help="list the recordings in the sessions directory")
     _add_dir(listing)

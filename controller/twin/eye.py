@@ -1,4 +1,4 @@
-"""Quasi-static eye and trocar model (DESIGN.md section 4; an assumption).
+"""Quasi-static eye and trocar model (an assumption: docs/assumptions.md).
 
 The eye is a rigid sphere that rotates about its centre. The trocar is a short
 cannula on the sclera whose centre moves with the eye. The force on the tool is a

@@ -53,7 +53,7 @@ class Table1Config:
 
 
 # Table I of the paper: l_r = 3, beta = 100 mN, C = 100 %. The literal reading of Eq. 27
-# (V = 0.005 C rad/s whatever the motion) is reported beside AIRS (DESIGN.md section 7).
+# (V = 0.005 C rad/s whatever the motion) is reported beside AIRS (docs/assumptions.md, Protocols).
 TABLE1_CONFIGS = (
     Table1Config("adaptive", "adaptive", ("l_r=3", "beta_mN=100"),
                  "online RCM adjusting (ours), l_r = 3, beta = 100 mN"),

@@ -306,7 +306,7 @@ def _differences_section(results: dict[str, Any], out_dir: Path) -> list[str]:
         f"{_across(scenarios, 'controller', 'lr_unit_mm_per_mN_rad2', 'mm/(mN·rad²)')} "
         "in the twin. The paper's trend with l_r (Fig. 6) appears only "
         "while the loop stays in the low-gain regime; with too large a gain a higher l_r "
-        "gives more force, not less (DESIGN.md section 7).",
+        "gives more force, not less (docs/assumptions.md, learning rate units).",
         f"- **Repeats.** The twin's repeats differ only in the sensor noise "
         f"({_across(scenarios, 'sensor', 'noise_mN', 'mN')}, quantised to "
         f"{_across(scenarios, 'sensor', 'resolution_mN', 'mN')}), so its "
