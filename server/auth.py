@@ -418,6 +418,8 @@ class PanelAccess:
     # ---- per-browser widgets ---------------------------------------------------------
 
     def _client_connected(self, client: viser.ClientHandle) -> None:
+        if client.client_id not in self.server.get_clients():
+            return  # gone already (viser runs this callback later, on its thread pool)
         base = self._order
         orders = [None, None, None] if base is None else [base + 0.1, base + 0.2, base + 0.3]
         note = client.gui.add_markdown(VIEWER_TEXT, order=orders[0])
