@@ -24,10 +24,14 @@ message. Motion requests (master, presets, eye rotation, reset) are refused with
 during a replay, and starting one stops the virtual master, so that the live twin
 holds still while nobody watches it.
 
-Seams for later work: every API route hangs off one router (`api_router`), so an
-authentication dependency can be added in one place; `create_app(extra_routers=...)`
-mounts further routers beside them; the loop's sinks and event listeners take the
-recorder (server/loop.py).
+Access: one app-wide dependency (server/auth.py) gives 401 to any change without the
+operator token when the console has one; reads, the stream and the emergency stop stay
+open; the panel locks its controls per browser and the websocket routes check what
+browsers send.
+
+Seams for later work: `create_app(extra_routers=...)` mounts further routers beside the
+console's (the access dependency covers them too); the loop's sinks and event listeners
+take the recorder (server/loop.py).
 """
 
 from __future__ import annotations
