@@ -14,6 +14,8 @@ re-simulation. Every control sends its change to the loop (server/loop.py) or to
 recording and the player (sessions/live.py, sessions/player.py) and is re-synchronised
 from their state, so a change made through the API shows here and a rejected change
 springs back.
+With an operator token, every control but the e-stop is locked in each browser
+until the token is entered there (server/auth.py `PanelAccess`).
 
 Replay: while the player has a session on, the scene poses the twin with the replayed
 samples (and the recorded beta and c colour the arrow), the status says REPLAY and of
