@@ -187,6 +187,15 @@ def test_rotate_eye_force_rises_then_falls_under_adaptive(
     print(f"\nscreenshot: {shot}")
 
 
+def test_trace_scales_fit_their_units(console: RunningConsole, page: Any) -> None:
+    """Regression: flat traces (the twin at rest) were drawn on uPlot's default 0..100,
+    which read as 100 mm of joint travel or 100 rad."""
+    wait_for(lambda: page.evaluate("window.rcmConsole.messages") > 20, 20, "the stream")
+    ranges = {r["unit"]: r for r in page.evaluate("window.rcmConsole.traceRanges()")}
+    assert ranges["rad"]["max"] - ranges["rad"]["min"] < 2.0, ranges["rad"]
+    assert ranges["mm"]["max"] - ranges["mm"]["min"] < 30.0, ranges["mm"]
+
+
 def test_emergency_stop_from_the_page(console: RunningConsole, page: Any) -> None:
     page.locator("#estop").click()
     wait_for(lambda: api(console.url, "/api/state")["estop"], what="the e-stop to latch")

@@ -41,8 +41,24 @@
   const PALETTE = ["#1f5eea", "#e8590c", "#2f9e44", "#ae3ec9", "#0c8599"];
   const charts = [];
 
+  // The smallest y span a trace shows, in its unit: flat data (the twin at rest) would
+  // otherwise get uPlot's default 0..100, which reads as 100 mm or 100 rad.
+  const MIN_SPAN = { mN: 20, mm: 1, rad: 0.05 };
+
   function chartSpec(el, title, unit, series, dataKeys) {
     return { el, title, unit, series, dataKeys };
+  }
+
+  function yRange(span) {
+    return (u, min, max) => {
+      if (min == null || max == null) return [-span / 2, span / 2];
+      if (max - min < span) {
+        const mid = (min + max) / 2;
+        return [mid - span / 2, mid + span / 2];
+      }
+      const pad = 0.05 * (max - min);
+      return [min - pad, max + pad];
+    };
   }
 
   const specs = [
@@ -82,7 +98,7 @@
         title: spec.title,
         width: size.width,
         height: size.height,
-        scales: { x: { time: false } },
+        scales: { x: { time: false }, y: { range: yRange(MIN_SPAN[spec.unit] || 1) } },
         legend: { live: false },
         cursor: { drag: { x: false, y: false } },
         axes: [
@@ -97,6 +113,10 @@
       const data = [columns.t, ...spec.dataKeys.map((k) => columns[k])];
       charts.push({ spec, plot: new uPlot(opts, data, spec.el) });
     }
+    // For tests: each trace's title and y range as drawn.
+    state.traceRanges = () => charts.map((c) => ({
+      title: c.spec.title, unit: c.spec.unit,
+      min: c.plot.scales.y.min, max: c.plot.scales.y.max }));
   }
 
   let redrawQueued = false;
