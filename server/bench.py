@@ -9,12 +9,12 @@ and timed beside it.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import multiprocessing
 import multiprocessing.process
 import statistics
 import tempfile
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -201,33 +201,24 @@ def live_loop(seconds: float, viewers: int, record: bool,
     recording; returns the period error percentiles and the overrun fraction."""
     import sys
 
-    import uvicorn
-
     from server.app import Console, create_app
-    from server.cli_serve import GIL_SWITCH_INTERVAL_S, bind_listening_socket
+    from server.cli_serve import GIL_SWITCH_INTERVAL_S, bind_listening_socket, serving_in_thread
     from sessions.recording import start_recording
 
     previous_switch = sys.getswitchinterval()
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
     console = Console(load_scenario("phantom-sweep"), period_s=LOOP_PERIOD_S)
     clock = _TickClock()
-    threads: list[threading.Thread] = []
     processes: list[multiprocessing.process.BaseProcess] = []
     spawn = multiprocessing.get_context("spawn")
     counts = spawn.Array("l", viewers)
-    sock = bind_listening_socket("127.0.0.1", 0)
-    server = uvicorn.Server(uvicorn.Config(create_app(console), log_level="warning"))
     recorder = None
-    with tempfile.TemporaryDirectory() as folder:
+    with tempfile.TemporaryDirectory() as folder, contextlib.ExitStack() as stack:
         try:
             console.start()
-            threads.append(threading.Thread(target=server.run, kwargs={"sockets": [sock]},
-                                            daemon=True))
-            threads[0].start()
-            deadline = time.monotonic() + 20
-            while not server.started and time.monotonic() < deadline:
-                time.sleep(0.05)
-            url = f"ws://127.0.0.1:{sock.getsockname()[1]}/api/stream"
+            base = stack.enter_context(
+                serving_in_thread(create_app(console), bind_listening_socket("127.0.0.1", 0)))
+            url = base.replace("http://", "ws://") + "/api/stream"
             for index in range(viewers):
                 viewer = spawn.Process(target=_stream_viewer,
                                        args=(url, seconds + 30.0, counts, index), daemon=True)
@@ -268,11 +259,8 @@ def live_loop(seconds: float, viewers: int, record: bool,
             for viewer in processes:
                 viewer.terminate()
                 viewer.join(10)
-            server.should_exit = True
-            for thread in threads:
-                thread.join(10)
+            stack.close()
             console.stop()
-            sock.close()
             sys.setswitchinterval(previous_switch)
     periods = np.diff(np.asarray(clock.times))
     error_us = np.abs(periods - LOOP_PERIOD_S) * 1e6

@@ -8,13 +8,18 @@ under uvicorn on HOST:PORT, prints the one URL to open and runs until Ctrl-C.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import os
 import signal
 import socket
 import sys
+import threading
+import time
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from controller.params import STRATEGIES
 from controller.scenario import ScenarioError, load_scenario
@@ -79,6 +84,34 @@ def bind_listening_socket(host: str, port: int) -> socket.socket:
     sock.listen(128)
     sock.set_inheritable(True)
     return sock
+
+
+@contextlib.contextmanager
+def serving_in_thread(app: Any, sock: socket.socket,
+                      start_timeout_s: float = 20.0) -> Iterator[str]:
+    """Serve `app` with uvicorn on the bound socket `sock` from a background thread;
+    yields the base URL once uvicorn is up, and stops it (and closes `sock`) on exit.
+
+    For an in-process console (the benchmark, the tests); `serve` runs uvicorn in the
+    main thread instead, so that it handles the signals.
+    """
+    import uvicorn
+
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + start_timeout_s
+        while not server.started and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if not server.started:
+            raise RuntimeError("uvicorn did not start")
+        host, port = sock.getsockname()[:2]
+        yield f"http://{host}:{port}"
+    finally:
+        server.should_exit = True
+        thread.join(10)
+        sock.close()
 
 
 def console_url(host: str, port: int) -> str:

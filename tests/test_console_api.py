@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import threading
 import time
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -13,13 +12,12 @@ from typing import Any
 import httpx
 import numpy as np
 import pytest
-import uvicorn
 import websockets.sync.client as ws_client
 
 from controller.scenario import load_scenario
 from controller.step import MODULES
 from server.app import Console, create_app
-from server.cli_serve import bind_listening_socket
+from server.cli_serve import bind_listening_socket, serving_in_thread
 
 STATE_KEYS = {"step", "t_s", "q_mm", "force_mN", "theta_rad", "rcm_point_mm", "trocar_mm",
               "strategy", "module", "estop", "params", "paused", "loop", "master_command",
@@ -50,22 +48,12 @@ class Server:
 def server() -> Iterator[Server]:
     console = Console(load_scenario("phantom-master-slave"), period_s=0.01)
     console.start()
-    sock = bind_listening_socket("127.0.0.1", 0)
-    uv = uvicorn.Server(uvicorn.Config(create_app(console), log_level="warning"))
-    thread = threading.Thread(target=uv.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not uv.started and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert uv.started, "uvicorn did not start"
-    url = f"http://127.0.0.1:{sock.getsockname()[1]}"
     try:
-        yield Server(console, url)
+        with serving_in_thread(create_app(console),
+                               bind_listening_socket("127.0.0.1", 0)) as url:
+            yield Server(console, url)
     finally:
-        uv.should_exit = True
-        thread.join(10)
         console.stop()
-        sock.close()
 
 
 @pytest.fixture(autouse=True)

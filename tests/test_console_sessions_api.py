@@ -5,7 +5,6 @@ viser on its internal port, a sessions directory of the test's own)."""
 from __future__ import annotations
 
 import json
-import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -13,12 +12,11 @@ from typing import Any
 
 import httpx
 import pytest
-import uvicorn
 import websockets.sync.client as ws_client
 
 from controller.scenario import load_scenario
 from server.app import Console, create_app
-from server.cli_serve import bind_listening_socket
+from server.cli_serve import bind_listening_socket, serving_in_thread
 from sessions.reader import load_session
 
 
@@ -63,21 +61,12 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     console = Console(load_scenario("phantom-master-slave"), period_s=0.01,
                       sessions_dir=sessions_dir)
     console.start()
-    sock = bind_listening_socket("127.0.0.1", 0)
-    uv = uvicorn.Server(uvicorn.Config(create_app(console), log_level="warning"))
-    thread = threading.Thread(target=uv.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not uv.started and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert uv.started, "uvicorn did not start"
     try:
-        yield Server(console, f"http://127.0.0.1:{sock.getsockname()[1]}")
+        with serving_in_thread(create_app(console),
+                               bind_listening_socket("127.0.0.1", 0)) as url:
+            yield Server(console, url)
     finally:
-        uv.should_exit = True
-        thread.join(10)
         console.stop()
-        sock.close()
 
 
 @pytest.fixture(autouse=True)

@@ -14,7 +14,6 @@ from typing import Any
 
 import httpx
 import msgspec
-import uvicorn
 import viser
 import websockets.sync.client as ws_client
 import zstandard
@@ -23,7 +22,7 @@ from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
 from controller.scenario import load_scenario
 from server.app import Console, create_app
 from server.auth import OperatorAccess, OperatorToken
-from server.cli_serve import bind_listening_socket
+from server.cli_serve import bind_listening_socket, serving_in_thread
 
 TOKEN = "test-operator-token-7f3a"
 BEARER = {"Authorization": f"Bearer {TOKEN}"}
@@ -53,22 +52,13 @@ def served_console(sessions_dir: Path, token: str | None = TOKEN,
     sock = bind_listening_socket("127.0.0.1", 0)
     if send_buffer_bytes is not None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer_bytes)
-    uv = uvicorn.Server(uvicorn.Config(create_app(console), log_level="warning"))
-    thread = threading.Thread(target=uv.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
     try:
-        deadline = time.monotonic() + 20
-        while not uv.started and time.monotonic() < deadline:
-            time.sleep(0.05)
-        assert uv.started, "uvicorn did not start"
-        served = Served(console, f"http://127.0.0.1:{sock.getsockname()[1]}")
-        yield served
-        served.http.close()
+        with serving_in_thread(create_app(console), sock) as url:
+            served = Served(console, url)
+            yield served
+            served.http.close()
     finally:
-        uv.should_exit = True
-        thread.join(10)
         console.stop()
-        sock.close()
 
 
 def wait_for(condition: Callable[[], Any], timeout_s: float = 15.0, what: str = "") -> Any:
