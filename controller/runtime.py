@@ -13,17 +13,14 @@ supervisor check the command, send it to the plant. This module holds the middle
   loop's learning as it is.
 - `held_output`: what the controller reports for a step the supervisor holds (zero
   command, no learning).
-- `assemble_sample`: the `Sample` of one step from the reading, the controller's
-  output and the command sent. For the twin it equals `Simulation.step`'s sample bit
-  for bit; for a plant that does not know the true force, trocar, eye rotation and RCM
-  error, those fields are None (controller.simulation.TWIN_ONLY_FIELDS).
+- The `Sample` of a step is built by `controller.simulation.assemble_sample`, the
+  same function `Simulation.step` uses.
 
 Units: mm, mN, rad, s; base frame (z up) unless a name says abc (sensor frame).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,18 +29,10 @@ import numpy as np
 from controller.forces import sensor_to_base
 from controller.kinematics import HpsmKinematics
 from controller.params import ControllerParams
-from controller.rbf import RbfApproximator, bandwidth_eq25
+from controller.rbf import RbfApproximator
 from controller.scenario import Scenario
-from controller.simulation import TWIN_ONLY_FIELDS, Sample, Simulation, pivot_point
+from controller.simulation import Simulation, approximator_for
 from controller.step import LearningState, OperatorCommand, StepOutput, controller_step
-
-
-def approximator_for(scenario: Scenario, robot: HpsmKinematics) -> RbfApproximator:
-    """The RBF approximator a scenario asks for (as `Simulation` builds it)."""
-    sigma = scenario.rbf.sigma_mm or bandwidth_eq25(
-        robot.joint_lower_mm, robot.joint_upper_mm, scenario.rbf.p)
-    return RbfApproximator.on_grid(robot.joint_lower_mm, robot.joint_upper_mm,
-                                   scenario.rbf.p, sigma)
 
 
 class ControllerRuntime:
@@ -143,41 +132,3 @@ def held_output(runtime: ControllerRuntime, q_mm: np.ndarray,
         tau_xyz_mN=sensor_to_base(tau_abc_mN, runtime.robot.angles(q_mm)),
         tau_norm_mN=float(np.linalg.norm(tau_abc_mN)), theta_rate_rad_s=np.zeros(2),
         kappa_norm=0.0)
-
-
-@dataclass(frozen=True)
-class TwinTruth:
-    """What only a simulated plant knows about a step (base frame): the noise-free
-    force on the tool (mN), the trocar centre (mm), the lateral distance of the tool
-    axis from it (mm) and the eye's orientation (3x3)."""
-
-    true_force_mN: np.ndarray
-    trocar_mm: np.ndarray
-    rcm_error_mm: float
-    eye_rotation: np.ndarray
-
-
-def assemble_sample(step: int, t_s: float, q_mm: np.ndarray, tau_abc_mN: np.ndarray,
-                    output: StepOutput, qdot_sent_mm_s: np.ndarray,
-                    runtime: ControllerRuntime, command: OperatorCommand,
-                    at_limit: np.ndarray, truth: TwinTruth | None) -> Sample:
-    """The sample of one step: the state it started from (q_mm, tau_abc_mN), what the
-    controller computed (output), the joint velocity sent to the plant (qdot_sent_mm_s,
-    after the supervisor), the operator's command and the joints stopped at a limit."""
-    robot = runtime.robot
-    gimbal_a, axis = robot.tool_axis(q_mm)
-    gimbal_a_rate, axis_rate = robot.axis_rates(q_mm, qdot_sent_mm_s)
-    common = dict(
-        step=step, t_s=t_s, q_mm=q_mm, qdot_cmd_mm_s=qdot_sent_mm_s, tau_abc_mN=tau_abc_mN,
-        tau_xyz_mN=output.tau_xyz_mN, tau_norm_mN=output.tau_norm_mN,
-        theta_rad=robot.angles(q_mm), theta_rate_rad_s=output.theta_rate_rad_s,
-        rcm_point_mm=runtime.rcm_point_mm,
-        pivot_mm=pivot_point(gimbal_a, axis, gimbal_a_rate, axis_rate),
-        tip_mm=gimbal_a + (robot.d0_mm + q_mm[4]) * axis, gimbal_a_mm=gimbal_a,
-        tool_axis=axis, master=command, strategy=runtime.params.strategy,
-        module=output.module, learning=output.learning, kappa_norm=output.kappa_norm,
-        at_limit=at_limit)
-    if truth is None:
-        return Sample(**common, **dict.fromkeys(TWIN_ONLY_FIELDS))
-    return Sample(**common, true_force_mN=truth.true_force_mN, trocar_mm=truth.trocar_mm,
-                  rcm_error_mm=truth.rcm_error_mm, eye_rotation=truth.eye_rotation)

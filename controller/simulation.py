@@ -20,7 +20,7 @@ from controller.master import Feedback, MasterScript, SweepOperator
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator, bandwidth_eq25
 from controller.scenario import Scenario
-from controller.step import LearningState, OperatorCommand, controller_step
+from controller.step import LearningState, OperatorCommand, StepOutput, controller_step
 from controller.twin.plant import EyeRotation, PlantState, advance, observe
 
 # Fields only a simulated plant knows; a robot's samples hold None there.
@@ -113,6 +113,52 @@ def pivot_point(gimbal_a_mm: np.ndarray, axis: np.ndarray, gimbal_a_rate: np.nda
     return gimbal_a_mm + depth * axis
 
 
+def approximator_for(scenario: Scenario, robot: HpsmKinematics) -> RbfApproximator:
+    """The RBF approximator a scenario asks for (sigma 0 means Eq. 25)."""
+    sigma = scenario.rbf.sigma_mm or bandwidth_eq25(
+        robot.joint_lower_mm, robot.joint_upper_mm, scenario.rbf.p)
+    return RbfApproximator.on_grid(robot.joint_lower_mm, robot.joint_upper_mm,
+                                   scenario.rbf.p, sigma)
+
+
+@dataclass(frozen=True)
+class TwinTruth:
+    """What only a simulated plant knows about a step (base frame): the noise-free
+    force on the tool (mN), the trocar centre (mm), the lateral distance of the tool
+    axis from it (mm) and the eye's orientation (3x3)."""
+
+    true_force_mN: np.ndarray
+    trocar_mm: np.ndarray
+    rcm_error_mm: float
+    eye_rotation: np.ndarray
+
+
+def assemble_sample(step: int, t_s: float, q_mm: np.ndarray, tau_abc_mN: np.ndarray,
+                    output: StepOutput, qdot_sent_mm_s: np.ndarray,
+                    robot: HpsmKinematics, rcm_point_mm: np.ndarray, strategy: str,
+                    command: OperatorCommand, at_limit: np.ndarray,
+                    truth: TwinTruth | None) -> Sample:
+    """The sample of one step: the state it started from (q_mm, tau_abc_mN), what the
+    controller computed (output), the joint velocity sent to the plant (qdot_sent_mm_s,
+    after any supervisor), the operator's command and the joints stopped at a limit.
+    Without `truth` (a robot) the TWIN_ONLY_FIELDS are None."""
+    gimbal_a, axis = robot.tool_axis(q_mm)
+    gimbal_a_rate, axis_rate = robot.axis_rates(q_mm, qdot_sent_mm_s)
+    common = dict(
+        step=step, t_s=t_s, q_mm=q_mm, qdot_cmd_mm_s=qdot_sent_mm_s, tau_abc_mN=tau_abc_mN,
+        tau_xyz_mN=output.tau_xyz_mN, tau_norm_mN=output.tau_norm_mN,
+        theta_rad=robot.angles(q_mm), theta_rate_rad_s=output.theta_rate_rad_s,
+        rcm_point_mm=rcm_point_mm,
+        pivot_mm=pivot_point(gimbal_a, axis, gimbal_a_rate, axis_rate),
+        tip_mm=gimbal_a + (robot.d0_mm + q_mm[4]) * axis, gimbal_a_mm=gimbal_a,
+        tool_axis=axis, master=command, strategy=strategy, module=output.module,
+        learning=output.learning, kappa_norm=output.kappa_norm, at_limit=at_limit)
+    if truth is None:
+        return Sample(**common, **dict.fromkeys(TWIN_ONLY_FIELDS))
+    return Sample(**common, true_force_mN=truth.true_force_mN, trocar_mm=truth.trocar_mm,
+                  rcm_error_mm=truth.rcm_error_mm, eye_rotation=truth.eye_rotation)
+
+
 @dataclass
 class Simulation:
     """The twin in closed loop with a controller, stepped by its owner.
@@ -130,10 +176,7 @@ class Simulation:
 
     def __post_init__(self) -> None:
         self.robot = HpsmKinematics(Path(self.scenario.urdf) if self.scenario.urdf else None)
-        sigma = self.scenario.rbf.sigma_mm or bandwidth_eq25(
-            self.robot.joint_lower_mm, self.robot.joint_upper_mm, self.scenario.rbf.p)
-        self.approximator = RbfApproximator.on_grid(
-            self.robot.joint_lower_mm, self.robot.joint_upper_mm, self.scenario.rbf.p, sigma)
+        self.approximator = approximator_for(self.scenario, self.robot)
         self.reset()
 
     @classmethod
@@ -189,21 +232,11 @@ class Simulation:
         next_state = advance(self.scenario.plant, self.robot, state, contact, out.qdot_mm_s,
                              self.step_s)
 
-        gimbal_a, axis = self.robot.tool_axis(state.q_mm)
-        gimbal_a_rate, axis_rate = self.robot.axis_rates(state.q_mm, out.qdot_mm_s)
-        sample = Sample(
-            step=self.step_index, t_s=state.t_s, q_mm=state.q_mm,
-            qdot_cmd_mm_s=out.qdot_mm_s, tau_abc_mN=reading, tau_xyz_mN=out.tau_xyz_mN,
-            tau_norm_mN=out.tau_norm_mN, true_force_mN=contact.force_mN,
-            theta_rad=self.robot.angles(state.q_mm), theta_rate_rad_s=out.theta_rate_rad_s,
-            rcm_point_mm=self.rcm_point_mm,
-            pivot_mm=pivot_point(gimbal_a, axis, gimbal_a_rate, axis_rate),
-            trocar_mm=contact.trocar_mm, tip_mm=gimbal_a + (self.robot.d0_mm + state.q_mm[4])
-            * axis, gimbal_a_mm=gimbal_a, tool_axis=axis, rcm_error_mm=contact.offset_mm,
-            eye_rotation=contact.eye_rotation, master=command, strategy=self.params.strategy,
-            module=out.module, learning=out.learning, kappa_norm=out.kappa_norm,
-            at_limit=next_state.at_limit,
-        )
+        sample = assemble_sample(
+            self.step_index, state.t_s, state.q_mm, reading, out, out.qdot_mm_s, self.robot,
+            self.rcm_point_mm, self.params.strategy, command, next_state.at_limit,
+            TwinTruth(contact.force_mN, contact.trocar_mm, contact.offset_mm,
+                      contact.eye_rotation))
         self.plant_state = next_state
         self.step_index += 1
         return sample

@@ -23,13 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.runtime import (
-    ControllerRuntime,
-    SimulationRuntime,
-    assemble_sample,
-    held_output,
-)
-from controller.simulation import Sample, Simulation
+from controller.runtime import ControllerRuntime, SimulationRuntime, held_output
+from controller.simulation import Sample, Simulation, assemble_sample
 from controller.step import OperatorCommand
 from server.plant import Plant, TwinPlant
 from server.safety import Limited, SafetyLimits, Supervisor, Trip
@@ -89,9 +84,10 @@ class ControlCycle:
 
         plant.set_enabled(limited is not None)
         plant_at_limit = plant.command(qdot)
+        runtime = self.runtime
         sample = assemble_sample(step, t_s, reading.q_mm, reading.tau_abc_mN, output, qdot,
-                                 self.runtime, given,
-                                 np.asarray(plant_at_limit, dtype=bool) | stopped,
+                                 runtime.robot, runtime.rcm_point_mm, runtime.params.strategy,
+                                 given, np.asarray(plant_at_limit, dtype=bool) | stopped,
                                  reading.truth)
         started = tuple(c for c in supervisor.clamping if c not in previous_clamps)
         return CycleResult(sample, tuple(trips), started,

@@ -23,8 +23,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from controller.runtime import TwinTruth
-from controller.simulation import Simulation
+from controller.simulation import Simulation, TwinTruth
 from controller.twin.eye import Contact
 from controller.twin.plant import PlantState, advance, observe
 
