@@ -55,6 +55,11 @@ class SampleBuffer(Generic[T]):
             self.pushed += 1
             self._ready.notify()
 
+    def count_dropped(self, n: int = 1) -> None:
+        """Count entries dropped elsewhere (for example after a write error)."""
+        with self._ready:
+            self.dropped += n
+
     def drain(self) -> list[T]:
         """Everything buffered, oldest first; the buffer is empty afterwards."""
         with self._ready:

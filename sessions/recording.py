@@ -40,6 +40,7 @@ from mcap.writer import CompressionType, Writer
 from controller.params import ControllerParams
 from controller.scenario import Scenario, build_scenario
 from controller.simulation import Sample, Simulation
+from server.stream import SampleBuffer
 from sessions.schemas import (
     CHANNELS,
     EVENT_KINDS,
@@ -450,40 +451,6 @@ def start_recording(sim: Simulation, path: str | Path, *, label: str = "",
     return Recorder(path, metadata, **recorder_options)
 
 
-class DropOldestQueue:
-    """A bounded FIFO that never blocks: when full, `put` drops the oldest item and
-    counts it in `dropped`. Thread-safe; `drain` takes everything at once."""
-
-    def __init__(self, maxsize: int) -> None:
-        if maxsize < 1:
-            raise ValueError(f"queue size must be >= 1, got {maxsize}")
-        self.maxsize = maxsize
-        self.dropped = 0
-        self._items: deque[Any] = deque()
-        self._lock = threading.Lock()
-
-    def put(self, item: Any) -> None:
-        with self._lock:
-            if len(self._items) >= self.maxsize:
-                self._items.popleft()
-                self.dropped += 1
-            self._items.append(item)
-
-    def count_dropped(self, n: int = 1) -> None:
-        """Count items dropped elsewhere (for example after a write error)."""
-        with self._lock:
-            self.dropped += n
-
-    def drain(self) -> list[Any]:
-        with self._lock:
-            items = list(self._items)
-            self._items.clear()
-        return items
-
-    def __len__(self) -> int:
-        return len(self._items)
-
-
 class Recorder:
     """Records the live loop to `path` without ever blocking it.
 
@@ -506,7 +473,7 @@ class Recorder:
         if not flush_period_s > 0:
             raise ValueError(f"flush_period_s must be > 0, got {flush_period_s}")
         self.path = Path(path)
-        self._samples = DropOldestQueue(queue_size)
+        self._samples: SampleBuffer[Any] = SampleBuffer("recorder", queue_size)
         self._events: deque[tuple[int, int, dict[str, Any]]] = deque()
         self._order_lock = threading.Lock()
         self._order = 0
@@ -539,7 +506,7 @@ class Recorder:
         the epoch), for a sample held back before the recorder existed; default now."""
         if self._closed:
             return
-        self._samples.put((self._next_order(),
+        self._samples.sample((self._next_order(),
                            time.time_ns() if log_time_ns is None else int(log_time_ns), sample))
 
     def event(self, kind: str, step: int, t_s: float, data: dict[str, Any] | None = None,

@@ -14,9 +14,9 @@ from test_sessions_support import hand_driven_session, scripted_session
 from controller.scenario import load_scenario
 from controller.simulation import Simulation
 from controller.step import OperatorCommand
+from server.stream import SampleBuffer
 from sessions.reader import SessionError, SessionReader, load_session, sample_from_dict
 from sessions.recording import (
-    DropOldestQueue,
     Recorder,
     RecordingError,
     make_event,
@@ -134,12 +134,15 @@ def test_recorded_file_is_indexed_for_time_queries(tmp_path):
 
 
 def test_drop_oldest_queue_counts_what_it_drops():
-    queue = DropOldestQueue(3)
+    """The recorder's sample queue is the loop's drop-oldest buffer."""
+    queue = SampleBuffer("recorder", 3)
     for i in range(5):
-        queue.put(i)
+        queue.sample(i)
     assert queue.dropped == 2
     assert queue.drain() == [2, 3, 4]
     assert queue.drain() == []
+    queue.count_dropped()
+    assert queue.dropped == 3
 
 
 def test_recorder_refuses_bad_metadata_and_events(tmp_path):
