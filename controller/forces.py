@@ -30,9 +30,11 @@ def sensor_to_base(tau_abc_mN: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
 
     Written out, since it runs every control step (the matrix form is sensor_rotation).
     """
-    c1, s1 = math.cos(theta_rad[0]), math.sin(theta_rad[0])
-    c2, s2 = math.cos(theta_rad[1]), math.sin(theta_rad[1])
-    a, b, c = tau_abc_mN
+    theta1, theta2 = np.asarray(theta_rad, dtype=float).tolist()
+    c1, s1 = math.cos(theta1), math.sin(theta1)
+    c2, s2 = math.cos(theta2), math.sin(theta2)
+    # Python floats: for three elements, scalar maths is cheaper than numpy's.
+    a, b, c = np.asarray(tau_abc_mN, dtype=float).tolist()
     return np.array([c1 * a - s1 * c,
                      s1 * s2 * a + c2 * b + c1 * s2 * c,
                      s1 * c2 * a - s2 * b + c1 * c2 * c])

@@ -61,6 +61,12 @@ class RobotKinematics(Protocol):
         ...
 
 
+def _floats(q_mm: np.ndarray) -> list[float]:
+    """q as Python floats. The per-step maths here works on scalars: for vectors of two
+    to five elements, Python arithmetic is several times cheaper than numpy calls."""
+    return np.asarray(q_mm, dtype=float).tolist()
+
+
 def default_urdf_path() -> Path:
     """The HPSM URDF shipped inside the package."""
     return Path(str(resources.files("controller") / "robots" / "hpsm.urdf"))
@@ -107,10 +113,14 @@ class HpsmKinematics:
             raise ValueError("the needle_link frame must sit at its joint's origin")
         # Where each of (q1, q2, phi_a, phi_b, q5, q3, q4) goes in Pinocchio's q; the
         # first five are the serial chain's Jacobian columns.
-        self._cfg_index = np.array([self._i.lower_x, self._i.lower_y, self._i.theta1,
-                                    self._i.theta2, self._i.insertion, self._i.upper_x,
-                                    self._i.upper_y])
-        chain = self._cfg_index[:5]
+        cfg_index = np.array([self._i.lower_x, self._i.lower_y, self._i.theta1,
+                              self._i.theta2, self._i.insertion, self._i.upper_x,
+                              self._i.upper_y])
+        if sorted(cfg_index.tolist()) != list(range(self.model.nq)):
+            raise ValueError("the URDF must have exactly the HPSM's seven one-dof joints")
+        # Pinocchio's q lists, at each of its indices, which of the seven values above.
+        self._cfg_order = np.argsort(cfg_index).tolist()
+        chain = cfg_index[:5]
         # A slice when the chain's columns are contiguous and in order (they are for
         # the shipped URDF): slicing is cheaper than fancy indexing.
         self._chain_cols: slice | np.ndarray = (
@@ -129,7 +139,8 @@ class HpsmKinematics:
     # ---- coordinates -------------------------------------------------------------
 
     def angles(self, q_mm: np.ndarray) -> np.ndarray:
-        return np.arctan(np.array([q_mm[0] - q_mm[2], q_mm[1] - q_mm[3]]) / self.h_mm)
+        q1, q2, q3, q4, _ = _floats(q_mm)
+        return np.array([math.atan((q1 - q3) / self.h_mm), math.atan((q2 - q4) / self.h_mm)])
 
     def pinocchio_configuration(self, q_mm: np.ndarray) -> np.ndarray:
         """Pinocchio's q (metres, radians) for joint vector q_mm.
@@ -138,13 +149,13 @@ class HpsmKinematics:
         phi_b = atan(tan(theta2) cos(theta1)), which points the axis along
         (tan theta1, tan theta2, -1).
         """
+        q1, q2, q3, q4, q5 = _floats(q_mm)
         h = self.h_mm
-        phi_a = math.atan((q_mm[0] - q_mm[2]) / h)
-        phi_b = math.atan((q_mm[1] - q_mm[3]) / h * math.cos(phi_a))
-        cfg = np.empty(self.model.nq)
-        cfg[self._cfg_index] = (q_mm[0] / MM_PER_M, q_mm[1] / MM_PER_M, phi_a, phi_b,
-                                q_mm[4] / MM_PER_M, q_mm[2] / MM_PER_M, q_mm[3] / MM_PER_M)
-        return cfg
+        phi_a = math.atan((q1 - q3) / h)
+        phi_b = math.atan((q2 - q4) / h * math.cos(phi_a))
+        values = (q1 / MM_PER_M, q2 / MM_PER_M, phi_a, phi_b, q5 / MM_PER_M, q3 / MM_PER_M,
+                  q4 / MM_PER_M)
+        return np.array([values[k] for k in self._cfg_order])
 
     def urdf_configuration(self, q_mm: np.ndarray) -> np.ndarray:
         return self.pinocchio_configuration(q_mm)
@@ -161,10 +172,13 @@ class HpsmKinematics:
     def tool_axis(self, q_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         # The closed form of the URDF's chain (tests check it against Pinocchio's forward
         # kinematics); it runs several times a step, so it avoids a Pinocchio round trip.
-        dx, dy = q_mm[0] - q_mm[2], q_mm[1] - q_mm[3]
+        q1, q2, q3, q4, _ = _floats(q_mm)
+        return np.array([q1, q2, 0.0]), np.array(self._axis(q1 - q3, q2 - q4))
+
+    def _axis(self, dx: float, dy: float) -> tuple[float, float, float]:
+        """The unit tool axis for A - B = (dx, dy, -h), as Python floats."""
         length = math.sqrt(dx * dx + dy * dy + self.h_mm * self.h_mm)
-        gimbal_a = np.array([q_mm[0], q_mm[1], 0.0])
-        return gimbal_a, np.array([dx / length, dy / length, -self.h_mm / length])
+        return dx / length, dy / length, -self.h_mm / length
 
     def point_on_axis(self, q_mm: np.ndarray, depth_mm: float) -> np.ndarray:
         """The axis point depth_mm below A (mm, base frame)."""
@@ -176,57 +190,60 @@ class HpsmKinematics:
 
     def axis_rates(self, q_mm: np.ndarray,
                    qdot_mm_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        _, axis = self.tool_axis(q_mm)
-        length = self.h_mm / -axis[2]
-        a_rate = np.array([qdot_mm_s[0], qdot_mm_s[1], 0.0])
-        relative = a_rate - np.array([qdot_mm_s[2], qdot_mm_s[3], 0.0])
-        return a_rate, (relative - float(relative @ axis) * axis) / length
+        q1, q2, q3, q4, _ = _floats(q_mm)
+        v1, v2, v3, v4, _ = _floats(qdot_mm_s)
+        tx, ty, tz = self._axis(q1 - q3, q2 - q4)
+        length = self.h_mm / -tz
+        # The relative velocity of A and B is lateral (both move in their planes);
+        # t_dot is its part normal to t, over |A - B|.
+        rx, ry = v1 - v3, v2 - v4
+        along = rx * tx + ry * ty
+        return np.array([v1, v2, 0.0]), np.array([(rx - along * tx) / length,
+                                                  (ry - along * ty) / length,
+                                                  -along * tz / length])
 
     # ---- Jacobian ----------------------------------------------------------------
 
-    def _chain_derivative(self, q_mm: np.ndarray) -> np.ndarray:
-        """d(chain coordinates)/dq: rows lower_x, lower_y, phi_a, phi_b, insertion.
+    def jacobian(self, q_mm: np.ndarray, rcm_depth_mm: float) -> np.ndarray:
+        q1, q2, q3, q4, q5 = _floats(q_mm)
+        frame_jac = pin.computeFrameJacobian(self.model, self.data,
+                                             self.pinocchio_configuration(q_mm),
+                                             self._needle_frame, pin.LOCAL_WORLD_ALIGNED)
+        # Rows (v; omega) of the needle frame origin o, columns the serial chain's
+        # coordinates (lower_x, lower_y, phi_a, phi_b, insertion) in m or rad.
+        vx, vy, vz, wx, wy, wz = frame_jac[:, self._chain_cols].tolist()
+        # The material point p at depth a below A is (a - q5) further along the axis
+        # than o: v_p = v_o + omega x (p - o). Its Jacobian columns, P (m/m, m/rad):
+        tx, ty, tz = self._axis(q1 - q3, q2 - q4)
+        reach = (rcm_depth_mm - q5) / MM_PER_M
+        rx, ry, rz = reach * tx, reach * ty, reach * tz
+        px = [v + w_y * rz - w_z * ry for v, w_y, w_z in zip(vx, wy, wz, strict=True)]
+        py = [v + w_z * rx - w_x * rz for v, w_z, w_x in zip(vy, wz, wx, strict=True)]
+        pz = [v + w_x * ry - w_y * rx for v, w_x, w_y in zip(vz, wx, wy, strict=True)]
 
-        Prismatic rows are in m/mm, angle rows in rad/mm.
-        """
+        # J_t = P d(chain)/dq. The chain's prismatic coordinates are q1, q2, q5 (m/mm);
+        # phi_a = atan(u), phi_b = atan(v cos(phi_a)) with u = (q1 - q3) / h,
+        # v = (q2 - q4) / h depend on q1..q4 (rad/mm). Scaled to mm/mm, J_t's columns:
+        # [P0 + a P2 + c P3, P1 + b P3, -(a P2 + c P3), -b P3, P4].
         h = self.h_mm
-        u = (q_mm[0] - q_mm[2]) / h
-        v = (q_mm[1] - q_mm[3]) / h
+        u = (q1 - q3) / h
+        v = (q2 - q4) / h
         phi_a = math.atan(u)
         cos_a, sin_a = math.cos(phi_a), math.sin(phi_a)
         d_phi_a = 1.0 / (h * (1.0 + u * u))
         w = v * cos_a
         d_phi_b = 1.0 / (1.0 + w * w)
         # d phi_b / dq = (d v cos_a - v sin_a d phi_a) / (1 + w^2), d v = (0, 1, 0, -1, 0) / h
-        cross = -v * sin_a * d_phi_a * d_phi_b
-        along = cos_a / h * d_phi_b
-        m = 1.0 / MM_PER_M
-        return np.array([
-            [m, 0.0, 0.0, 0.0, 0.0],
-            [0.0, m, 0.0, 0.0, 0.0],
-            [d_phi_a, 0.0, -d_phi_a, 0.0, 0.0],
-            [cross, along, -cross, -along, 0.0],
-            [0.0, 0.0, 0.0, 0.0, m],
-        ])
-
-    def jacobian(self, q_mm: np.ndarray, rcm_depth_mm: float) -> np.ndarray:
-        frame_jac = pin.computeFrameJacobian(self.model, self.data,
-                                             self.pinocchio_configuration(q_mm),
-                                             self._needle_frame, pin.LOCAL_WORLD_ALIGNED)
-        # computeFrameJacobian placed the joints; the needle frame is its joint's origin.
-        axis = -self.data.oMi[self._needle_joint].rotation[:, 2]
-        # The material point at depth a below A is (a - q5) further along the axis than
-        # the needle frame origin o: v_p = v_o + omega x (p - o) = v_o - [p - o]x omega.
-        ox, oy, oz = (rcm_depth_mm - q_mm[4]) / MM_PER_M * axis
-        skew = np.array([[0.0, -oz, oy], [oz, 0.0, -ox], [-oy, ox, 0.0]])
-        chain = frame_jac[:, self._chain_cols]
-        jac = np.empty((5, 5))
-        jac[:3] = (chain[:3] - skew @ chain[3:]) @ self._chain_derivative(q_mm) * MM_PER_M
-        h = self.h_mm
-        u = (q_mm[0] - q_mm[2]) / h
-        v = (q_mm[1] - q_mm[3]) / h
+        a = d_phi_a * MM_PER_M
+        c = -v * sin_a * d_phi_a * d_phi_b * MM_PER_M
+        b = cos_a / h * d_phi_b * MM_PER_M
+        rows = []
+        for p0, p1, p2, p3, p4 in (px, py, pz):
+            turn = a * p2 + c * p3
+            rows.append((p0 + turn, p1 + b * p3, -turn, -b * p3, p4))
+        # The angle rows: theta_i = atan of the gimbals' offset over h.
         du = 1.0 / (h * (1.0 + u * u))
         dv = 1.0 / (h * (1.0 + v * v))
-        jac[3] = (du, 0.0, -du, 0.0, 0.0)
-        jac[4] = (0.0, dv, 0.0, -dv, 0.0)
-        return jac
+        rows.append((du, 0.0, -du, 0.0, 0.0))
+        rows.append((0.0, dv, 0.0, -dv, 0.0))
+        return np.array(rows)

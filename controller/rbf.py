@@ -82,12 +82,13 @@ class RbfApproximator:
 def _outer_all(factors: list[np.ndarray]) -> np.ndarray:
     """Flattened outer product of 1-D arrays, first factor slowest (C order).
 
-    Split in halves so the large intermediate arrays are made once, not per factor.
+    Built from the last factor up, so each product has a long inner loop (numpy's
+    per-row overhead dominates short ones); the last one makes the full-size array.
     """
-    if len(factors) == 1:
-        return factors[0]
-    half = len(factors) // 2
-    return np.multiply.outer(_outer_all(factors[:half]), _outer_all(factors[half:])).ravel()
+    product = factors[-1]
+    for factor in reversed(factors[:-1]):
+        product = np.multiply.outer(factor, product).ravel()
+    return product
 
 
 def kappa(weights: np.ndarray, bias: np.ndarray, features: np.ndarray) -> np.ndarray:
@@ -95,4 +96,6 @@ def kappa(weights: np.ndarray, bias: np.ndarray, features: np.ndarray) -> np.nda
 
     weights: (5, 2, k); bias: (5, 2); features: S(q), (k,).
     """
-    return weights @ features + bias
+    # As one (10, k) matrix-vector product: cheaper than a stack of ten (1, k) ones.
+    rows = weights.reshape(-1, features.shape[0])
+    return (rows @ features).reshape(bias.shape) + bias

@@ -92,7 +92,9 @@ def _bounded(d_weights: np.ndarray, d_bias: np.ndarray, features: np.ndarray,
 def rcm_depth(robot: RobotKinematics, q_mm: np.ndarray, rcm_point_mm: np.ndarray) -> float:
     """Depth (mm) below A, along the tool axis, of the axis point nearest the RCM point."""
     gimbal_a, axis = robot.tool_axis(q_mm)
-    return float((rcm_point_mm - gimbal_a) @ axis)
+    (ax, ay, az), (tx, ty, tz) = gimbal_a.tolist(), axis.tolist()
+    px, py, pz = np.asarray(rcm_point_mm, dtype=float).tolist()
+    return (px - ax) * tx + (py - ay) * ty + (pz - az) * tz
 
 
 def controller_step(params: ControllerParams, robot: RobotKinematics,
@@ -107,18 +109,19 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
     """
     theta = robot.angles(q_mm)
     tau_xyz = sensor_to_base(tau_abc_mN, theta)
-    tau_norm = math.sqrt(float(tau_abc_mN @ tau_abc_mN))
+    tau_a, tau_b, tau_c = np.asarray(tau_abc_mN, dtype=float).tolist()
+    tau_norm = math.sqrt(tau_a * tau_a + tau_b * tau_b + tau_c * tau_c)
     jac = robot.jacobian(q_mm, rcm_depth(robot, q_mm, rcm_point_mm))
-    jac_inv = np.linalg.inv(jac)
-    rotation_columns = jac_inv[:, 3:5]
+    rotation_columns = np.linalg.inv(jac)[:, 3:5]
 
     operator_rate = np.asarray(command.theta_rad_s, dtype=float)
-    rotating = math.sqrt(float(operator_rate @ operator_rate)) > params.rotation_deadband_rad_s
+    rate_1, rate_2 = operator_rate.tolist()
+    rotating = math.sqrt(rate_1 * rate_1 + rate_2 * rate_2) > params.rotation_deadband_rad_s
     rate = operator_rate
     module = "idle"
     learning = False
     new_state = state
-    kappa_now = np.zeros((5, 2))
+    kappa_now: np.ndarray | None = None
 
     if params.strategy == "adaptive":
         features = approximator.features(q_mm)
@@ -145,9 +148,16 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
             magnitude = np.abs(operator_rate)
         rate = operator_rate + params.airs_C * magnitude * np.sign(tau_xyz[:2])
 
-    qdot = (rotation_columns + kappa_now) @ rate
+    if kappa_now is None:
+        qdot = rotation_columns @ rate
+        kappa_norm = 0.0
+    else:
+        qdot = (rotation_columns + kappa_now) @ rate
+        flat = kappa_now.ravel()
+        kappa_norm = math.sqrt(float(flat @ flat))
     # Insertion: the joint motion that moves the tool point at the RCM along the axis
-    # only, Jinv [t; 0; 0] = e5 for this Jacobian's structure.
-    qdot = qdot + jac_inv[:, :3] @ (jac[:3, 4] * command.insertion_mm_s)
+    # only, Jinv [J_t e5; 0; 0]. The angle rows of J do not depend on q5, so that vector
+    # is J e5 and the motion is e5 itself: q5 alone, at the commanded speed.
+    qdot[4] += command.insertion_mm_s
     return StepOutput(qdot, new_state, module, learning, tau_xyz, tau_norm, rate,
-                      float(np.linalg.norm(kappa_now)))
+                      kappa_norm)

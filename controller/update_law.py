@@ -23,7 +23,7 @@ import numpy as np
 def update_direction(tau_xyz_mN: np.ndarray, jac_translation: np.ndarray,
                      thetadot_rad_s: np.ndarray) -> np.ndarray:
     """G_ji = (tau_xyz^T J_t)_j thetadot_i, shape (5, 2): the common factor of Eq. 23."""
-    return np.outer(tau_xyz_mN @ jac_translation, thetadot_rad_s)
+    return np.multiply.outer(tau_xyz_mN @ jac_translation, thetadot_rad_s)
 
 
 def weight_bias_update(tau_xyz_mN: np.ndarray, jac_translation: np.ndarray,
@@ -34,6 +34,8 @@ def weight_bias_update(tau_xyz_mN: np.ndarray, jac_translation: np.ndarray,
     gain_mm_per_mN_rad2 is the paper's l_r times the twin's unit scale
     (ControllerParams.learning_gain).
     """
-    common = (gain_mm_per_mN_rad2 * step_s) * update_direction(
-        tau_xyz_mN, jac_translation, thetadot_rad_s)
+    # The scale goes on the two rates rather than on the (5, 2) product: one array
+    # operation fewer per step.
+    common = update_direction(tau_xyz_mN, jac_translation,
+                              (gain_mm_per_mN_rad2 * step_s) * thetadot_rad_s)
     return np.multiply.outer(common, features), common

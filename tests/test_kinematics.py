@@ -102,3 +102,24 @@ def test_sensor_rotation_is_eq2_and_round_trips() -> None:
         assert np.linalg.det(rot) == pytest.approx(1.0)
         tau_xyz = rng.normal(size=3) * 100
         assert np.allclose(sensor_to_base(base_to_sensor(tau_xyz, theta), theta), tau_xyz)
+
+
+def test_insertion_column_inverts_to_e5(robot: HpsmKinematics) -> None:
+    """controller_step moves q5 alone for insertion: the angle rows of J do not depend on
+    q5, so [J_t e5; 0; 0] = J e5 and Jinv of it is e5."""
+    for q in random_joints(np.random.default_rng(6), 10):
+        jac = robot.jacobian(q, 15.0)
+        assert np.array_equal(jac[3:, 4], [0.0, 0.0])
+        motion = np.linalg.inv(jac) @ np.concatenate([jac[:3, 4] * 0.7, [0.0, 0.0]])
+        assert np.allclose(motion, [0.0, 0.0, 0.0, 0.0, 0.7], atol=1e-12)
+
+
+def test_closed_form_tool_axis_is_pinocchios(robot: HpsmKinematics) -> None:
+    """tool_axis (used inside jacobian) is the URDF chain's needle axis and lower gimbal."""
+    needle = robot.model.getFrameId("needle_link")
+    lower = robot.model.getFrameId("gimbal_a_link")
+    for q in random_joints(np.random.default_rng(7), 10):
+        pin.framesForwardKinematics(robot.model, robot.data, robot.urdf_configuration(q))
+        a_mm, t = robot.tool_axis(q)
+        assert np.allclose(-robot.data.oMf[needle].rotation[:, 2], t, atol=1e-12)
+        assert np.allclose(robot.data.oMf[lower].translation * 1000.0, a_mm, atol=1e-9)
