@@ -41,8 +41,14 @@ def sensor_to_base(tau_abc_mN: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
 
 
 def base_to_sensor(tau_xyz_mN: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
-    """Inverse of Eq. 1, used by the twin's sensor model."""
-    return sensor_rotation(theta_rad) @ tau_xyz_mN
+    """Inverse of Eq. 1, used by the twin's sensor model (R tau_xyz written out)."""
+    theta1, theta2 = np.asarray(theta_rad, dtype=float).tolist()
+    c1, s1 = math.cos(theta1), math.sin(theta1)
+    c2, s2 = math.cos(theta2), math.sin(theta2)
+    x, y, z = np.asarray(tau_xyz_mN, dtype=float).tolist()
+    return np.array([c1 * x + s1 * s2 * y + s1 * c2 * z,
+                     c2 * y - s2 * z,
+                     -s1 * x + s2 * c1 * y + c1 * c2 * z])
 
 
 def human_caused_rates(tau_xyz_mN: np.ndarray, thetadot_max_rad_s: float) -> np.ndarray:

@@ -108,7 +108,6 @@ class HpsmKinematics:
         tip_frame = self.model.frames[self.model.getFrameId("tip_link")]
         self.d0_mm = float(-tip_frame.placement.translation[2] * MM_PER_M)
         self._needle_frame = self.model.getFrameId("needle_link")
-        self._needle_joint = self.model.getJointId("insertion")
         if not self.model.frames[self._needle_frame].placement.isIdentity():
             raise ValueError("the needle_link frame must sit at its joint's origin")
         # Where each of (q1, q2, phi_a, phi_b, q5, q3, q4) goes in Pinocchio's q; the

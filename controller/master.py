@@ -79,7 +79,7 @@ class SweepOperator:
 
     def observe(self, feedback: Feedback) -> None:
         progress = float(self.direction * self.rate @ feedback.theta_rate_rad_s)
-        if bool(np.any(feedback.at_limit)) or progress <= 0.0:
+        if feedback.at_limit.any() or progress <= 0.0:
             self.direction = -self.direction
             self.reversals += 1
 

@@ -105,11 +105,14 @@ def pivot_point(gimbal_a_mm: np.ndarray, axis: np.ndarray, gimbal_a_rate: np.nda
     the least-squares s is -(t_dot . P(A_dot)) / |t_dot|^2. None when the axis does not
     rotate (no pivot is defined).
     """
-    rate_sq = float(axis_rate @ axis_rate)
+    # Python floats: for 3-vectors, scalar maths is several times cheaper than numpy's.
+    (rx, ry, rz), (tx, ty, tz) = axis_rate.tolist(), axis.tolist()
+    rate_sq = rx * rx + ry * ry + rz * rz
     if rate_sq < 1e-18:
         return None
-    lateral = gimbal_a_rate - float(gimbal_a_rate @ axis) * axis
-    depth = -float(axis_rate @ lateral) / rate_sq
+    vx, vy, vz = gimbal_a_rate.tolist()
+    along = vx * tx + vy * ty + vz * tz
+    depth = -(rx * (vx - along * tx) + ry * (vy - along * ty) + rz * (vz - along * tz)) / rate_sq
     return gimbal_a_mm + depth * axis
 
 

@@ -113,7 +113,10 @@ class Contact:
 
 
 def _lateral(vector: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    return vector - float(vector @ axis) * axis
+    """The part of vector normal to the unit axis (Python floats: cheaper for three)."""
+    (vx, vy, vz), (tx, ty, tz) = vector.tolist(), axis.tolist()
+    along = vx * tx + vy * ty + vz * tz
+    return np.array([vx - along * tx, vy - along * ty, vz - along * tz])
 
 
 def _rotvec_moving_point(radius_vec: np.ndarray, displacement: np.ndarray) -> np.ndarray:
@@ -168,8 +171,10 @@ def solve_contact(eye: EyeParams, state: EyeState, gimbal_a_mm: np.ndarray,
                 radius_vec, eye.creep_per_s * step_s * yield_mm)
 
     trocar = trocar_rest + yield_mm
-    eye_rotation = pin.exp3(_rotvec_moving_point(radius_vec, yield_mm)) @ (
-        pin.exp3(slip_rotvec) @ pin.exp3(state.disturbance_rotvec))
+    if slip_rotvec is not state.slip_rotvec:
+        # Slip or creep moved the rest orientation during this step.
+        rest_rotation = pin.exp3(slip_rotvec) @ pin.exp3(state.disturbance_rotvec)
+    eye_rotation = pin.exp3(_rotvec_moving_point(radius_vec, yield_mm)) @ rest_rotation
     lateral_after = _lateral(trocar - gimbal_a_mm, axis)
     offset_after = math.sqrt(float(lateral_after @ lateral_after))
     return Contact(force_norm * direction, trocar, offset_after, eye_rotation,

@@ -104,7 +104,9 @@ def limit_scale(q_mm: np.ndarray, dq_mm: np.ndarray, lower_mm: np.ndarray,
     rotation instead of translating the tool in the trocar.
     """
     scale = 1.0
-    for q, dq, lo, hi in zip(q_mm, dq_mm, lower_mm, upper_mm, strict=True):
+    # Python floats: numpy scalars make this five-element loop several times slower.
+    for q, dq, lo, hi in zip(q_mm.tolist(), dq_mm.tolist(), lower_mm.tolist(),
+                             upper_mm.tolist(), strict=True):
         room = (hi - q) if dq > 0 else (lo - q) if dq < 0 else None
         if room is not None:
             scale = min(scale, max(room / dq, 0.0))
@@ -126,9 +128,10 @@ def advance(plant: PlantParams, robot: RobotKinematics, state: PlantState, conta
     requested = qdot
     qdot = requested * limit_scale(state.q_mm, requested * step_s, robot.joint_lower_mm,
                                    robot.joint_upper_mm)
-    q_next = np.clip(state.q_mm + qdot * step_s, robot.joint_lower_mm, robot.joint_upper_mm)
-    at_limit = ((q_next <= robot.joint_lower_mm) & (requested < 0)) | (
-        (q_next >= robot.joint_upper_mm) & (requested > 0))
+    lower, upper = robot.joint_lower_mm, robot.joint_upper_mm
+    # np.minimum(np.maximum()) is np.clip without its dispatch overhead.
+    q_next = np.minimum(np.maximum(state.q_mm + qdot * step_s, lower), upper)
+    at_limit = ((q_next <= lower) & (requested < 0)) | ((q_next >= upper) & (requested > 0))
     # Time from the step count, so that long runs do not accumulate rounding.
     return PlantState(state.step + 1, (state.step + 1) * step_s, q_next, qdot, contact.state,
                       at_limit)
