@@ -112,19 +112,21 @@ class Contact:
     state: EyeState
 
 
-def _lateral(vector: np.ndarray, axis: np.ndarray) -> np.ndarray:
-    """The part of vector normal to the unit axis (Python floats: cheaper for three)."""
-    (vx, vy, vz), (tx, ty, tz) = vector.tolist(), axis.tolist()
+Vec3 = tuple[float, float, float]
+
+
+def _lateral(vector: Vec3, axis: Vec3) -> Vec3:
+    """The part of vector normal to the unit axis."""
+    (vx, vy, vz), (tx, ty, tz) = vector, axis
     along = vx * tx + vy * ty + vz * tz
-    return np.array([vx - along * tx, vy - along * ty, vz - along * tz])
+    return vx - along * tx, vy - along * ty, vz - along * tz
 
 
-def _rotvec_moving_point(radius_vec: np.ndarray, displacement: np.ndarray) -> np.ndarray:
+def _rotvec_moving_point(radius_vec: Vec3, displacement: Vec3) -> Vec3:
     """Small rotation about the centre that moves the point at radius_vec by displacement."""
     (rx, ry, rz), (dx, dy, dz) = radius_vec, displacement
-    # A hand-written cross product: np.cross costs ~10 us on 3-vectors.
-    return np.array([ry * dz - rz * dy, rz * dx - rx * dz, rx * dy - ry * dx]) / float(
-        radius_vec @ radius_vec)
+    r_sq = rx * rx + ry * ry + rz * rz
+    return (ry * dz - rz * dy) / r_sq, (rz * dx - rx * dz) / r_sq, (rx * dy - ry * dx) / r_sq
 
 
 def solve_contact(eye: EyeParams, state: EyeState, gimbal_a_mm: np.ndarray,
@@ -138,44 +140,54 @@ def solve_contact(eye: EyeParams, state: EyeState, gimbal_a_mm: np.ndarray,
     so z is parallel to the right-hand side r and |z| solves a scalar piecewise-linear
     equation. D = 0 is the quasi-static series spring of the module docstring.
     """
-    centre = eye.centre_mm
+    # The 3-vectors are Python floats here: this runs every twin step, and for three
+    # elements scalar maths is several times cheaper than numpy calls.
+    t = np.asarray(axis, dtype=float).tolist()
+    ax, ay, az = np.asarray(gimbal_a_mm, dtype=float).tolist()
+    cx, cy, cz = eye.centre_mm.tolist()
     rest_rotation = state.rest_rotation()
-    trocar_rest = centre + rest_rotation @ (np.asarray(eye.trocar_mm) - centre)
-    radius_vec = trocar_rest - centre
-    offset = _lateral(trocar_rest - gimbal_a_mm, axis)
+    rx, ry, rz = (rest_rotation @ (np.asarray(eye.trocar_mm) - eye.centre_mm)).tolist()
+    radius_vec = (rx, ry, rz)
+    rest_x, rest_y, rest_z = cx + rx, cy + ry, cz + rz
+    ox, oy, oz = _lateral((rest_x - ax, rest_y - ay, rest_z - az), t)
     k_contact, k_eye = eye.contact_stiffness_mN_per_mm, eye.eye_stiffness_mN_per_mm
     damping = eye.eye_damping_mNs_per_mm / step_s
-    rhs = (damping + k_eye) * offset + damping * _lateral(state.yield_mm, axis)
-    rhs_norm = math.sqrt(float(rhs @ rhs))
+    spring = damping + k_eye
+    px, py, pz = _lateral(state.yield_mm.tolist(), t)
+    hx, hy, hz = spring * ox + damping * px, spring * oy + damping * py, spring * oz + damping * pz
+    rhs_norm = math.sqrt(hx * hx + hy * hy + hz * hz)
     slip_rotvec = state.slip_rotvec
 
-    if rhs_norm <= (damping + k_eye) * eye.clearance_mm:
+    if rhs_norm <= spring * eye.clearance_mm:
         # No contact: a damped eye relaxes toward rest, an undamped one is at rest.
-        yield_mm = rhs / (damping + k_eye) - offset
-        force_norm, direction = 0.0, np.zeros(3)
+        yield_mm = (hx / spring - ox, hy / spring - oy, hz / spring - oz)
+        force_norm, (ux, uy, uz) = 0.0, (0.0, 0.0, 0.0)
     else:
-        direction = rhs / rhs_norm
-        total = damping + k_eye + k_contact
-        force_norm = k_contact * (rhs_norm - (damping + k_eye) * eye.clearance_mm) / total
+        ux, uy, uz = hx / rhs_norm, hy / rhs_norm, hz / rhs_norm
+        total = spring + k_contact
+        force_norm = k_contact * (rhs_norm - spring * eye.clearance_mm) / total
         if eye.slip_force_mN > 0.0 and force_norm > eye.slip_force_mN:
             # dF/d|o| = k_contact (D + k_eye) / total: the slide that brings F to breakaway.
-            slide = -(force_norm - eye.slip_force_mN) * total / (
-                k_contact * (damping + k_eye)) * direction
-            slip_rotvec = slip_rotvec + _rotvec_moving_point(radius_vec, slide)
-            trocar_rest = trocar_rest + slide
-            offset = offset + slide
+            slide_norm = -(force_norm - eye.slip_force_mN) * total / (k_contact * spring)
+            slide = (slide_norm * ux, slide_norm * uy, slide_norm * uz)
+            slip_rotvec = slip_rotvec + np.array(_rotvec_moving_point(radius_vec, slide))
+            rest_x, rest_y, rest_z = rest_x + slide[0], rest_y + slide[1], rest_z + slide[2]
+            ox, oy, oz = ox + slide[0], oy + slide[1], oz + slide[2]
             force_norm = eye.slip_force_mN
-        yield_mm = (eye.clearance_mm + force_norm / k_contact) * direction - offset
+        reach = eye.clearance_mm + force_norm / k_contact
+        yield_mm = (reach * ux - ox, reach * uy - oy, reach * uz - oz)
         if eye.creep_per_s > 0.0:
-            slip_rotvec = slip_rotvec + _rotvec_moving_point(
-                radius_vec, eye.creep_per_s * step_s * yield_mm)
+            creep = eye.creep_per_s * step_s
+            slip_rotvec = slip_rotvec + np.array(_rotvec_moving_point(
+                radius_vec, (creep * yield_mm[0], creep * yield_mm[1], creep * yield_mm[2])))
 
-    trocar = trocar_rest + yield_mm
+    trocar = (rest_x + yield_mm[0], rest_y + yield_mm[1], rest_z + yield_mm[2])
     if slip_rotvec is not state.slip_rotvec:
         # Slip or creep moved the rest orientation during this step.
         rest_rotation = pin.exp3(slip_rotvec) @ pin.exp3(state.disturbance_rotvec)
-    eye_rotation = pin.exp3(_rotvec_moving_point(radius_vec, yield_mm)) @ rest_rotation
-    lateral_after = _lateral(trocar - gimbal_a_mm, axis)
-    offset_after = math.sqrt(float(lateral_after @ lateral_after))
-    return Contact(force_norm * direction, trocar, offset_after, eye_rotation,
-                   EyeState(state.disturbance_rotvec, slip_rotvec, yield_mm))
+    eye_rotation = pin.exp3(np.array(_rotvec_moving_point(radius_vec, yield_mm))) @ rest_rotation
+    lx, ly, lz = _lateral((trocar[0] - ax, trocar[1] - ay, trocar[2] - az), t)
+    offset_after = math.sqrt(lx * lx + ly * ly + lz * lz)
+    force = np.array([force_norm * ux, force_norm * uy, force_norm * uz])
+    return Contact(force, np.array(trocar), offset_after, eye_rotation,
+                   EyeState(state.disturbance_rotvec, slip_rotvec, np.array(yield_mm)))
