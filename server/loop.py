@@ -6,7 +6,8 @@ period the loop runs one control cycle (server/cycle.py): read the plant's joint
 force, run the controller, let the safety supervisor (server/safety.py) clamp or hold
 the command, command the plant. The loop is the only code that touches the plant, the
 controller's state and the supervisor. Everything else talks to the loop through two
-narrow channels:
+narrow channels (the console runs the loop in a child process of its own,
+server/loop_process.py, which carries both across):
 
 - *Requests in*: thread-safe methods (`set_params`, `set_master`, `rotate_eye`, `estop`,
   ...) put a change on a queue and return a `concurrent.futures.Future`. The loop applies
@@ -71,6 +72,11 @@ log = logging.getLogger(__name__)
 EVENT_KINDS = ("params", "strategy", "master", "eye-rotation", "estop", "estop-reset",
                "reset", "reset-learning", "pause", "safety-trip", "safety-clamp",
                "safety-reset", "plant-link")
+
+# The loop counts every period's error |period - nominal| in bins of this width (us), the
+# last bin holding everything beyond (20 ms): exact percentiles over any run length.
+PERIOD_ERROR_BIN_US = 10.0
+PERIOD_ERROR_BINS = 2001
 
 # The virtual master's bounds: a browser slider or a script must not command more.
 MASTER_MAX_THETA_RAD_S = 0.5
@@ -196,6 +202,17 @@ def paper_presets(scenario: Scenario) -> dict[str, Preset]:
 # ---- status and statistics --------------------------------------------------------
 
 @dataclass(frozen=True)
+class Attachment:
+    """Where an attached sink starts: the twin's state before its first step (a
+    `sessions.snapshot.TwinState`; None on a robot), the parameters then in force and
+    the index of that first step."""
+
+    twin_state: Any
+    params: ControllerParams
+    step: int
+
+
+@dataclass(frozen=True)
 class LoopStatus:
     """What the operator has set, as of the last tick (immutable; replaced on change)."""
 
@@ -280,7 +297,7 @@ class ControlLoop:
         self._preset_name: str | None = None
         self._paused = False
         self.status = self._make_status()
-        self.safety_state = self._make_safety_state()
+        self._health = self.plant.health()
         self.latest: Sample | None = None
         # Statistics, written by the loop thread only.
         self.ticks = 0
@@ -291,6 +308,7 @@ class ControlLoop:
         self._compute_s = _Ring(512)
         self._last_tick_start: float | None = None
         self._periods_s = _Ring(1000)
+        self._period_errors = np.zeros(PERIOD_ERROR_BINS, dtype=np.int64)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._closed = False
@@ -314,6 +332,10 @@ class ControlLoop:
         # Whoever is still waiting for a change learns that it will never be applied.
         self._fail_pending(CommandRejectedError("the control loop has stopped"))
         self.plant.close()
+
+    @property
+    def plant_kind(self) -> str:
+        return self.plant.kind
 
     @property
     def running(self) -> bool:
@@ -345,7 +367,10 @@ class ControlLoop:
         Returns the sample, or None (paused, or the plant has given no reading yet)."""
         now_s = time.monotonic() if now_s is None else now_s
         if self._last_tick_start is not None:
-            self._periods_s.push(now_s - self._last_tick_start)
+            period = now_s - self._last_tick_start
+            self._periods_s.push(period)
+            error_bin = int(abs(period - self.period_s) * 1e6 / PERIOD_ERROR_BIN_US)
+            self._period_errors[min(error_bin, len(self._period_errors) - 1)] += 1
         self._last_tick_start = now_s
         self._tick_starts.push(now_s)
         self.ticks += 1
@@ -417,7 +442,7 @@ class ControlLoop:
                                       "detail": health.detail, "source": "plant"})
         if trips:
             self.status = self._make_status()
-        self.safety_state = self._make_safety_state(health)
+        self._health = health
 
     # ---- requests --------------------------------------------------------------------
 
@@ -438,17 +463,21 @@ class ControlLoop:
                 return
             if not future.set_running_or_notify_cancel():
                 continue
+            failure: BaseException | None = None
             try:
                 result = change()
             except (ValueError, CommandRejectedError) as exc:
-                future.set_exception(exc)
+                failure = exc
             except Exception as exc:  # report, keep the loop alive
                 log.exception("applying an operator change failed")
-                future.set_exception(exc)
-            else:
-                future.set_result(result)
+                failure = exc
+            # The status first: whoever waits on the future reads it as soon as it is set.
             self.status = self._make_status()
-            self.safety_state = self._make_safety_state()
+            self._health = self.plant.health()
+            if failure is None:
+                future.set_result(result)
+            else:
+                future.set_exception(failure)
 
     def _fail_pending(self, exc: Exception) -> None:
         while True:
@@ -464,9 +493,11 @@ class ControlLoop:
         return LoopStatus(self.runtime.params, self._master, self._preset_name,
                           supervisor.estop, self._paused, tuple(supervisor.trips))
 
-    def _make_safety_state(self, health: Any = None) -> dict[str, Any]:
-        health = self.plant.health() if health is None else health
-        return {**self.supervisor.state_dict(), "plant": health.to_dict()}
+    @property
+    def safety_state(self) -> dict[str, Any]:
+        """The supervisor's state (`Supervisor.state_dict()`) with the plant's health, as
+        of the last tick, under "plant" (built when read: any thread)."""
+        return {**self.supervisor.state_dict(), "plant": self._health.to_dict()}
 
     def _where(self) -> tuple[int, float]:
         """(index, time) of the next step: where a change applied now takes effect."""
@@ -681,6 +712,41 @@ class ControlLoop:
         self.add_sink(buffer)
         return buffer
 
+    def attach(self, sink: SampleSink, listener: EventListener) -> Future[Attachment]:
+        """Connect `sink` and `listener` between two steps and return, in the same
+        request, what the first step they see starts from (a recorder needs both: no
+        step may fall between the snapshot and the first recorded sample). Runs at once
+        when the loop's thread is not running (as at shutdown)."""
+        def plug_in() -> Attachment:
+            attachment = self.capture()
+            self.add_sink(sink)
+            self.add_event_listener(listener)
+            return attachment
+
+        return self._now_or_on_loop(plug_in)
+
+    def capture(self) -> Attachment:
+        """What the next step starts from (call on the loop thread, between steps)."""
+        from sessions.snapshot import copy_state
+
+        return Attachment(None if self.sim is None else copy_state(self.sim),
+                          self.runtime.params, self.plant.step_index)
+
+    def detach(self, sink: SampleSink, listener: EventListener) -> Future[None]:
+        """Disconnect what `attach` connected, between two steps."""
+        def unplug() -> None:
+            self.remove_sink(sink)
+            self.remove_event_listener(listener)
+
+        return self._now_or_on_loop(unplug)
+
+    def _now_or_on_loop(self, change: Callable[[], Any]) -> Future[Any]:
+        if self.running:
+            return self.submit(change)
+        future: Future[Any] = Future()
+        future.set_result(change())
+        return future
+
     def add_event_listener(self, listener: EventListener) -> None:
         self._listeners = (*self._listeners, listener)
 
@@ -716,22 +782,56 @@ class ControlLoop:
                         for s in self._sinks},
         }
 
+    def timing(self) -> dict[str, Any]:
+        """Counters since the start, for measuring a stretch of the loop (take two and
+        subtract): ticks, overruns and `period_error_counts`, the number of periods
+        whose error fell in each PERIOD_ERROR_BIN_US-wide bin."""
+        return {"ticks": self.ticks, "overruns": self.overruns,
+                "period_error_counts": self._period_errors.copy()}
+
     def state_dict(self, sample: Sample | None = None) -> dict[str, Any] | None:
-        """The console's state: the sample (latest unless given) as `Sample.to_dict()`
-        plus estop, paused, params, the held master command, the preset, loop stats and
-        `safety` (the supervisor's state, `Supervisor.state_dict()`, with the plant's
-        health under "plant"). None before the first step."""
+        """The console's state (see `console_state`) for `sample`, the latest unless
+        given. None before the first step."""
         sample = self.latest if sample is None else sample
         if sample is None:
             return None
-        status = self.status
-        return {
-            **sample.to_dict(),
-            "estop": status.estop,
-            "paused": status.paused,
-            "params": status.params.to_dict(),
-            "master_command": command_dict(status.master),
-            "preset": status.preset,
-            "loop": self.stats(),
-            "safety": self.safety_state,
-        }
+        return console_state(sample, self.status, self.stats(), self.safety_state)
+
+
+def console_state(sample: Sample, status: LoopStatus, stats: dict[str, Any],
+                  safety: dict[str, Any]) -> dict[str, Any]:
+    """The console's state: the sample as `Sample.to_dict()` plus estop, paused, params,
+    the held master command, the preset, loop stats and `safety` (the supervisor's
+    state, `Supervisor.state_dict()`, with the plant's health under "plant")."""
+    return {
+        **sample.to_dict(),
+        "estop": status.estop,
+        "paused": status.paused,
+        "params": status.params.to_dict(),
+        "master_command": command_dict(status.master),
+        "preset": status.preset,
+        "loop": stats,
+        "safety": safety,
+    }
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    """What a console's loop is built from, in this process or in another one (it is
+    picklable). scenario: the live scenario, whose step is the loop's period.
+    presets: the master presets. robot_url: drive the robot there
+    (server/network_plant.py) instead of the twin."""
+
+    scenario: Scenario
+    presets: dict[str, Preset]
+    robot_url: str | None = None
+
+    def build(self) -> ControlLoop:
+        simulation = Simulation.from_scenario(self.scenario)
+        plant = None
+        if self.robot_url is not None:
+            from server.network_plant import NetworkPlant
+
+            plant = NetworkPlant.for_scenario(self.robot_url, self.scenario.step_s,
+                                              self.scenario)
+        return ControlLoop(simulation, self.presets, plant=plant)

@@ -31,6 +31,7 @@ Units: mN, mm, mm/s, s.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import asdict, dataclass, field, fields
 from typing import Any
@@ -214,6 +215,10 @@ class Supervisor:
         self.limits = limits
         self.trips_enabled = trips
         self.lower_mm, self.upper_mm = limits.joint_range(joint_lower_mm, joint_upper_mm)
+        self._limits_dict = {**limits.to_dict(), "joint_lower_mm": self.lower_mm.tolist(),
+                             "joint_upper_mm": self.upper_mm.tolist()}
+        # Python floats: the per-step bound checks loop over five joints.
+        self._bounds = tuple(zip(self.lower_mm.tolist(), self.upper_mm.tolist(), strict=True))
         self.estop = False
         self.trips: dict[str, Trip] = {}
         self.clamping: tuple[str, ...] = ()
@@ -269,7 +274,7 @@ class Supervisor:
             causes.append(("stale-sensor", f"newest reading {reading.age_periods} periods "
                                            f"old (limit {limit})",
                            {"age_periods": reading.age_periods, "limit_periods": limit}))
-        force = float(np.linalg.norm(reading.tau_abc_mN))
+        force = math.hypot(*reading.tau_abc_mN.tolist())
         if force > self.limits.force_limit_mN:
             causes.append(("force-limit", f"|tau| {force:.0f} mN > "
                                           f"{self.limits.force_limit_mN:g} mN",
@@ -318,14 +323,14 @@ class Supervisor:
                         dq_mm: np.ndarray) -> tuple[float, np.ndarray]:
         """The largest factor in [0, 1] for the step dq that keeps every joint inside
         its limits, and the joints that bind (moving outward at their limit)."""
-        per_joint = np.ones(5)
-        for j, (q, dq, lo, hi) in enumerate(zip(q_mm, dq_mm, self.lower_mm, self.upper_mm,
-                                                strict=True)):
+        per_joint = [1.0] * 5
+        for j, (q, dq, (lo, hi)) in enumerate(zip(q_mm.tolist(), dq_mm.tolist(),
+                                                  self._bounds, strict=True)):
             if dq != 0:
                 room = (hi - q) if dq > 0 else (lo - q)
                 per_joint[j] = min(1.0, max(room / dq, 0.0))
-        scale = float(per_joint.min())
-        stopped = per_joint <= scale if scale < 1.0 else np.zeros(5, dtype=bool)
+        scale = min(per_joint)
+        stopped = np.array(per_joint) <= scale if scale < 1.0 else np.zeros(5, dtype=bool)
         return scale, stopped
 
     def no_clamp(self) -> None:
@@ -377,8 +382,7 @@ class Supervisor:
             "counters": {"trips": dict(self.trip_counts),
                          "clamped_steps": dict(self.clamp_counts),
                          "held_steps": self.held_steps, "resets": self.resets},
-            "limits": {**self.limits.to_dict(), "joint_lower_mm": self.lower_mm.tolist(),
-                       "joint_upper_mm": self.upper_mm.tolist()},
+            "limits": copy.deepcopy(self._limits_dict),
         }
 
 

@@ -1,25 +1,26 @@
 """Recording the console's live control loop, started and stopped from the API or the panel.
 
 `LiveRecording` owns at most one recording at a time of a running control loop
-(server/loop.py `ControlLoop`, or anything with the same `submit`, `sim`, sink and
-event-listener methods). The loop's thread is never kept waiting on a file:
+(server/loop.py `ControlLoop`, server/loop_process.py `LoopProcess`, or anything with
+the same `attach` and `detach`). The loop is never kept waiting on a file:
 
-- start: the file is named and created here (`new_session_path`); then, on the loop
-  thread between two steps, one request copies the twin's state (`copy_state`, about
-  0.1 ms) and the parameters in force, and plugs in a `_Tap`, which from that step on
-  keeps every sample and event with the wall-clock time it arrived. Back on the
-  caller's thread the snapshot is encoded, the `Recorder` opens the file and writes its
+- start: the file is named and created here (`new_session_path`); then the loop's
+  `attach`, between two steps, copies the twin's state (`copy_state`, about 0.1 ms)
+  and the parameters in force, and plugs in a `_Tap`, which from that step on keeps
+  every sample and event with the wall-clock time it arrived. Back on the caller's
+  thread the snapshot is encoded, the `Recorder` opens the file and writes its
   metadata, and the tap hands it what it kept (with the original times) and forwards
   everything after that.
-- stop: one request on the loop thread unplugs the tap; the recorder is then closed (its
-  queue written, summary and index added) on the caller's thread.
+- stop: `detach` unplugs the tap; the recorder is then closed (its queue written,
+  summary and index added) on the caller's thread.
 
 The file of the recording in progress is in `active_paths()`, so the catalogue lists it
 as "recording" (it has no index until it is closed) and refuses to delete it.
 
-A loop that drives a robot (no twin: `loop.sim` is None) is recorded the same way,
-without a twin snapshot: its metadata names the plant, and a re-simulation of it starts
-the twin from the scenario's initial state (sessions/resim.py says so in its notes).
+A loop that drives a robot (no twin: the attachment's `twin_state` is None) is recorded
+the same way, without a twin snapshot: its metadata names the plant, and a
+re-simulation of it starts the twin from the scenario's initial state (sessions/resim.py
+says so in its notes).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from typing import Any, Protocol
 from sessions.catalogue import new_session_path, session_id
 from sessions.recording import Recorder, RecordingError, session_metadata
 from sessions.schemas import EVENT_KINDS
-from sessions.snapshot import TwinState, copy_state, encode_state
+from sessions.snapshot import TwinState, encode_state
 
 log = logging.getLogger(__name__)
 
@@ -46,16 +47,11 @@ LOOP_TIMEOUT_S = 3.0
 class ControlLoopLike(Protocol):
     """What a live recording needs of the control loop (server/loop.py ControlLoop)."""
 
-    sim: Any  # the twin (controller.simulation.Simulation), or None on a robot plant
-    scenario: Any
-    status: Any  # .params: the controller parameters in force
-    running: bool
+    scenario: Any  # the live scenario (its seed and raw TOML go in the metadata)
+    plant_kind: str  # "twin", "udp" or "tcp"
 
-    def submit(self, change: Any) -> Any: ...
-    def add_sink(self, sink: Any) -> None: ...
-    def remove_sink(self, sink: Any) -> None: ...
-    def add_event_listener(self, listener: Any) -> None: ...
-    def remove_event_listener(self, listener: Any) -> None: ...
+    def attach(self, sink: Any, listener: Any) -> Any: ...
+    def detach(self, sink: Any, listener: Any) -> Any: ...
 
 
 class RecordingStateError(RuntimeError):
@@ -182,7 +178,7 @@ class LiveRecording:
             active = self._active
             if active is None:
                 raise RecordingStateError("no recording is on")
-            self._on_loop(lambda: self._unplug(active.tap))
+            self._on_loop(self.loop.detach(active.tap, active.tap.event))
             recorder = active.recorder
             assert recorder is not None
             error = None
@@ -243,46 +239,29 @@ class LiveRecording:
     def _begin(self, path: Path, label: str) -> _Active:
         tap = _Tap()
         loop = self.loop
-
-        def plug_in() -> tuple[TwinState | None, Any]:
-            # On the loop thread, between two steps: the state the first recorded step
-            # starts from, and the tap, in the same request so that no step falls between.
-            sim = loop.sim
-            state = None if sim is None else copy_state(sim)
-            params = loop.status.params if sim is None else sim.params
-            loop.add_sink(tap)
-            loop.add_event_listener(tap.event)
-            return state, params
-
-        twin_state, params = self._on_loop(plug_in)
+        # Between two steps: the state the first recorded step starts from, and the tap,
+        # in the same request so that no step falls between.
+        attachment = self._on_loop(loop.attach(tap, tap.event))
+        twin_state: TwinState | None = attachment.twin_state
         try:
-            if loop.sim is not None:
-                metadata = session_metadata(
-                    loop.sim.scenario, params, loop.sim.seed, source="console", label=label,
-                    initial_state=encode_state(twin_state) if twin_state else None)
+            if twin_state is not None:
+                where: dict[str, Any] = {"initial_state": encode_state(twin_state)}
             else:
-                plant = getattr(getattr(loop, "plant", None), "kind", "robot")
-                metadata = session_metadata(loop.scenario, params, loop.scenario.seed,
-                                            source="console", label=label, plant=plant)
+                where = {"plant": loop.plant_kind}
+            metadata = session_metadata(loop.scenario, attachment.params,
+                                        loop.scenario.seed, source="console", label=label,
+                                        **where)
             recorder = Recorder(path, metadata)
         except BaseException:
-            self._on_loop(lambda: self._unplug(tap))
+            self._on_loop(loop.detach(tap, tap.event))
             raise
         tap.attach(recorder)
         active = _Active(path, label, tap)
         active.recorder = recorder
         return active
 
-    def _unplug(self, tap: _Tap) -> None:
-        self.loop.remove_sink(tap)
-        self.loop.remove_event_listener(tap.event)
-
-    def _on_loop(self, change: Any) -> Any:
-        """Run `change` on the loop thread between two steps (directly when the loop's
-        thread is not running, as at shutdown)."""
-        if not self.loop.running:
-            return change()
-        future = self.loop.submit(change)
+    def _on_loop(self, future: Any) -> Any:
+        """Wait for a request the loop takes between two steps."""
         try:
             return future.result(LOOP_TIMEOUT_S)
         except TimeoutError as exc:

@@ -429,20 +429,10 @@ def start_recording(sim: Simulation, path: str | Path, *, label: str = "",
                     **recorder_options: Any) -> Recorder:
     """A Recorder for a live twin, with its metadata and a snapshot of its state.
 
-    Call it on the control-loop thread between two steps, and connect the recorder in
-    the same call, so that it sees every step from the snapshot on. With the console's
-    `server.loop.ControlLoop`:
-
-        def begin():
-            recorder = start_recording(loop.sim, new_session_path(sessions_dir, label))
-            loop.add_sink(recorder)
-            loop.add_event_listener(recorder.event)
-            return recorder
-        recorder = loop.submit(begin).result()
-        ...
-        loop.submit(lambda: (loop.remove_sink(recorder),
-                             loop.remove_event_listener(recorder.event))).result()
-        recorder.close()
+    Call it between two steps of `sim` and connect the recorder before the next, so
+    that it sees every step from the snapshot on (a headless driver of a Simulation can
+    do that directly). The console's loop, in its own thread or process, goes through
+    `sessions.live.LiveRecording` instead, which uses the loop's `attach`.
     """
     from sessions.snapshot import capture_state
 

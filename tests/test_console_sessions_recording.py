@@ -4,6 +4,7 @@ and what it does with a file it cannot write."""
 
 from __future__ import annotations
 
+from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ import pytest
 from controller.scenario import load_scenario
 from controller.simulation import Simulation
 from controller.step import OperatorCommand
-from server.loop import ControlLoop, paper_presets
+from server.loop import Attachment, ControlLoop, paper_presets
 from sessions.live import LiveRecording, RecordingStateError, _Tap
 from sessions.reader import load_session
 from sessions.recording import RecordingError
@@ -114,30 +115,27 @@ def test_a_loop_on_a_robot_is_recorded_without_a_twin_snapshot(tmp_path: Path) -
     class RobotLoop:
         """What LiveRecording uses of a ControlLoop on a robot plant: no twin."""
 
-        sim = None
-        running = False
+        plant_kind = "udp"
 
         def __init__(self) -> None:
             self.scenario = scenario
-            self.status = type("Status", (), {"params": scenario.controller})()
-            self.plant = type("Plant", (), {"kind": "udp"})()
             self.sinks: list = []
             self.listeners: list = []
 
-        def submit(self, change: object) -> None:
-            raise AssertionError("a loop without its thread runs changes directly")
-
-        def add_sink(self, sink: object) -> None:
+        def attach(self, sink: object, listener: object) -> Future:
             self.sinks.append(sink)
-
-        def remove_sink(self, sink: object) -> None:
-            self.sinks.remove(sink)
-
-        def add_event_listener(self, listener: object) -> None:
             self.listeners.append(listener)
+            return done(Attachment(None, scenario.controller, 0))
 
-        def remove_event_listener(self, listener: object) -> None:
+        def detach(self, sink: object, listener: object) -> Future:
+            self.sinks.remove(sink)
             self.listeners.remove(listener)
+            return done(None)
+
+    def done(value: object) -> Future:
+        future: Future = Future()
+        future.set_result(value)
+        return future
 
     loop = RobotLoop()
     recording = LiveRecording(loop, tmp_path)  # type: ignore[arg-type]
