@@ -1,8 +1,9 @@
 """The console's web application: one origin for the page, the API and the 3D scene.
 
-`Console` assembles the running parts in one process: the control loop on the twin
-(server/loop.py), a viser server on an internal 127.0.0.1 port with the scene and
-panel (server/scene.py), and the websocket stream hub (server/stream.py).
+`Console` assembles the running parts: the control loop on the twin (server/loop.py),
+in a child process of its own (server/loop_process.py); a viser server on an internal
+127.0.0.1 port with the scene and panel (server/scene.py); and the websocket stream
+hub (server/stream.py).
 `create_app(console)` is the FastAPI app in front of them:
 
 - `/` the console page (web_assets/), which embeds the viser client from `/viser/`;
@@ -71,9 +72,9 @@ from fastapi_offline import FastAPIOffline
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from starlette.concurrency import run_in_threadpool
 
+from controller.kinematics import HpsmKinematics
 from controller.params import AIRS_VARIANTS, STRATEGIES
 from controller.scenario import Scenario, build_scenario
-from controller.simulation import Simulation
 from server.auth import (
     OPEN_ACCESS,
     OperatorAccess,
@@ -87,12 +88,12 @@ from server.loop import (
     MASTER_MAX_INSERTION_MM_S,
     MASTER_MAX_THETA_RAD_S,
     CommandRejectedError,
-    ControlLoop,
+    LoopSpec,
     Preset,
     command_dict,
     paper_presets,
 )
-from server.plant import Plant
+from server.loop_process import LiveLoop, LoopProcess
 from server.scene import ConsoleScene, hold_still_for_replay
 from server.stream import SampleBuffer, StreamHub, cancel_task
 from sessions.api import make_router as make_sessions_router
@@ -179,23 +180,30 @@ class Console:
     sessions_dir: where recordings go and replays come from (default:
     `sessions.catalogue.default_sessions_dir()`, i.e. $RCM_SESSIONS_DIR or
     ~/.local/share/rcm-console/sessions); created at the first recording.
-    plant: drive this plant (a robot, server/network_plant.py) instead of the twin; the
-    scenario then gives the robot model, the parameters and the safety limits.
+    robot_url: drive the robot at this udp:// or tcp:// address (server/network_plant.py)
+    instead of the twin; the scenario then gives the robot model, the parameters and the
+    safety limits.
+    isolate_loop: run the control loop in a child process of its own
+    (server/loop_process.py), so that the web server, the scene and the recorder cannot
+    delay it; False runs it on a thread of this process (`ControlLoop`), which tests use
+    to reach into the loop.
     """
 
     def __init__(self, scenario: Scenario, period_s: float = 0.01,
                  presets: dict[str, Preset] | None = None, scene_rate_hz: float = 30.0,
                  stream_rate_hz: float = 50.0,
                  sessions_dir: str | Path | None = None,
-                 access: OperatorAccess = OPEN_ACCESS, plant: Plant | None = None) -> None:
+                 access: OperatorAccess = OPEN_ACCESS, robot_url: str | None = None,
+                 isolate_loop: bool = True) -> None:
         if not 0.001 <= period_s <= 1.0:
             raise ValueError(f"loop period must be in [0.001, 1] s, got {period_s}")
         self.scenario = scenario
         self.access = access
-        self.simulation = Simulation.from_scenario(live_scenario(scenario, period_s))
-        self.loop = ControlLoop(self.simulation,
-                                paper_presets(scenario) if presets is None else presets,
-                                plant=plant)
+        spec = LoopSpec(live_scenario(scenario, period_s),
+                        paper_presets(scenario) if presets is None else presets, robot_url)
+        self.live_scenario = spec.scenario
+        self.robot = HpsmKinematics(Path(scenario.urdf) if scenario.urdf else None)
+        self.loop: LiveLoop = LoopProcess(spec) if isolate_loop else spec.build()
         self.sessions_dir = Path(sessions_dir).expanduser() if sessions_dir is not None \
             else default_sessions_dir()
         self.recording = LiveRecording(self.loop, self.sessions_dir)
@@ -251,15 +259,15 @@ class Console:
         hold_still_for_replay(self.loop)
 
     def start(self) -> None:
-        """Start viser (internal port), the scene updater and the control loop."""
+        """Start the control loop, viser (internal port) and the scene updater."""
+        self.loop.start()  # first: the scene's panel shows the loop's status
         # viser prints its own (internal) URL; the user must see only the console's.
         with contextlib.redirect_stdout(io.StringIO()):
             self.viser_server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-        self.scene = ConsoleScene(self.viser_server, self.loop, self.simulation.robot,
-                                  self.simulation.scenario.plant.eye, self.scene_rate_hz,
+        self.scene = ConsoleScene(self.viser_server, self.loop, self.robot,
+                                  self.live_scenario.plant.eye, self.scene_rate_hz,
                                   recording=self.recording, player=self.player,
                                   access=self.access)
-        self.loop.start()
         self.scene.start()
 
     def stop(self) -> None:

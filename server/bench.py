@@ -32,6 +32,7 @@ from controller.scenario import load_scenario
 from controller.simulation import Simulation, run_scenario
 from controller.step import LearningState, OperatorCommand, controller_step, rcm_depth
 from controller.twin.plant import advance, observe
+from server.loop import PERIOD_ERROR_BIN_US
 
 LOOP_PERIOD_S = 0.001
 
@@ -170,16 +171,6 @@ def headless_realtime_factor(repeats: int = 3) -> float:
 
 # ---- the live loop ------------------------------------------------------------------
 
-class _TickClock:
-    """A loop sink that notes when each sample left the loop (monotonic, s)."""
-
-    def __init__(self) -> None:
-        self.times: list[float] = []
-
-    def sample(self, sample: Any) -> None:
-        self.times.append(time.perf_counter())
-
-
 def _stream_viewer(url: str, seconds: float, counts: Any, index: int) -> None:
     """A viewer in a process of its own (as a browser would be): read the stream."""
     from websockets.sync.client import connect
@@ -196,80 +187,75 @@ def _stream_viewer(url: str, seconds: float, counts: Any, index: int) -> None:
 
 def live_loop(seconds: float, viewers: int, record: bool,
               progress: Callable[[float], None] | None = None) -> dict[str, Any]:
-    """The console at 1 kHz on the twin (phantom-sweep's sweep preset playing, adaptive,
-    learning), with its scene publisher, `viewers` stream clients and, if asked, a
-    recording; returns the period error percentiles and the overrun fraction."""
-    import sys
-
+    """The console at 1 kHz on the twin, as `rcm-console serve` runs it (the loop in its
+    own process; phantom-sweep's sweep preset playing, adaptive, learning), with its
+    scene publisher, `viewers` stream clients and, if asked, a recording through the
+    console's own recording path; returns the period error percentiles and the overrun
+    fraction, counted by the loop itself."""
     from server.app import Console, create_app
-    from server.cli_serve import GIL_SWITCH_INTERVAL_S, bind_listening_socket, serving_in_thread
-    from sessions.recording import start_recording
+    from server.cli_serve import bind_listening_socket, serving_in_thread
 
-    previous_switch = sys.getswitchinterval()
-    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
-    console = Console(load_scenario("phantom-sweep"), period_s=LOOP_PERIOD_S)
-    clock = _TickClock()
-    processes: list[multiprocessing.process.BaseProcess] = []
-    spawn = multiprocessing.get_context("spawn")
-    counts = spawn.Array("l", viewers)
-    recorder = None
-    with tempfile.TemporaryDirectory() as folder, contextlib.ExitStack() as stack:
-        try:
-            console.start()
-            base = stack.enter_context(
-                serving_in_thread(create_app(console), bind_listening_socket("127.0.0.1", 0)))
-            url = base.replace("http://", "ws://") + "/api/stream"
-            for index in range(viewers):
-                viewer = spawn.Process(target=_stream_viewer,
-                                       args=(url, seconds + 30.0, counts, index), daemon=True)
-                viewer.start()
-                processes.append(viewer)
-            # Let the viewers connect before the measurement starts.
-            time.sleep(2.0 if viewers else 0.0)
-            loop = console.loop
-
-            def begin() -> Any:
-                started = start_recording(loop.sim, Path(folder) / "bench.mcap") \
-                    if record else None
-                if started is not None:
-                    loop.add_sink(started)
-                    loop.add_event_listener(started.event)
-                loop.add_sink(clock)
-                return started
-
-            recorder = loop.submit(begin).result(timeout=5)
-            loop.play_preset("sweep").result(timeout=5)
-            ticks_at_start, overruns_at_start = loop.ticks, loop.overruns
-            end = time.monotonic() + seconds
-            while (now := time.monotonic()) < end:
-                time.sleep(min(1.0, end - now))
-                if progress is not None:
-                    progress(1.0 - (end - time.monotonic()) / seconds)
-                if loop.status.preset is None:
-                    loop.play_preset("sweep")
-            ticks = loop.ticks - ticks_at_start
-            overruns = loop.overruns - overruns_at_start
-            loop.submit(lambda: loop.remove_sink(clock)).result(timeout=5)
-            if recorder is not None:
-                loop.submit(lambda: (loop.remove_sink(recorder),
-                                     loop.remove_event_listener(recorder.event))
-                            ).result(timeout=5)
-                recorder.close()
-        finally:
-            for viewer in processes:
-                viewer.terminate()
-                viewer.join(10)
-            stack.close()
-            console.stop()
-            sys.setswitchinterval(previous_switch)
-    periods = np.diff(np.asarray(clock.times))
-    error_us = np.abs(periods - LOOP_PERIOD_S) * 1e6
+    with tempfile.TemporaryDirectory() as folder:
+        console = Console(load_scenario("phantom-sweep"), period_s=LOOP_PERIOD_S,
+                          sessions_dir=folder)
+        processes: list[multiprocessing.process.BaseProcess] = []
+        spawn = multiprocessing.get_context("spawn")
+        counts = spawn.Array("l", viewers)
+        recorded: dict[str, Any] = {}
+        with contextlib.ExitStack() as stack:
+            try:
+                console.start()
+                base = stack.enter_context(serving_in_thread(
+                    create_app(console), bind_listening_socket("127.0.0.1", 0)))
+                url = base.replace("http://", "ws://") + "/api/stream"
+                for index in range(viewers):
+                    viewer = spawn.Process(target=_stream_viewer,
+                                           args=(url, seconds + 30.0, counts, index),
+                                           daemon=True)
+                    viewer.start()
+                    processes.append(viewer)
+                # Let the viewers connect before the measurement starts.
+                time.sleep(2.0 if viewers else 0.0)
+                loop = console.loop
+                if record:
+                    console.recording.start("bench")
+                loop.play_preset("sweep").result(timeout=5)
+                before = loop.timing()
+                end = time.monotonic() + seconds
+                while (now := time.monotonic()) < end:
+                    time.sleep(min(1.0, end - now))
+                    if progress is not None:
+                        progress(1.0 - (end - time.monotonic()) / seconds)
+                    if loop.status.preset is None:
+                        loop.play_preset("sweep")
+                after = loop.timing()
+                if record:
+                    recorded = console.recording.stop()["last"]
+            finally:
+                for viewer in processes:
+                    viewer.terminate()
+                    viewer.join(10)
+                stack.close()
+                console.stop()
+    ticks = after["ticks"] - before["ticks"]
+    counts_per_bin = after["period_error_counts"] - before["period_error_counts"]
     return {
-        "loop_period_error_us_p50": float(np.percentile(error_us, 50)),
-        "loop_period_error_us_p99": float(np.percentile(error_us, 99)),
-        "loop_overrun_fraction": overruns / max(ticks, 1),
+        "loop_period_error_us_p50": histogram_percentile_us(counts_per_bin, 50),
+        "loop_period_error_us_p99": histogram_percentile_us(counts_per_bin, 99),
+        "loop_overrun_fraction": (after["overruns"] - before["overruns"]) / max(ticks, 1),
         "loop_ticks": int(ticks),
-        "loop_samples_recorded": 0 if recorder is None else len(clock.times),
-        "loop_recording_dropped": 0 if recorder is None else int(recorder.dropped),
+        "loop_samples_recorded": int(recorded.get("samples", 0)),
+        "loop_recording_dropped": int(recorded.get("dropped", 0)),
         "loop_viewer_messages": [int(c) for c in counts],
     }
+
+
+def histogram_percentile_us(counts: np.ndarray, percentile: float) -> float:
+    """The percentile of the period errors counted in `counts` (bins of
+    PERIOD_ERROR_BIN_US, as `ControlLoop.timing` gives), as the upper edge of the bin
+    it falls in: at most one bin width above the true value."""
+    total = int(counts.sum())
+    if total == 0:
+        return math.nan
+    index = int(np.searchsorted(np.cumsum(counts), percentile / 100.0 * total))
+    return (index + 1) * PERIOD_ERROR_BIN_US

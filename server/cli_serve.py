@@ -1,8 +1,9 @@
-"""`rcm-console serve` (also plain `rcm-console`): the live console in one process.
+"""`rcm-console serve` (also plain `rcm-console`): the live console.
 
 Starts the control loop on the twin (or, with `--robot udp://HOST:P`, on a robot over
-the network: server/network_plant.py), the viser scene on an internal port and FastAPI
-under uvicorn on HOST:PORT, prints the one URL to open and runs until Ctrl-C.
+the network: server/network_plant.py) in a child process of its own
+(server/loop_process.py), the viser scene on an internal port and FastAPI under
+uvicorn on HOST:PORT, prints the one URL to open and runs until Ctrl-C.
 """
 
 from __future__ import annotations
@@ -142,11 +143,12 @@ def _serve(args: argparse.Namespace) -> int:
         scenario = replace(scenario, raw=with_safety_overrides(scenario.raw, safety))
     except (ScenarioError, SafetyConfigError) as exc:
         return fail(str(exc))
-    plant = None
+    robot_address = None
     if args.robot is not None:
-        from server.network_plant import NetworkPlant
+        from server.network_plant import parse_robot_url, resolve
         try:
-            plant = NetworkPlant.for_scenario(args.robot, args.period, scenario)
+            robot_address = parse_robot_url(args.robot)
+            resolve(robot_address)
         except ValueError as exc:
             return fail(str(exc))
     from server.auth import TOKEN_ENV, TokenError, is_loopback_host, token_from_options
@@ -178,8 +180,13 @@ def _serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _raise_stop)
     console = Console(scenario, period_s=args.period, scene_rate_hz=args.scene_rate,
                       sessions_dir=args.sessions_dir, access=OperatorAccess(token),
-                      plant=plant)
-    console.start()
+                      robot_url=args.robot)
+    try:
+        console.start()
+    except RuntimeError as exc:
+        console.stop()
+        sock.close()
+        return fail(str(exc))
     try:
         port = sock.getsockname()[1]
         print(f"rcm-console: {scenario.name}, loop period {args.period * 1000:g} ms; "
@@ -187,8 +194,8 @@ def _serve(args: argparse.Namespace) -> int:
         if token is not None:
             print("rcm-console: changes need the operator token; viewing and the "
                   "emergency stop are open to everyone", flush=True)
-        if plant is not None:
-            print(f"rcm-console: driving the robot at {plant.address}; motion stays held "
+        if robot_address is not None:
+            print(f"rcm-console: driving the robot at {robot_address}; motion stays held "
                   f"until it answers and an operator resets", flush=True)
         # Browsers send small messages only (server/auth.py): a larger one is refused by
         # the protocol layer before it is buffered.
