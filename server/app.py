@@ -171,6 +171,12 @@ class _StreamFeed:
         return []
 
 
+# Waking from a sleep on this project's machines takes 56 us at the median and over a
+# millisecond at p99.9 (server/loop.py ControlLoop); spinning the last millisecond
+# holds a 1 kHz loop to its period.
+DEFAULT_SPIN_S = 0.001
+
+
 class Console:
     """The running console: loop, viser scene and stream hub, started and stopped together.
 
@@ -183,6 +189,8 @@ class Console:
     robot_url: drive the robot at this udp:// or tcp:// address (server/network_plant.py)
     instead of the twin; the scenario then gives the robot model, the parameters and the
     safety limits.
+    spin_s: the loop waits actively for the last spin_s of each period (`ControlLoop`);
+    the default, DEFAULT_SPIN_S, is all of a 1 kHz period and a tenth of the 10 ms one.
     isolate_loop: run the control loop in a child process of its own
     (server/loop_process.py), so that the web server, the scene and the recorder cannot
     delay it; False runs it on a thread of this process (`ControlLoop`), which tests use
@@ -194,13 +202,14 @@ class Console:
                  stream_rate_hz: float = 50.0,
                  sessions_dir: str | Path | None = None,
                  access: OperatorAccess = OPEN_ACCESS, robot_url: str | None = None,
-                 isolate_loop: bool = True) -> None:
+                 spin_s: float = DEFAULT_SPIN_S, isolate_loop: bool = True) -> None:
         if not 0.001 <= period_s <= 1.0:
             raise ValueError(f"loop period must be in [0.001, 1] s, got {period_s}")
         self.scenario = scenario
         self.access = access
         spec = LoopSpec(live_scenario(scenario, period_s),
-                        paper_presets(scenario) if presets is None else presets, robot_url)
+                        paper_presets(scenario) if presets is None else presets, robot_url,
+                        spin_s)
         self.live_scenario = spec.scenario
         self.robot = HpsmKinematics(Path(scenario.urdf) if scenario.urdf else None)
         self.loop: LiveLoop = LoopProcess(spec) if isolate_loop else spec.build()

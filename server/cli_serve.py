@@ -56,6 +56,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="override the scenario's strategy")
     serve.add_argument("--set", dest="overrides", action="append", default=[],
                        metavar="KEY=VALUE", help="override a scenario value, e.g. beta_mN=50")
+    serve.add_argument("--spin", type=float, default=None, metavar="SECONDS",
+                       help="the loop waits actively for this last part of each period, "
+                            "since waking from a sleep can be late by up to a "
+                            "millisecond (default 0.001: all of a 1 kHz period, a tenth "
+                            "of a core at 0.01; 0 sleeps only)")
     serve.add_argument("--scene-rate", type=float, default=30.0, metavar="HZ",
                        help="3D scene update rate (default 30 Hz)")
     serve.add_argument("--robot", default=None, metavar="udp://HOST:P|tcp://HOST:P",
@@ -126,6 +131,8 @@ def _serve(args: argparse.Namespace) -> int:
         return fail(f"--port must be in 0..65535, got {args.port}")
     if not 0.001 <= args.period <= 1.0:
         return fail(f"--period must be in [0.001, 1] s, got {args.period}")
+    if args.spin is not None and not 0.0 <= args.spin <= 1.0:
+        return fail(f"--spin must be in [0, 1] s, got {args.spin}")
     if not 1.0 <= args.scene_rate <= 120.0:
         return fail(f"--scene-rate must be in [1, 120] Hz, got {args.scene_rate}")
     from server.safety import SafetyConfigError, split_safety_overrides, with_safety_overrides
@@ -171,7 +178,7 @@ def _serve(args: argparse.Namespace) -> int:
     # Imported here so that `--help` and argument errors stay fast.
     import uvicorn
 
-    from server.app import Console, create_app
+    from server.app import DEFAULT_SPIN_S, Console, create_app
     from server.auth import MAX_VISER_CLIENT_MESSAGE_BYTES, OperatorAccess
 
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
@@ -180,7 +187,8 @@ def _serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _raise_stop)
     console = Console(scenario, period_s=args.period, scene_rate_hz=args.scene_rate,
                       sessions_dir=args.sessions_dir, access=OperatorAccess(token),
-                      robot_url=args.robot)
+                      robot_url=args.robot,
+                      spin_s=DEFAULT_SPIN_S if args.spin is None else args.spin)
     try:
         console.start()
     except RuntimeError as exc:

@@ -257,6 +257,10 @@ class ControlLoop:
     the controller's state lives in a `ControllerRuntime` of the loop's own.
     presets: named master presets the operator can play (see `paper_presets`).
     limits: the safety supervisor's (default: the scenario's [safety] table).
+    spin_s: the thread sleeps until this long before each deadline and then waits
+    actively (s). Waking from a sleep can take a large part of a millisecond (on this
+    project's 2-core VMs: 56 us median, 1.2 ms at p99.9), which a 1 kHz loop cannot
+    absorb; spinning costs the CPU it spins (all of one core when spin_s >= period).
     Use `start()`/`stop()` for the real-time thread; tests may instead call `tick()`
     directly, without the thread, for exact step-by-step control.
 
@@ -265,7 +269,10 @@ class ControlLoop:
     """
 
     def __init__(self, simulation: Simulation, presets: dict[str, Preset] | None = None,
-                 *, plant: Plant | None = None, limits: SafetyLimits | None = None) -> None:
+                 *, plant: Plant | None = None, limits: SafetyLimits | None = None,
+                 spin_s: float = 0.0) -> None:
+        if not 0.0 <= spin_s <= 1.0:
+            raise ValueError(f"spin must be in [0, 1] s, got {spin_s}")
         self.scenario = simulation.scenario
         self.robot = simulation.robot
         self.sim: Simulation | None
@@ -309,6 +316,7 @@ class ControlLoop:
         self._last_tick_start: float | None = None
         self._periods_s = _Ring(1000)
         self._period_errors = np.zeros(PERIOD_ERROR_BINS, dtype=np.int64)
+        self.spin_s = float(spin_s)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._closed = False
@@ -343,11 +351,14 @@ class ControlLoop:
 
     def _run(self) -> None:
         deadline = time.monotonic()
+        clock = time.monotonic
         while not self._stop.is_set():
-            delay = deadline - time.monotonic()
+            delay = deadline - clock() - self.spin_s
             if delay > 0 and self._stop.wait(delay):
                 break
-            started = time.monotonic()
+            while clock() < deadline:
+                pass  # the last spin_s: waking from a sleep can take a fraction of a period
+            started = clock()
             try:
                 self.tick(started)
             except Exception:  # the loop must survive a bad tick
@@ -820,11 +831,12 @@ class LoopSpec:
     """What a console's loop is built from, in this process or in another one (it is
     picklable). scenario: the live scenario, whose step is the loop's period.
     presets: the master presets. robot_url: drive the robot there
-    (server/network_plant.py) instead of the twin."""
+    (server/network_plant.py) instead of the twin. spin_s: see `ControlLoop`."""
 
     scenario: Scenario
     presets: dict[str, Preset]
     robot_url: str | None = None
+    spin_s: float = 0.0
 
     def build(self) -> ControlLoop:
         simulation = Simulation.from_scenario(self.scenario)
@@ -834,4 +846,4 @@ class LoopSpec:
 
             plant = NetworkPlant.for_scenario(self.robot_url, self.scenario.step_s,
                                               self.scenario)
-        return ControlLoop(simulation, self.presets, plant=plant)
+        return ControlLoop(simulation, self.presets, plant=plant, spin_s=self.spin_s)

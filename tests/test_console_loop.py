@@ -259,3 +259,22 @@ def test_the_thread_keeps_absolute_deadlines_and_stops_cleanly() -> None:
     late = loop.set_params({"beta_mN": 70.0})
     with pytest.raises(CommandRejectedError):
         late.result(timeout=1)
+
+
+@pytest.mark.parametrize("spin_s", [PERIOD_S / 2, PERIOD_S])
+def test_a_spinning_loop_ticks_at_its_period_and_stops_at_once(spin_s: float) -> None:
+    base = load_scenario("phantom-master-slave")
+    live = replace(base, step_s=PERIOD_S, events=())
+    loop = ControlLoop(Simulation.from_scenario(live), paper_presets(base), spin_s=spin_s)
+    loop.start()
+    time.sleep(0.3)
+    started = time.monotonic()
+    loop.stop()
+    assert time.monotonic() - started < 0.5 and not loop.running
+    assert 0.3 / PERIOD_S * 0.5 < loop.timing()["ticks"] < 0.3 / PERIOD_S * 1.5
+
+
+def test_a_negative_spin_is_refused() -> None:
+    base = load_scenario("phantom-master-slave")
+    with pytest.raises(ValueError, match="spin"):
+        ControlLoop(Simulation.from_scenario(base), spin_s=-0.001)
