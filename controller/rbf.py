@@ -72,11 +72,19 @@ class RbfApproximator:
         if self._stacked_axes is not None:
             # Equal-size axes: one exp over all of them (the common, paper's case).
             distance = q_mm[:, None] - self._stacked_axes
-            factors = list(np.exp(distance * distance * (-1.0 / self.sigma_mm**2)))
+            factors = np.exp(distance * distance * (-1.0 / self.sigma_mm**2))
+            if len(factors) == 5:
+                # The HPSM's five joints, written out: p^2 and p^3 partial products, then
+                # one p^5 product (four numpy products instead of four outers and ravels
+                # through a list; the rounding differs only in the products' order).
+                e0, e1, e2, e3, e4 = factors
+                head = (e0[:, None] * e1).ravel()
+                tail = (e2[:, None] * (e3[:, None] * e4).ravel()).ravel()
+                return (head[:, None] * tail).ravel()
         else:
             factors = [np.exp(-((qj - axis) ** 2) / self.sigma_mm**2)
                        for axis, qj in zip(self.axes_mm, q_mm, strict=True)]
-        return _outer_all(factors)
+        return _outer_all(list(factors))
 
 
 def _outer_all(factors: list[np.ndarray]) -> np.ndarray:
