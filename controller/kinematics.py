@@ -204,6 +204,31 @@ class HpsmKinematics:
     # ---- Jacobian ----------------------------------------------------------------
 
     def jacobian(self, q_mm: np.ndarray, rcm_depth_mm: float) -> np.ndarray:
+        # The closed form (tests check it against urdf_jacobian, Pinocchio's): it runs
+        # every control step, and Pinocchio's frame Jacobian is most of its cost.
+        q1, q2, q3, q4, _ = _floats(q_mm)
+        h = self.h_mm
+        dx, dy = q1 - q3, q2 - q4
+        length = math.sqrt(dx * dx + dy * dy + h * h)
+        tx, ty, tz = dx / length, dy / length, -h / length
+        # The material point p = A + a t, with A = (q1, q2, 0) and t = (dx, dy, -h) / L:
+        # dp/d(dx) = a (e_x - t_x t) / L and dp/d(dy) = a (e_y - t_y t) / L; q1 and q2
+        # also move A, q3 and q4 enter with a minus sign, and q5 moves p along t.
+        s = rcm_depth_mm / length
+        nx, ny, nz = s * (1.0 - tx * tx), -s * tx * ty, -s * tx * tz
+        mx, my, mz = -s * ty * tx, s * (1.0 - ty * ty), -s * ty * tz
+        # The angle rows: theta_i = atan of the gimbals' offset over h.
+        u, v = dx / h, dy / h
+        du = 1.0 / (h * (1.0 + u * u))
+        dv = 1.0 / (h * (1.0 + v * v))
+        return np.array([(1.0 + nx, mx, -nx, -mx, tx),
+                         (ny, 1.0 + my, -ny, -my, ty),
+                         (nz, mz, -nz, -mz, tz),
+                         (du, 0.0, -du, 0.0, 0.0),
+                         (0.0, dv, 0.0, -dv, 0.0)])
+
+    def urdf_jacobian(self, q_mm: np.ndarray, rcm_depth_mm: float) -> np.ndarray:
+        """jacobian from Pinocchio's frame Jacobian of the URDF chain (its check)."""
         q1, q2, q3, q4, q5 = _floats(q_mm)
         frame_jac = pin.computeFrameJacobian(self.model, self.data,
                                              self.pinocchio_configuration(q_mm),

@@ -97,6 +97,40 @@ def rcm_depth(robot: RobotKinematics, q_mm: np.ndarray, rcm_point_mm: np.ndarray
     return (px - ax) * tx + (py - ay) * ty + (pz - az) * tz
 
 
+def rotation_columns(jac: np.ndarray) -> list[tuple[float, float]]:
+    """Columns 3-4 of inv(J) (the joint motion per unit theta1dot, theta2dot), as five
+    rows of Python floats.
+
+    J's angle rows are (du, 0, -du, 0, 0) and (0, dv, 0, -dv, 0) (the RCM angles depend
+    on q1 - q3 and q2 - q4 only), so a column x with J x = e_3 has x3 = x1 - 1 / du,
+    x4 = x2, and its translation rows T x = 0 leave one 3x3 system for (x1, x2, x5):
+    M = [T0 + T2, T1 + T3, T4], M (x1, x2, x5) = T2 / du; e_4 likewise with T3 / dv.
+    The 5x5 inverse is several times the cost of this (Cramer's rule on floats).
+    """
+    (a0, a1, a2, a3, a4), (b0, b1, b2, b3, b4), (c0, c1, c2, c3, c4), (du, *_), \
+        (_, dv, *_) = jac.tolist()
+    m0 = (a0 + a2, b0 + b2, c0 + c2)
+    m1 = (a1 + a3, b1 + b3, c1 + c3)
+    # inv(M)'s rows are the cross products m1 x m2, m2 x m0, m0 x m1 over det(M).
+    (p0, p1, p2), (q0, q1, q2), (r0, r1, r2) = (_cross(m1, (a4, b4, c4)),
+                                                _cross((a4, b4, c4), m0), _cross(m0, m1))
+    det = m0[0] * p0 + m0[1] * p1 + m0[2] * p2
+    scale_a, scale_b = 1.0 / (det * du), 1.0 / (det * dv)
+    x1_a = (p0 * a2 + p1 * b2 + p2 * c2) * scale_a
+    x2_a = (q0 * a2 + q1 * b2 + q2 * c2) * scale_a
+    x5_a = (r0 * a2 + r1 * b2 + r2 * c2) * scale_a
+    x1_b = (p0 * a3 + p1 * b3 + p2 * c3) * scale_b
+    x2_b = (q0 * a3 + q1 * b3 + q2 * c3) * scale_b
+    x5_b = (r0 * a3 + r1 * b3 + r2 * c3) * scale_b
+    return [(x1_a, x1_b), (x2_a, x2_b), (x1_a - 1.0 / du, x1_b), (x2_a, x2_b - 1.0 / dv),
+            (x5_a, x5_b)]
+
+
+def _cross(u: tuple[float, float, float],
+           v: tuple[float, float, float]) -> tuple[float, float, float]:
+    return (u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0])
+
+
 def controller_step(params: ControllerParams, robot: RobotKinematics,
                     approximator: RbfApproximator, state: LearningState, q_mm: np.ndarray,
                     tau_abc_mN: np.ndarray, command: OperatorCommand, step_s: float,
@@ -112,7 +146,6 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
     tau_a, tau_b, tau_c = np.asarray(tau_abc_mN, dtype=float).tolist()
     tau_norm = math.sqrt(tau_a * tau_a + tau_b * tau_b + tau_c * tau_c)
     jac = robot.jacobian(q_mm, rcm_depth(robot, q_mm, rcm_point_mm))
-    rotation_columns = np.linalg.inv(jac)[:, 3:5]
 
     operator_rate = np.asarray(command.theta_rad_s, dtype=float)
     rate_1, rate_2 = operator_rate.tolist()
@@ -148,16 +181,20 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
             magnitude = np.abs(operator_rate)
         rate = operator_rate + params.airs_C * magnitude * np.sign(tau_xyz[:2])
 
-    if kappa_now is None:
-        qdot = rotation_columns @ rate
-        kappa_norm = 0.0
+    # (Jinv[:, 3:5] + kappa) thetadot on Python floats (ten products).
+    columns = rotation_columns(jac)
+    if kappa_now is not None:
+        kappa_rows = kappa_now.tolist()
+        columns = [(x1 + k1, x2 + k2) for (x1, x2), (k1, k2) in zip(columns, kappa_rows,
+                                                                    strict=True)]
+        kappa_norm = math.hypot(*(k for row in kappa_rows for k in row))
     else:
-        qdot = (rotation_columns + kappa_now) @ rate
-        flat = kappa_now.ravel()
-        kappa_norm = math.sqrt(float(flat @ flat))
+        kappa_norm = 0.0
+    theta1_rate, theta2_rate = rate.tolist()
+    qdot = [x1 * theta1_rate + x2 * theta2_rate for x1, x2 in columns]
     # Insertion: the joint motion that moves the tool point at the RCM along the axis
     # only, Jinv [J_t e5; 0; 0]. The angle rows of J do not depend on q5, so that vector
     # is J e5 and the motion is e5 itself: q5 alone, at the commanded speed.
     qdot[4] += command.insertion_mm_s
-    return StepOutput(qdot, new_state, module, learning, tau_xyz, tau_norm, rate,
+    return StepOutput(np.array(qdot), new_state, module, learning, tau_xyz, tau_norm, rate,
                       kappa_norm)

@@ -7,6 +7,7 @@ import pytest
 
 from controller.forces import base_to_sensor, sensor_rotation, sensor_to_base
 from controller.kinematics import HpsmKinematics
+from controller.step import rotation_columns
 
 
 @pytest.fixture(scope="module")
@@ -123,3 +124,22 @@ def test_closed_form_tool_axis_is_pinocchios(robot: HpsmKinematics) -> None:
         a_mm, t = robot.tool_axis(q)
         assert np.allclose(-robot.data.oMf[needle].rotation[:, 2], t, atol=1e-12)
         assert np.allclose(robot.data.oMf[lower].translation * 1000.0, a_mm, atol=1e-9)
+
+
+@pytest.mark.parametrize("depth_mm", [0.0, 15.0, 30.0])
+def test_closed_form_jacobian_is_pinocchios(robot: HpsmKinematics, depth_mm: float) -> None:
+    """jacobian (written out) is the URDF chain's frame Jacobian, moved to the RCM point."""
+    for q in random_joints(np.random.default_rng(8), 50):
+        reference = robot.urdf_jacobian(q, depth_mm)
+        assert np.allclose(robot.jacobian(q, depth_mm), reference, rtol=0,
+                           atol=1e-12 * np.abs(reference).max())
+
+
+def test_rotation_columns_are_the_inverses_columns(robot: HpsmKinematics) -> None:
+    """controller.step.rotation_columns (a 3x3 solve) is inv(J)[:, 3:5]."""
+    rng = np.random.default_rng(9)
+    for q in random_joints(rng, 200):
+        jac = robot.jacobian(q, float(rng.uniform(0.0, 30.0)))
+        reference = np.linalg.inv(jac)[:, 3:5]
+        assert np.allclose(np.array(rotation_columns(jac)), reference, rtol=0,
+                           atol=1e-12 * np.abs(reference).max())
