@@ -7,6 +7,7 @@ the eye's rest orientation linearly over their duration.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -94,19 +95,19 @@ def observe(plant: PlantParams, robot: RobotKinematics, state: PlantState,
     return contact, reading
 
 
-def limit_scale(q_mm: np.ndarray, dq_mm: np.ndarray, lower_mm: np.ndarray,
-                upper_mm: np.ndarray) -> float:
+def limit_scale(q_mm: Sequence[float] | np.ndarray, dq_mm: Sequence[float] | np.ndarray,
+                lower_mm: Sequence[float] | np.ndarray,
+                upper_mm: Sequence[float] | np.ndarray) -> float:
     """The largest factor in [0, 1] by which the joint step dq can be scaled so that no
     joint leaves its range.
 
     Scaling the whole step, rather than clipping joints one by one, keeps the motion's
     direction: an RCM rotation that reaches a bound stops there and stays an RCM
-    rotation instead of translating the tool in the trocar.
+    rotation instead of translating the tool in the trocar. advance passes Python floats
+    (numpy scalars make this five-element loop several times slower).
     """
     scale = 1.0
-    # Python floats: numpy scalars make this five-element loop several times slower.
-    for q, dq, lo, hi in zip(q_mm.tolist(), dq_mm.tolist(), lower_mm.tolist(),
-                             upper_mm.tolist(), strict=True):
+    for q, dq, lo, hi in zip(q_mm, dq_mm, lower_mm, upper_mm, strict=True):
         room = (hi - q) if dq > 0 else (lo - q) if dq < 0 else None
         if room is not None:
             scale = min(scale, max(room / dq, 0.0))
@@ -120,18 +121,23 @@ def advance(plant: PlantParams, robot: RobotKinematics, state: PlantState, conta
     A step that would cross a joint bound is shortened as a whole (limit_scale); the
     joints that reach a bound moving outward are flagged in at_limit.
     """
+    # Python floats: for five joints, scalar maths is several times cheaper than numpy's
+    # (and the same IEEE operations, so the same numbers).
+    command = np.asarray(qdot_cmd_mm_s, dtype=float).tolist()
     if plant.joint_lag_s > 0:
         alpha = min(1.0, step_s / plant.joint_lag_s)
-        qdot = state.qdot_mm_s + alpha * (qdot_cmd_mm_s - state.qdot_mm_s)
+        requested = [v + alpha * (c - v) for v, c in zip(state.qdot_mm_s.tolist(), command,
+                                                          strict=True)]
     else:
-        qdot = np.asarray(qdot_cmd_mm_s, dtype=float)
-    requested = qdot
-    qdot = requested * limit_scale(state.q_mm, requested * step_s, robot.joint_lower_mm,
-                                   robot.joint_upper_mm)
-    lower, upper = robot.joint_lower_mm, robot.joint_upper_mm
-    # np.minimum(np.maximum()) is np.clip without its dispatch overhead.
-    q_next = np.minimum(np.maximum(state.q_mm + qdot * step_s, lower), upper)
-    at_limit = ((q_next <= lower) & (requested < 0)) | ((q_next >= upper) & (requested > 0))
+        requested = command
+    q = state.q_mm.tolist()
+    lower, upper = robot.joint_lower_mm.tolist(), robot.joint_upper_mm.tolist()
+    scale = limit_scale(q, [r * step_s for r in requested], lower, upper)
+    qdot = [r * scale for r in requested]
+    q_next = [min(max(qj + vj * step_s, lo), hi)
+              for qj, vj, lo, hi in zip(q, qdot, lower, upper, strict=True)]
+    at_limit = [(qn <= lo and r < 0) or (qn >= hi and r > 0)
+                for qn, r, lo, hi in zip(q_next, requested, lower, upper, strict=True)]
     # Time from the step count, so that long runs do not accumulate rounding.
-    return PlantState(state.step + 1, (state.step + 1) * step_s, q_next, qdot, contact.state,
-                      at_limit)
+    return PlantState(state.step + 1, (state.step + 1) * step_s, np.array(q_next),
+                      np.array(qdot), contact.state, np.array(at_limit))

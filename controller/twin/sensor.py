@@ -22,7 +22,12 @@ class SensorParams:
 def read_sensor(sensor: SensorParams, tau_xyz_mN: np.ndarray, theta_rad: np.ndarray,
                 rng: np.random.Generator) -> np.ndarray:
     """The sensor-frame reading tau_abc (mN) for the true base-frame force."""
-    reading = base_to_sensor(tau_xyz_mN, theta_rad) + sensor.noise_mN * rng.standard_normal(3)
-    if sensor.resolution_mN > 0.0:
-        reading = np.round(reading / sensor.resolution_mN) * sensor.resolution_mN
-    return reading
+    # Python floats for the three axes (cheaper than numpy calls; round(x, 0) rounds half
+    # to even and keeps nan and inf, as np.round does).
+    noise = sensor.noise_mN
+    reading = [t + noise * n for t, n in zip(base_to_sensor(tau_xyz_mN, theta_rad).tolist(),
+                                             rng.standard_normal(3).tolist(), strict=True)]
+    resolution = sensor.resolution_mN
+    if resolution > 0.0:
+        reading = [round(r / resolution, 0) * resolution for r in reading]
+    return np.array(reading)
