@@ -93,7 +93,7 @@ from server.loop import (
     command_dict,
     paper_presets,
 )
-from server.loop_process import LiveLoop, LoopProcess
+from server.loop_process import LoopProcess
 from server.scene import ConsoleScene, hold_still_for_replay
 from server.stream import SampleBuffer, StreamHub, cancel_task
 from sessions.api import make_router as make_sessions_router
@@ -191,10 +191,6 @@ class Console:
     safety limits.
     spin_s: the loop waits actively for the last spin_s of each period (`ControlLoop`);
     the default, DEFAULT_SPIN_S, is all of a 1 kHz period and a tenth of the 10 ms one.
-    isolate_loop: run the control loop in a child process of its own
-    (server/loop_process.py), so that the web server, the scene and the recorder cannot
-    delay it; False runs it on a thread of this process (`ControlLoop`), which tests use
-    to reach into the loop.
     """
 
     def __init__(self, scenario: Scenario, period_s: float = 0.01,
@@ -202,7 +198,7 @@ class Console:
                  stream_rate_hz: float = 50.0,
                  sessions_dir: str | Path | None = None,
                  access: OperatorAccess = OPEN_ACCESS, robot_url: str | None = None,
-                 spin_s: float = DEFAULT_SPIN_S, isolate_loop: bool = True) -> None:
+                 spin_s: float = DEFAULT_SPIN_S) -> None:
         if not 0.001 <= period_s <= 1.0:
             raise ValueError(f"loop period must be in [0.001, 1] s, got {period_s}")
         self.scenario = scenario
@@ -212,7 +208,9 @@ class Console:
                         spin_s)
         self.live_scenario = spec.scenario
         self.robot = HpsmKinematics(Path(scenario.urdf) if scenario.urdf else None)
-        self.loop: LiveLoop = LoopProcess(spec) if isolate_loop else spec.build()
+        # The loop runs in a child process of its own (server/loop_process.py), so that
+        # the web server, the scene and the recorder cannot delay it.
+        self.loop = LoopProcess(spec)
         self.sessions_dir = Path(sessions_dir).expanduser() if sessions_dir is not None \
             else default_sessions_dir()
         self.recording = LiveRecording(self.loop, self.sessions_dir)

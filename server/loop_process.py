@@ -303,6 +303,8 @@ class LoopProcess:
         self._calls: dict[int, tuple[Future[Any], Callable[[Any], Any] | None]] = {}
         self._call_ids = itertools.count(1)
         self._send_lock = threading.Lock()
+        # Held by the reader while it hands out frames (re-entrant: a sink may detach).
+        self._delivering = threading.RLock()
         self._process: subprocess.Popen[bytes] | None = None
         self._requests: multiprocessing.connection.Connection | None = None
         self._data_fd: int | None = None
@@ -427,18 +429,22 @@ class LoopProcess:
             attachment, from_seq = value
             sink_entry, listener_entry = _Registered(sink, from_seq), \
                 _Registered(listener, from_seq)
-            for seq, kind, item in self._history:  # what arrived before the reply did
-                if seq >= from_seq:
-                    self._deliver(kind, item, (sink_entry,), (listener_entry,))
-            self._sinks = (*self._sinks, sink_entry)
-            self._listeners = (*self._listeners, listener_entry)
+            with self._delivering:
+                for seq, kind, item in self._history:  # what arrived before the reply
+                    if seq >= from_seq:
+                        self._deliver(kind, item, (sink_entry,), (listener_entry,))
+                self._sinks = (*self._sinks, sink_entry)
+                self._listeners = (*self._listeners, listener_entry)
             return attachment
 
         return self._call("capture", on_reply=register)
 
     def detach(self, sink: SampleSink, listener: EventListener) -> Future[None]:
-        self.remove_sink(sink)
-        self.remove_event_listener(listener)
+        """Disconnect what `attach` connected; once done, neither is called again (a
+        recorder may close at once)."""
+        with self._delivering:  # not in the middle of handing them a frame
+            self.remove_sink(sink)
+            self.remove_event_listener(listener)
         future: Future[None] = Future()
         future.set_result(None)
         return future
@@ -516,7 +522,8 @@ class LoopProcess:
                             selector.unregister(key.fileobj)
                             continue
                         pending += chunk
-                        self._take_frames(pending)
+                        with self._delivering:
+                            self._take_frames(pending)
                     else:
                         while self._requests.poll():
                             self._take_message(self._requests.recv())
@@ -604,6 +611,3 @@ class LoopProcess:
             if future is not None and future.set_running_or_notify_cancel():
                 future.set_exception(CommandRejectedError(self._ended))
 
-
-# What a console's parts accept as its loop: the in-process one or the child process.
-LiveLoop = ControlLoop | LoopProcess

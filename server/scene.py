@@ -53,7 +53,7 @@ from controller.simulation import Sample
 from controller.twin.eye import EyeParams
 from server.auth import OPEN_ACCESS, OperatorAccess, PanelAccess
 from server.loop import MASTER_MAX_INSERTION_MM_S, LoopStatus, command_dict
-from server.loop_process import LiveLoop
+from server.loop_process import LoopProcess
 from server.stream import SampleBuffer
 from sessions.live import LiveRecording
 from sessions.player import RESIM_KEYS, ConsolePlayer, PlayerFrame
@@ -98,7 +98,7 @@ def speed_label(speed: float) -> str:
     return f"{speed:g}x"
 
 
-def hold_still_for_replay(loop: LiveLoop) -> None:
+def hold_still_for_replay(loop: LoopProcess) -> None:
     """Stop the virtual master (and any preset) when a replay takes over the view: the
     operator no longer sees the live twin, so it must not keep moving."""
     status = loop.status
@@ -202,7 +202,7 @@ class _Binding:
 class ConsoleScene:
     """Builds the scene and panel on `server` and keeps them up to date."""
 
-    def __init__(self, server: viser.ViserServer, loop: LiveLoop, robot: HpsmKinematics,
+    def __init__(self, server: viser.ViserServer, loop: LoopProcess, robot: HpsmKinematics,
                  eye: EyeParams, rate_hz: float = 30.0,
                  recording: LiveRecording | None = None,
                  player: ConsolePlayer | None = None,
