@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_console_loop import FakeRecorder
 
 from controller.scenario import load_scenario
 from server.app import live_scenario
@@ -26,20 +27,6 @@ PERIOD_S = 0.005
 def spec(period_s: float = PERIOD_S) -> LoopSpec:
     scenario = load_scenario("phantom-master-slave")
     return LoopSpec(live_scenario(scenario, period_s), paper_presets(scenario))
-
-
-class Collector:
-    """A sink and event listener that keeps what it is given."""
-
-    def __init__(self) -> None:
-        self.samples: list[Any] = []
-        self.events: list[tuple[str, int, float, dict[str, Any]]] = []
-
-    def sample(self, sample: Any) -> None:
-        self.samples.append(sample)
-
-    def event(self, kind: str, step: int, t_s: float, data: dict[str, Any]) -> None:
-        self.events.append((kind, step, t_s, data))
 
 
 def wait_for(condition: Callable[[], Any], timeout_s: float = 10.0) -> Any:
@@ -101,7 +88,7 @@ def test_samples_are_the_in_process_loop_samples_bit_for_bit(loop: LoopProcess) 
 def test_an_attached_sink_starts_exactly_at_the_captured_state(loop: LoopProcess) -> None:
     loop.play_preset("signal-set").result(5)
     time.sleep(0.1)
-    collector = Collector()
+    collector = FakeRecorder()
     attachment = loop.attach(collector, collector.event).result(5)
     assert attachment.twin_state.step_index == attachment.step
     assert attachment.params == loop.status.params
