@@ -138,16 +138,18 @@ def test_a_loop_that_cannot_be_built_fails_to_start_with_the_reason() -> None:
 
 def test_the_child_exits_when_its_parent_is_killed(tmp_path: Any) -> None:
     script = textwrap.dedent("""
-        import sys, time
-        sys.path.insert(0, sys.argv[1])
-        from tests.test_loop_process import spec
+        import time
+        from controller.scenario import load_scenario
+        from server.app import live_scenario
+        from server.loop import LoopSpec
         from server.loop_process import LoopProcess
-        loop = LoopProcess(spec())
+        loop = LoopProcess(LoopSpec(live_scenario(load_scenario("phantom-master-slave"),
+                                                  0.005), {}))
         loop.start()
         print(loop.stats()["process"]["pid"], flush=True)
         time.sleep(60)
     """)
-    parent = subprocess.Popen([sys.executable, "-c", script, os.getcwd()],
+    parent = subprocess.Popen([sys.executable, "-c", script],
                               stdout=subprocess.PIPE, text=True)
     try:
         child_pid = int(parent.stdout.readline())
