@@ -152,15 +152,22 @@ class _StreamFeed:
     """What `WS /api/stream` sends, drained by the hub as it drains a SampleBuffer: the
     loop's samples, or while a replay is on, a replay tick whenever the loop stepped or
     the replay moved (so a replay streams at the live rate, and also while the live
-    loop is paused)."""
+    loop is paused). When the loop's process has died, its last sample once more, so
+    that every page learns it (`loop.process.alive` is then false)."""
 
-    def __init__(self, live: SampleBuffer[Any], player: ConsolePlayer) -> None:
+    def __init__(self, loop: LoopProcess, live: SampleBuffer[Any],
+                 player: ConsolePlayer) -> None:
+        self.loop = loop
         self.live = live
         self.player = player
         self._last_view: tuple[Any, ...] | None = None
+        self._death_told = False
 
     def drain(self) -> list[Any]:
         live = self.live.drain()
+        if not live and not self._death_told and self.loop.died:
+            self._death_told = True
+            live = [self.loop.latest] if self.loop.latest is not None else []
         view = self.player.view_key()
         if view is None:
             self._last_view = None
@@ -215,7 +222,7 @@ class Console:
             else default_sessions_dir()
         self.recording = LiveRecording(self.loop, self.sessions_dir)
         self.player = ConsolePlayer(self.sessions_dir, is_recording=self._is_recording)
-        self.hub = StreamHub(_StreamFeed(self.loop.subscribe("stream", maxlen=64),
+        self.hub = StreamHub(_StreamFeed(self.loop, self.loop.subscribe("stream", maxlen=64),
                                          self.player),
                              self.encode_message, stream_rate_hz)
         self.scene_rate_hz = scene_rate_hz

@@ -312,6 +312,7 @@ class LoopProcess:
         self._ready = threading.Event()
         self._start_error: str | None = None
         self._ended: str | None = None
+        self._stopping = False
 
     # ---- lifecycle -------------------------------------------------------------------
 
@@ -345,6 +346,7 @@ class LoopProcess:
         """Stop the child (it closes the plant) and wait for it."""
         if self._process is None:
             return
+        self._stopping = True
         with self._send_lock, contextlib.suppress(OSError):
             assert self._requests is not None
             self._requests.send(("stop",))
@@ -357,6 +359,11 @@ class LoopProcess:
         if self._reader is not None:
             self._reader.join(timeout_s)
         self._end("the control loop has stopped")
+
+    @property
+    def died(self) -> bool:
+        """Whether the child has exited without being told to stop."""
+        return self._ended is not None and not self._stopping
 
     @property
     def running(self) -> bool:

@@ -2,6 +2,7 @@
 to a recorder, and a dead child stops motion without taking the parent down."""
 
 import dataclasses
+import json
 import os
 import signal
 import subprocess
@@ -12,12 +13,15 @@ import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import httpx
 import numpy as np
 import pytest
+import websockets.sync.client as ws_client
 from test_console_loop import FakeRecorder
 
 from controller.scenario import load_scenario
-from server.app import live_scenario
+from server.app import Console, create_app, live_scenario
+from server.cli_serve import bind_listening_socket, serving_in_thread
 from server.loop import CommandRejectedError, LoopSpec, paper_presets
 from server.loop_process import LoopProcess
 
@@ -136,11 +140,12 @@ def test_a_loop_that_cannot_be_built_fails_to_start_with_the_reason() -> None:
     assert not process.running
 
 
-def test_the_child_exits_when_its_parent_is_killed(tmp_path: Any) -> None:
+def test_the_child_exits_when_its_parent_is_killed() -> None:
     script = textwrap.dedent("""
         import time
         from controller.scenario import load_scenario
-        from server.app import live_scenario
+        from server.app import Console, create_app, live_scenario
+from server.cli_serve import bind_listening_socket, serving_in_thread
         from server.loop import LoopSpec
         from server.loop_process import LoopProcess
         loop = LoopProcess(LoopSpec(live_scenario(load_scenario("phantom-master-slave"),
@@ -184,3 +189,27 @@ def test_the_reader_keeps_up_with_a_1_khz_loop() -> None:
         assert process.stats()["dropped"]["pipe"] == 0
     finally:
         process.stop()
+
+
+def test_a_console_whose_loop_died_says_so_and_refuses_motion(tmp_path: Any) -> None:
+    console = Console(load_scenario("phantom-master-slave"), period_s=PERIOD_S,
+                      sessions_dir=tmp_path)
+    console.start()
+    try:
+        with serving_in_thread(create_app(console),
+                               bind_listening_socket("127.0.0.1", 0)) as url, \
+                ws_client.connect(url.replace("http://", "ws://") + "/api/stream") as stream:
+            json.loads(stream.recv(timeout=10))
+            os.kill(console.loop.stats()["process"]["pid"], signal.SIGKILL)
+
+            def told() -> bool:
+                message = json.loads(stream.recv(timeout=10))
+                return not message["loop"]["process"]["alive"]
+
+            wait_for(told)
+            with httpx.Client(base_url=url, timeout=10, trust_env=False) as http:
+                assert http.get("/api/state").json()["loop"]["process"]["alive"] is False
+                refused = http.post("/api/master", json={"theta1_rad_s": 0.1})
+                assert refused.status_code == 409 and "exited" in refused.text
+    finally:
+        console.stop()

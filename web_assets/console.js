@@ -186,11 +186,14 @@
     $("chip-time").textContent = `t ${s.t_s.toFixed(1)} s`;
     // The e-stop and the safety supervisor's trips share the alarm chip and the reset.
     const tripped = s.safety ? s.safety.tripped : [];
+    const loopDead = Boolean(s.loop && s.loop.process && !s.loop.process.alive);
     const alarms = [s.estop ? "E-STOP LATCHED" : "",
-      tripped.length ? "SAFETY TRIP" : ""].filter(Boolean);
+      tripped.length ? "SAFETY TRIP" : "",
+      loopDead ? "LOOP STOPPED" : ""].filter(Boolean);
     $("chip-estop").hidden = !alarms.length;
     $("chip-estop").textContent = alarms.join(" · ");
-    $("chip-estop").title = tripped.length ? `safety trip: ${tripped.join(", ")}` : "";
+    $("chip-estop").title = loopDead ? "the control loop's process has exited: nothing moves; restart the console"
+      : tripped.length ? `safety trip: ${tripped.join(", ")}` : "";
     $("chip-paused").hidden = !s.paused;
     document.body.classList.toggle("estopped", alarms.length > 0);
     $("estop-reset").disabled = !alarms.length;
