@@ -196,7 +196,7 @@
       : tripped.length ? `safety trip: ${tripped.join(", ")}` : "";
     $("chip-paused").hidden = !s.paused;
     document.body.classList.toggle("estopped", alarms.length > 0);
-    $("estop-reset").disabled = !alarms.length;
+    $("estop-reset").disabled = !(s.estop || tripped.length) || loopDead;
     const m = s.master_command;
     const preset = s.preset ? ` · preset ${s.preset}` : "";
     $("master-readout").textContent = s.replay ? "replay: keyboard master off" :
