@@ -124,6 +124,8 @@ class TwinPlant:
         self.period_s = float(sim.step_s)
         self.enabled = True
         self._pending: tuple[PlantState, Contact] | None = None
+        self._health = PlantHealth(kind=self.kind, address="in process", connected=True,
+                                   detail="digital twin")  # never changes
 
     @property
     def step_index(self) -> int:
@@ -161,8 +163,7 @@ class TwinPlant:
         return next_state.at_limit
 
     def health(self) -> PlantHealth:
-        return PlantHealth(kind=self.kind, address="in process", connected=True,
-                           detail="digital twin")
+        return self._health
 
     def close(self) -> None:
         pass
