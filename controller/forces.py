@@ -10,6 +10,7 @@ g = |tau|^2 / 2, and Eq. 3 and Eq. 27 act in the directions the paper describes.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -30,25 +31,39 @@ def sensor_to_base(tau_abc_mN: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
 
     Written out, since it runs every control step (the matrix form is sensor_rotation).
     """
-    theta1, theta2 = np.asarray(theta_rad, dtype=float).tolist()
+    return np.array(sensor_to_base_floats(np.asarray(tau_abc_mN, dtype=float).tolist(),
+                                          np.asarray(theta_rad, dtype=float).tolist()))
+
+
+def sensor_to_base_floats(tau_abc_mN: Sequence[float],
+                          theta_rad: Sequence[float]) -> tuple[float, float, float]:
+    """sensor_to_base on Python floats (for three elements, scalar maths is cheaper than
+    numpy's)."""
+    theta1, theta2 = theta_rad
     c1, s1 = math.cos(theta1), math.sin(theta1)
     c2, s2 = math.cos(theta2), math.sin(theta2)
-    # Python floats: for three elements, scalar maths is cheaper than numpy's.
-    a, b, c = np.asarray(tau_abc_mN, dtype=float).tolist()
-    return np.array([c1 * a - s1 * c,
-                     s1 * s2 * a + c2 * b + c1 * s2 * c,
-                     s1 * c2 * a - s2 * b + c1 * c2 * c])
+    a, b, c = tau_abc_mN
+    return (c1 * a - s1 * c,
+            s1 * s2 * a + c2 * b + c1 * s2 * c,
+            s1 * c2 * a - s2 * b + c1 * c2 * c)
 
 
 def base_to_sensor(tau_xyz_mN: np.ndarray, theta_rad: np.ndarray) -> np.ndarray:
     """Inverse of Eq. 1, used by the twin's sensor model (R tau_xyz written out)."""
-    theta1, theta2 = np.asarray(theta_rad, dtype=float).tolist()
+    return np.array(base_to_sensor_floats(np.asarray(tau_xyz_mN, dtype=float).tolist(),
+                                          np.asarray(theta_rad, dtype=float).tolist()))
+
+
+def base_to_sensor_floats(tau_xyz_mN: Sequence[float],
+                          theta_rad: Sequence[float]) -> tuple[float, float, float]:
+    """base_to_sensor on Python floats."""
+    theta1, theta2 = theta_rad
     c1, s1 = math.cos(theta1), math.sin(theta1)
     c2, s2 = math.cos(theta2), math.sin(theta2)
-    x, y, z = np.asarray(tau_xyz_mN, dtype=float).tolist()
-    return np.array([c1 * x + s1 * s2 * y + s1 * c2 * z,
-                     c2 * y - s2 * z,
-                     -s1 * x + s2 * c1 * y + c1 * c2 * z])
+    x, y, z = tau_xyz_mN
+    return (c1 * x + s1 * s2 * y + s1 * c2 * z,
+            c2 * y - s2 * z,
+            -s1 * x + s2 * c1 * y + c1 * c2 * z)
 
 
 def human_caused_rates(tau_xyz_mN: np.ndarray, thetadot_max_rad_s: float) -> np.ndarray:

@@ -25,12 +25,26 @@ import math
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import pinocchio as pin
 
 MM_PER_M = 1000.0
+
+
+class Pose(NamedTuple):
+    """What a step needs of a joint vector, as Python floats: computed once per step
+    (HpsmKinematics.pose) and passed to the controller, the twin and the sample builder,
+    which would otherwise each recompute it from q."""
+
+    q_mm: tuple[float, float, float, float, float]
+    theta_rad: tuple[float, float]
+    gimbal_a_mm: tuple[float, float, float]
+    axis: tuple[float, float, float]
+
+
+JacobianRows = tuple[tuple[float, float, float, float, float], ...]
 
 
 class RobotKinematics(Protocol):
@@ -47,8 +61,17 @@ class RobotKinematics(Protocol):
         """(lower gimbal A in mm, unit tool axis t pointing into the eye), base frame."""
         ...
 
+    def pose(self, q_mm: np.ndarray) -> Pose:
+        """q, the RCM angles, A and t as Python floats (the same numbers as angles and
+        tool_axis)."""
+        ...
+
     def jacobian(self, q_mm: np.ndarray, rcm_depth_mm: float) -> np.ndarray:
         """5x5 RCM Jacobian at the axis point rcm_depth_mm below A."""
+        ...
+
+    def jacobian_rows(self, pose: Pose, rcm_depth_mm: float) -> JacobianRows:
+        """jacobian at the pose's q, as five rows of Python floats."""
         ...
 
     def axis_rates(self, q_mm: np.ndarray,
@@ -141,6 +164,12 @@ class HpsmKinematics:
         q1, q2, q3, q4, _ = _floats(q_mm)
         return np.array([math.atan((q1 - q3) / self.h_mm), math.atan((q2 - q4) / self.h_mm)])
 
+    def pose(self, q_mm: np.ndarray) -> Pose:
+        q1, q2, q3, q4, q5 = _floats(q_mm)
+        h = self.h_mm
+        return Pose((q1, q2, q3, q4, q5), (math.atan((q1 - q3) / h), math.atan((q2 - q4) / h)),
+                    (q1, q2, 0.0), self._axis(q1 - q3, q2 - q4))
+
     def pinocchio_configuration(self, q_mm: np.ndarray) -> np.ndarray:
         """Pinocchio's q (metres, radians) for joint vector q_mm.
 
@@ -190,25 +219,38 @@ class HpsmKinematics:
     def axis_rates(self, q_mm: np.ndarray,
                    qdot_mm_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         q1, q2, q3, q4, _ = _floats(q_mm)
-        v1, v2, v3, v4, _ = _floats(qdot_mm_s)
-        tx, ty, tz = self._axis(q1 - q3, q2 - q4)
+        gimbal_a_rate, axis_rate = self.axis_rates_at(self._axis(q1 - q3, q2 - q4),
+                                                      _floats(qdot_mm_s))
+        return np.array(gimbal_a_rate), np.array(axis_rate)
+
+    def axis_rates_at(self, axis: tuple[float, float, float], qdot_mm_s: list[float],
+                      ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+        """axis_rates for the unit axis t and qdot, as Python floats."""
+        v1, v2, v3, v4, _ = qdot_mm_s
+        tx, ty, tz = axis
         length = self.h_mm / -tz
         # The relative velocity of A and B is lateral (both move in their planes);
         # t_dot is its part normal to t, over |A - B|.
         rx, ry = v1 - v3, v2 - v4
         along = rx * tx + ry * ty
-        return np.array([v1, v2, 0.0]), np.array([(rx - along * tx) / length,
-                                                  (ry - along * ty) / length,
-                                                  -along * tz / length])
+        return (v1, v2, 0.0), ((rx - along * tx) / length, (ry - along * ty) / length,
+                               -along * tz / length)
 
     # ---- Jacobian ----------------------------------------------------------------
 
     def jacobian(self, q_mm: np.ndarray, rcm_depth_mm: float) -> np.ndarray:
-        # The closed form (tests check it against urdf_jacobian, Pinocchio's): it runs
-        # every control step, and Pinocchio's frame Jacobian is most of its cost.
         q1, q2, q3, q4, _ = _floats(q_mm)
+        return np.array(self._jacobian_rows(q1 - q3, q2 - q4, rcm_depth_mm))
+
+    def jacobian_rows(self, pose: Pose, rcm_depth_mm: float) -> JacobianRows:
+        q1, q2, q3, q4, _ = pose.q_mm
+        return self._jacobian_rows(q1 - q3, q2 - q4, rcm_depth_mm)
+
+    def _jacobian_rows(self, dx: float, dy: float, rcm_depth_mm: float) -> JacobianRows:
+        """The closed form for A - B = (dx, dy, -h) (tests check it against urdf_jacobian,
+        Pinocchio's): it runs every control step, and Pinocchio's frame Jacobian is most
+        of its cost."""
         h = self.h_mm
-        dx, dy = q1 - q3, q2 - q4
         length = math.sqrt(dx * dx + dy * dy + h * h)
         tx, ty, tz = dx / length, dy / length, -h / length
         # The material point p = A + a t, with A = (q1, q2, 0) and t = (dx, dy, -h) / L:
@@ -221,11 +263,11 @@ class HpsmKinematics:
         u, v = dx / h, dy / h
         du = 1.0 / (h * (1.0 + u * u))
         dv = 1.0 / (h * (1.0 + v * v))
-        return np.array([(1.0 + nx, mx, -nx, -mx, tx),
-                         (ny, 1.0 + my, -ny, -my, ty),
-                         (nz, mz, -nz, -mz, tz),
-                         (du, 0.0, -du, 0.0, 0.0),
-                         (0.0, dv, 0.0, -dv, 0.0)])
+        return ((1.0 + nx, mx, -nx, -mx, tx),
+                (ny, 1.0 + my, -ny, -my, ty),
+                (nz, mz, -nz, -mz, tz),
+                (du, 0.0, -du, 0.0, 0.0),
+                (0.0, dv, 0.0, -dv, 0.0))
 
     def urdf_jacobian(self, q_mm: np.ndarray, rcm_depth_mm: float) -> np.ndarray:
         """jacobian from Pinocchio's frame Jacobian of the URDF chain (its check)."""

@@ -9,13 +9,14 @@ step k records the state *before* the integration plus the command computed from
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from controller.kinematics import HpsmKinematics
+from controller.kinematics import HpsmKinematics, Pose
 from controller.master import Feedback, MasterScript, SweepOperator
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator, bandwidth_eq25
@@ -105,15 +106,21 @@ def pivot_point(gimbal_a_mm: np.ndarray, axis: np.ndarray, gimbal_a_rate: np.nda
     the least-squares s is -(t_dot . P(A_dot)) / |t_dot|^2. None when the axis does not
     rotate (no pivot is defined).
     """
-    # Python floats: for 3-vectors, scalar maths is several times cheaper than numpy's.
-    (rx, ry, rz), (tx, ty, tz) = axis_rate.tolist(), axis.tolist()
+    depth = _pivot_depth(axis.tolist(), gimbal_a_rate.tolist(), axis_rate.tolist())
+    return None if depth is None else gimbal_a_mm + depth * axis
+
+
+def _pivot_depth(axis: Sequence[float], gimbal_a_rate: Sequence[float],
+                 axis_rate: Sequence[float]) -> float | None:
+    """pivot_point's depth below A (None without rotation), on Python floats: for
+    3-vectors, scalar maths is several times cheaper than numpy's."""
+    (rx, ry, rz), (tx, ty, tz) = axis_rate, axis
     rate_sq = rx * rx + ry * ry + rz * rz
     if rate_sq < 1e-18:
         return None
-    vx, vy, vz = gimbal_a_rate.tolist()
+    vx, vy, vz = gimbal_a_rate
     along = vx * tx + vy * ty + vz * tz
-    depth = -(rx * (vx - along * tx) + ry * (vy - along * ty) + rz * (vz - along * tz)) / rate_sq
-    return gimbal_a_mm + depth * axis
+    return -(rx * (vx - along * tx) + ry * (vy - along * ty) + rz * (vz - along * tz)) / rate_sq
 
 
 def approximator_for(scenario: Scenario, robot: HpsmKinematics) -> RbfApproximator:
@@ -140,21 +147,32 @@ def assemble_sample(step: int, t_s: float, q_mm: np.ndarray, tau_abc_mN: np.ndar
                     output: StepOutput, qdot_sent_mm_s: np.ndarray,
                     robot: HpsmKinematics, rcm_point_mm: np.ndarray, strategy: str,
                     command: OperatorCommand, at_limit: np.ndarray,
-                    truth: TwinTruth | None) -> Sample:
+                    truth: TwinTruth | None, *, pose: Pose | None = None) -> Sample:
     """The sample of one step: the state it started from (q_mm, tau_abc_mN), what the
     controller computed (output), the joint velocity sent to the plant (qdot_sent_mm_s,
     after any supervisor), the operator's command and the joints stopped at a limit.
-    Without `truth` (a robot) the TWIN_ONLY_FIELDS are None."""
-    gimbal_a, axis = robot.tool_axis(q_mm)
-    gimbal_a_rate, axis_rate = robot.axis_rates(q_mm, qdot_sent_mm_s)
+    Without `truth` (a robot) the TWIN_ONLY_FIELDS are None. pose: robot.pose(q_mm)
+    when the caller has it already (one per step)."""
+    if pose is None:
+        pose = robot.pose(q_mm)
+    a, t = pose.gimbal_a_mm, pose.axis
+    ax, ay, az = a
+    tx, ty, tz = t
+    gimbal_a_rate, axis_rate = robot.axis_rates_at(
+        t, np.asarray(qdot_sent_mm_s, dtype=float).tolist())
+    depth = _pivot_depth(t, gimbal_a_rate, axis_rate)
+    tip_depth = robot.d0_mm + pose.q_mm[4]
+    # Element by element the same IEEE operations as the arrays' A + s t.
     common = dict(
         step=step, t_s=t_s, q_mm=q_mm, qdot_cmd_mm_s=qdot_sent_mm_s, tau_abc_mN=tau_abc_mN,
         tau_xyz_mN=output.tau_xyz_mN, tau_norm_mN=output.tau_norm_mN,
-        theta_rad=robot.angles(q_mm), theta_rate_rad_s=output.theta_rate_rad_s,
+        theta_rad=np.array(pose.theta_rad), theta_rate_rad_s=output.theta_rate_rad_s,
         rcm_point_mm=rcm_point_mm,
-        pivot_mm=pivot_point(gimbal_a, axis, gimbal_a_rate, axis_rate),
-        tip_mm=gimbal_a + (robot.d0_mm + q_mm[4]) * axis, gimbal_a_mm=gimbal_a,
-        tool_axis=axis, master=command, strategy=strategy, module=output.module,
+        pivot_mm=None if depth is None else np.array(
+            (ax + depth * tx, ay + depth * ty, az + depth * tz)),
+        tip_mm=np.array((ax + tip_depth * tx, ay + tip_depth * ty, az + tip_depth * tz)),
+        gimbal_a_mm=np.array(a), tool_axis=np.array(t), master=command, strategy=strategy,
+        module=output.module,
         learning=output.learning, kappa_norm=output.kappa_norm, at_limit=at_limit)
     if truth is None:
         return Sample(**common, **dict.fromkeys(TWIN_ONLY_FIELDS))
@@ -227,10 +245,12 @@ class Simulation:
 
     def step(self, command: OperatorCommand) -> Sample:
         state = self.plant_state
+        pose = self.robot.pose(state.q_mm)
         contact, reading = observe(self.scenario.plant, self.robot, state, self.events,
-                                   self.step_s, self.rng)
+                                   self.step_s, self.rng, pose=pose)
         out = controller_step(self.params, self.robot, self.approximator, self.learning,
-                              state.q_mm, reading, command, self.step_s, self.rcm_point_mm)
+                              state.q_mm, reading, command, self.step_s, self.rcm_point_mm,
+                              pose=pose)
         self.learning = out.state
         next_state = advance(self.scenario.plant, self.robot, state, contact, out.qdot_mm_s,
                              self.step_s)
@@ -239,7 +259,7 @@ class Simulation:
             self.step_index, state.t_s, state.q_mm, reading, out, out.qdot_mm_s, self.robot,
             self.rcm_point_mm, self.params.strategy, command, next_state.at_limit,
             TwinTruth(contact.force_mN, contact.trocar_mm, contact.offset_mm,
-                      contact.eye_rotation))
+                      contact.eye_rotation), pose=pose)
         self.plant_state = next_state
         self.step_index += 1
         return sample

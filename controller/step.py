@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.forces import human_caused_rates, sensor_to_base
-from controller.kinematics import RobotKinematics
+from controller.forces import human_caused_rates, sensor_to_base_floats
+from controller.kinematics import JacobianRows, Pose, RobotKinematics
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator, kappa
 from controller.update_law import weight_bias_update
@@ -91,13 +91,16 @@ def _bounded(d_weights: np.ndarray, d_bias: np.ndarray, features: np.ndarray,
 
 def rcm_depth(robot: RobotKinematics, q_mm: np.ndarray, rcm_point_mm: np.ndarray) -> float:
     """Depth (mm) below A, along the tool axis, of the axis point nearest the RCM point."""
-    gimbal_a, axis = robot.tool_axis(q_mm)
-    (ax, ay, az), (tx, ty, tz) = gimbal_a.tolist(), axis.tolist()
+    return _rcm_depth(robot.pose(q_mm), rcm_point_mm)
+
+
+def _rcm_depth(pose: Pose, rcm_point_mm: np.ndarray) -> float:
+    (ax, ay, az), (tx, ty, tz) = pose.gimbal_a_mm, pose.axis
     px, py, pz = np.asarray(rcm_point_mm, dtype=float).tolist()
     return (px - ax) * tx + (py - ay) * ty + (pz - az) * tz
 
 
-def rotation_columns(jac: np.ndarray) -> list[tuple[float, float]]:
+def rotation_columns(jac: np.ndarray | JacobianRows) -> list[tuple[float, float]]:
     """Columns 3-4 of inv(J) (the joint motion per unit theta1dot, theta2dot), as five
     rows of Python floats.
 
@@ -108,7 +111,7 @@ def rotation_columns(jac: np.ndarray) -> list[tuple[float, float]]:
     The 5x5 inverse is several times the cost of this (Cramer's rule on floats).
     """
     (a0, a1, a2, a3, a4), (b0, b1, b2, b3, b4), (c0, c1, c2, c3, c4), (du, *_), \
-        (_, dv, *_) = jac.tolist()
+        (_, dv, *_) = jac.tolist() if isinstance(jac, np.ndarray) else jac
     m0 = (a0 + a2, b0 + b2, c0 + c2)
     m1 = (a1 + a3, b1 + b3, c1 + c3)
     # inv(M)'s rows are the cross products m1 x m2, m2 x m0, m0 x m1 over det(M).
@@ -134,18 +137,23 @@ def _cross(u: tuple[float, float, float],
 def controller_step(params: ControllerParams, robot: RobotKinematics,
                     approximator: RbfApproximator, state: LearningState, q_mm: np.ndarray,
                     tau_abc_mN: np.ndarray, command: OperatorCommand, step_s: float,
-                    rcm_point_mm: np.ndarray) -> StepOutput:
+                    rcm_point_mm: np.ndarray, *, pose: Pose | None = None) -> StepOutput:
     """Compute the joint velocity command for one step of length step_s (s).
 
     rcm_point_mm: the RCM point in use (gamma hat), fixed in the base frame. Its depth
     below A changes as the tool tilts (A stays in its stage's plane), so the Jacobian is
     taken at the depth it has now.
+    pose: robot.pose(q_mm) when the caller has it already (one per step).
     """
-    theta = robot.angles(q_mm)
-    tau_xyz = sensor_to_base(tau_abc_mN, theta)
-    tau_a, tau_b, tau_c = np.asarray(tau_abc_mN, dtype=float).tolist()
+    if pose is None:
+        pose = robot.pose(q_mm)
+    tau_abc = np.asarray(tau_abc_mN, dtype=float).tolist()
+    tau_xyz = np.array(sensor_to_base_floats(tau_abc, pose.theta_rad))
+    tau_a, tau_b, tau_c = tau_abc
     tau_norm = math.sqrt(tau_a * tau_a + tau_b * tau_b + tau_c * tau_c)
-    jac = robot.jacobian(q_mm, rcm_depth(robot, q_mm, rcm_point_mm))
+    # The Jacobian's rows as Python floats (rotation_columns works on them); an array
+    # only for the translation rows the update law needs.
+    jac = robot.jacobian_rows(pose, _rcm_depth(pose, rcm_point_mm))
 
     operator_rate = np.asarray(command.theta_rad_s, dtype=float)
     rate_1, rate_2 = operator_rate.tolist()
@@ -164,8 +172,8 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
             module = "human-caused"
             rate = human_caused_rates(tau_xyz, params.thetadot_max_rad_s)
         if module != "idle":
-            d_weights, d_bias = weight_bias_update(tau_xyz, jac[:3], features, rate, step_s,
-                                                   params.learning_gain)
+            d_weights, d_bias = weight_bias_update(tau_xyz, np.array(jac[:3]), features, rate,
+                                                   step_s, params.learning_gain)
             d_weights, d_bias = _bounded(d_weights, d_bias, features,
                                          params.max_kappa_step_mm_per_rad)
             # d_weights is a fresh array: adding into it leaves the input state untouched.

@@ -143,3 +143,15 @@ def test_rotation_columns_are_the_inverses_columns(robot: HpsmKinematics) -> Non
         reference = np.linalg.inv(jac)[:, 3:5]
         assert np.allclose(np.array(rotation_columns(jac)), reference, rtol=0,
                            atol=1e-12 * np.abs(reference).max())
+
+
+def test_pose_is_angles_and_tool_axis(robot: HpsmKinematics) -> None:
+    """The per-step pose (Python floats) holds the same numbers as angles and tool_axis."""
+    for q in random_joints(np.random.default_rng(6), 10):
+        pose = robot.pose(q)
+        gimbal_a, axis = robot.tool_axis(q)
+        assert pose.q_mm == tuple(q.tolist())
+        assert pose.theta_rad == tuple(robot.angles(q).tolist())
+        assert pose.gimbal_a_mm == tuple(gimbal_a.tolist())
+        assert pose.axis == tuple(axis.tolist())
+        assert np.array_equal(np.array(robot.jacobian_rows(pose, 7.0)), robot.jacobian(q, 7.0))

@@ -23,10 +23,14 @@ own; with damping 0 the model is the quasi-static series spring above.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pinocchio as pin
+
+Vec3 = tuple[float, float, float]
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,16 @@ class EyeParams:
     @property
     def centre_mm(self) -> np.ndarray:
         return np.asarray(self.trocar_mm) - np.array([0.0, 0.0, self.radius_mm])
+
+    @cached_property
+    def _rest_geometry(self) -> tuple[Vec3, np.ndarray]:
+        """(the centre as Python floats, the trocar's rest offset from it, read-only),
+        which solve_contact needs every step; the parameters are frozen, so computed once
+        (the same operations as centre_mm)."""
+        centre = self.centre_mm
+        radius = np.asarray(self.trocar_mm) - centre
+        radius.flags.writeable = False
+        return tuple(centre.tolist()), radius  # type: ignore[return-value]
 
     @property
     def eye_stiffness_mN_per_mm(self) -> float:
@@ -112,10 +126,7 @@ class Contact:
     state: EyeState
 
 
-Vec3 = tuple[float, float, float]
-
-
-def _lateral(vector: Vec3, axis: Vec3) -> Vec3:
+def _lateral(vector: Sequence[float], axis: Sequence[float]) -> Vec3:
     """The part of vector normal to the unit axis."""
     (vx, vy, vz), (tx, ty, tz) = vector, axis
     along = vx * tx + vy * ty + vz * tz
@@ -140,13 +151,20 @@ def solve_contact(eye: EyeParams, state: EyeState, gimbal_a_mm: np.ndarray,
     so z is parallel to the right-hand side r and |z| solves a scalar piecewise-linear
     equation. D = 0 is the quasi-static series spring of the module docstring.
     """
+    return solve_contact_floats(eye, state, np.asarray(gimbal_a_mm, dtype=float).tolist(),
+                                np.asarray(axis, dtype=float).tolist(), step_s)
+
+
+def solve_contact_floats(eye: EyeParams, state: EyeState, gimbal_a_mm: Sequence[float],
+                         axis: Sequence[float], step_s: float) -> Contact:
+    """solve_contact for A and t given as Python floats."""
     # The 3-vectors are Python floats here: this runs every twin step, and for three
     # elements scalar maths is several times cheaper than numpy calls.
-    t = np.asarray(axis, dtype=float).tolist()
-    ax, ay, az = np.asarray(gimbal_a_mm, dtype=float).tolist()
-    cx, cy, cz = eye.centre_mm.tolist()
+    t = axis
+    ax, ay, az = gimbal_a_mm
+    (cx, cy, cz), rest_radius = eye._rest_geometry
     rest_rotation = state.rest_rotation()
-    rx, ry, rz = (rest_rotation @ (np.asarray(eye.trocar_mm) - eye.centre_mm)).tolist()
+    rx, ry, rz = (rest_rotation @ rest_radius).tolist()
     radius_vec = (rx, ry, rz)
     rest_x, rest_y, rest_z = cx + rx, cy + ry, cz + rz
     ox, oy, oz = _lateral((rest_x - ax, rest_y - ay, rest_z - az), t)

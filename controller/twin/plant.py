@@ -12,9 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from controller.kinematics import RobotKinematics
-from controller.twin.eye import Contact, EyeParams, EyeState, solve_contact
-from controller.twin.sensor import SensorParams, read_sensor
+from controller.kinematics import Pose, RobotKinematics
+from controller.twin.eye import Contact, EyeParams, EyeState, solve_contact_floats
+from controller.twin.sensor import SensorParams, read_sensor_floats
 
 
 @dataclass(frozen=True)
@@ -84,15 +84,18 @@ def eye_disturbance(events: list[EyeRotation], t_s: float) -> np.ndarray:
 
 
 def observe(plant: PlantParams, robot: RobotKinematics, state: PlantState,
-            events: list[EyeRotation], step_s: float,
-            rng: np.random.Generator) -> tuple[Contact, np.ndarray]:
-    """Solve the trocar contact at the current state; return it and the sensor reading."""
+            events: list[EyeRotation], step_s: float, rng: np.random.Generator, *,
+            pose: Pose | None = None) -> tuple[Contact, np.ndarray]:
+    """Solve the trocar contact at the current state; return it and the sensor reading.
+
+    pose: robot.pose(state.q_mm) when the caller has it already (one per step)."""
+    if pose is None:
+        pose = robot.pose(state.q_mm)
     eye_state = EyeState(eye_disturbance(events, state.t_s), state.eye.slip_rotvec,
                          state.eye.yield_mm)
-    gimbal_a, axis = robot.tool_axis(state.q_mm)
-    contact = solve_contact(plant.eye, eye_state, gimbal_a, axis, step_s)
-    reading = read_sensor(plant.sensor, contact.force_mN, robot.angles(state.q_mm), rng)
-    return contact, reading
+    contact = solve_contact_floats(plant.eye, eye_state, pose.gimbal_a_mm, pose.axis, step_s)
+    reading = read_sensor_floats(plant.sensor, contact.force_mN.tolist(), pose.theta_rad, rng)
+    return contact, np.array(reading)
 
 
 def limit_scale(q_mm: Sequence[float] | np.ndarray, dq_mm: Sequence[float] | np.ndarray,

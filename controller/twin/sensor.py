@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from controller.forces import base_to_sensor
+from controller.forces import base_to_sensor_floats
 
 
 @dataclass(frozen=True)
@@ -22,12 +23,18 @@ class SensorParams:
 def read_sensor(sensor: SensorParams, tau_xyz_mN: np.ndarray, theta_rad: np.ndarray,
                 rng: np.random.Generator) -> np.ndarray:
     """The sensor-frame reading tau_abc (mN) for the true base-frame force."""
-    # Python floats for the three axes (cheaper than numpy calls; round(x, 0) rounds half
-    # to even and keeps nan and inf, as np.round does).
+    return np.array(read_sensor_floats(sensor, np.asarray(tau_xyz_mN, dtype=float).tolist(),
+                                       np.asarray(theta_rad, dtype=float).tolist(), rng))
+
+
+def read_sensor_floats(sensor: SensorParams, tau_xyz_mN: Sequence[float],
+                       theta_rad: Sequence[float], rng: np.random.Generator) -> list[float]:
+    """read_sensor on Python floats (cheaper than numpy calls for three axes)."""
+    # round(x, 0) rounds half to even and keeps nan and inf, as np.round does.
     noise = sensor.noise_mN
-    reading = [t + noise * n for t, n in zip(base_to_sensor(tau_xyz_mN, theta_rad).tolist(),
+    reading = [t + noise * n for t, n in zip(base_to_sensor_floats(tau_xyz_mN, theta_rad),
                                              rng.standard_normal(3).tolist(), strict=True)]
     resolution = sensor.resolution_mN
     if resolution > 0.0:
         reading = [round(r / resolution, 0) * resolution for r in reading]
-    return np.array(reading)
+    return reading
