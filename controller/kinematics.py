@@ -95,6 +95,24 @@ def default_urdf_path() -> Path:
     return Path(str(resources.files("controller") / "robots" / "hpsm.urdf"))
 
 
+def _file_key(path: Path) -> tuple[str, int, int]:
+    """A URDF file as it is now: its path, modification time and size."""
+    stat = Path(path).stat()
+    return str(Path(path).resolve()), stat.st_mtime_ns, stat.st_size
+
+
+# Parsed URDF models that passed HpsmKinematics' check, by _file_key.
+_CHECKED_MODELS: dict[tuple[str, int, int], pin.Model] = {}
+_MAX_CACHED_MODELS = 16
+
+# The check's poses: joint fractions of the range (q1, q2, q3, q4, q5; off-centre and
+# tilted both ways) and the depth below A in gimbal spacings.
+_CHECK_POSES = (((0.40, 0.62, 0.58, 0.35, 0.30), 0.7),
+                ((0.63, 0.45, 0.36, 0.60, 0.75), 1.3),
+                ((0.55, 0.38, 0.47, 0.66, 0.50), 2.0))
+_CHECK_RTOL = 1e-9
+
+
 @dataclass(frozen=True)
 class _ChainIndex:
     lower_x: int
@@ -116,7 +134,11 @@ class HpsmKinematics:
     def __init__(self, urdf_path: Path | None = None) -> None:
         path = urdf_path or default_urdf_path()
         self.urdf_path = path
-        self.model = pin.buildModelFromUrdf(str(path))
+        # A URDF already parsed and checked (below) is not parsed again: the model is
+        # only read, never changed, so instances share it; each has its own Data.
+        key = _file_key(path)
+        cached = _CHECKED_MODELS.get(key)
+        self.model = cached if cached is not None else pin.buildModelFromUrdf(str(path))
         self.data = self.model.createData()
 
         def idx(name: str) -> int:
@@ -157,6 +179,33 @@ class HpsmKinematics:
         self.joint_upper_mm = np.array([upper[k] for k in order])
         # Joint names in URDF order of the actuated joints, for ViserUrdf.
         self.urdf_joint_names = [self.model.names[j] for j in range(1, self.model.njoints)]
+        if cached is None:
+            self._check_closed_form()
+            if len(_CHECKED_MODELS) >= _MAX_CACHED_MODELS:
+                _CHECKED_MODELS.clear()
+            _CHECKED_MODELS[key] = self.model
+
+    def _check_closed_form(self) -> None:
+        """The per-step maths is the HPSM's closed form (jacobian, tool_axis), not
+        Pinocchio's: hold jacobian against urdf_jacobian, the loaded chain's, at a few
+        fixed poses inside the joint range, so that a URDF whose chain differs from the
+        HPSM's fails here instead of moving the robot wrongly."""
+        lower, upper = self.joint_lower_mm, self.joint_upper_mm
+        for fractions, depth_factor in _CHECK_POSES:
+            q = lower + np.array(fractions) * (upper - lower)
+            depth = depth_factor * self.h_mm
+            closed = self.jacobian(q, depth)
+            reference = self.urdf_jacobian(q, depth)
+            scale = float(np.max(np.abs(reference)))
+            error = np.abs(closed - reference)
+            if not float(np.max(error)) <= _CHECK_RTOL * scale:
+                row, col = np.unravel_index(int(np.argmax(error)), error.shape)
+                raise ValueError(
+                    f"{self.urdf_path}: the URDF's chain is not the HPSM's: its RCM "
+                    f"Jacobian (Pinocchio) and the closed form differ by "
+                    f"{float(np.max(error)) / scale:.2e} of its largest entry at "
+                    f"q = {np.round(q, 3).tolist()} mm, depth {depth:g} mm (row {row}, "
+                    f"column {col}: {reference[row, col]:.6g} vs {closed[row, col]:.6g})")
 
     # ---- coordinates -------------------------------------------------------------
 
@@ -247,9 +296,9 @@ class HpsmKinematics:
         return self._jacobian_rows(q1 - q3, q2 - q4, rcm_depth_mm)
 
     def _jacobian_rows(self, dx: float, dy: float, rcm_depth_mm: float) -> JacobianRows:
-        """The closed form for A - B = (dx, dy, -h) (tests check it against urdf_jacobian,
-        Pinocchio's): it runs every control step, and Pinocchio's frame Jacobian is most
-        of its cost."""
+        """The closed form for A - B = (dx, dy, -h) (tests, and the check at load, hold it
+        against urdf_jacobian, Pinocchio's): it runs every control step, and Pinocchio's
+        frame Jacobian is most of its cost."""
         h = self.h_mm
         length = math.sqrt(dx * dx + dy * dy + h * h)
         tx, ty, tz = dx / length, dy / length, -h / length

@@ -1,12 +1,15 @@
 """HPSM kinematics: forward kinematics against the design's closed form, the RCM Jacobian
 against finite differences, and the RCM constraint."""
 
+import os
+from pathlib import Path
+
 import numpy as np
 import pinocchio as pin
 import pytest
 
 from controller.forces import base_to_sensor, sensor_rotation, sensor_to_base
-from controller.kinematics import HpsmKinematics
+from controller.kinematics import HpsmKinematics, default_urdf_path
 from controller.step import rotation_columns
 
 
@@ -155,3 +158,50 @@ def test_pose_is_angles_and_tool_axis(robot: HpsmKinematics) -> None:
         assert pose.gimbal_a_mm == tuple(gimbal_a.tolist())
         assert pose.axis == tuple(axis.tolist())
         assert np.array_equal(np.array(robot.jacobian_rows(pose, 7.0)), robot.jacobian(q, 7.0))
+
+
+def _urdf_with(path: Path, joint: str, old: str, new: str) -> Path:
+    """The shipped URDF with one attribute of one joint's block changed, at path."""
+    text = default_urdf_path().read_text()
+    start = text.index(f'<joint name="{joint}"')
+    end = text.index("</joint>", start)
+    block = text[start:end]
+    assert block.count(old) == 1
+    path.write_text(text[:start] + block.replace(old, new) + text[end:])
+    return path
+
+
+def test_the_shipped_urdf_passes_the_closed_form_check(tmp_path: Path) -> None:
+    copy = tmp_path / "hpsm.urdf"
+    copy.write_text(default_urdf_path().read_text())
+    first, second = HpsmKinematics(copy), HpsmKinematics(copy)
+    # Parsed once and shared (it is only read); each instance has its own Data.
+    assert second.model is first.model
+    assert second.data is not first.data
+
+
+@pytest.mark.parametrize(("joint", "old", "new"), [
+    ("gimbal_theta1", '<axis xyz="0 -1 0"/>', '<axis xyz="0 1 0"/>'),
+    ("gimbal_theta2", '<axis xyz="1 0 0"/>', '<axis xyz="0.8 0.6 0"/>'),
+    ("insertion", '<axis xyz="0 0 -1"/>', '<axis xyz="0 0 1"/>'),
+])
+def test_a_urdf_whose_chain_is_not_the_hpsms_fails_at_load(tmp_path: Path, joint: str,
+                                                           old: str, new: str) -> None:
+    """The per-step maths is the HPSM's closed form: a URDF with another chain would
+    move the robot wrongly, so it is refused when loaded."""
+    urdf = _urdf_with(tmp_path / "changed.urdf", joint, old, new)
+    with pytest.raises(ValueError, match="chain is not the HPSM's"):
+        HpsmKinematics(urdf)
+
+
+def test_a_urdf_changed_on_disk_is_checked_again(tmp_path: Path) -> None:
+    """The parsed-model cache is keyed by the file's state: an edited file is parsed and
+    checked anew."""
+    urdf = tmp_path / "hpsm.urdf"
+    urdf.write_text(default_urdf_path().read_text())
+    HpsmKinematics(urdf)
+    _urdf_with(urdf, "gimbal_theta1", '<axis xyz="0 -1 0"/>', '<axis xyz="0 1 0"/>')
+    stat = urdf.stat()
+    os.utime(urdf, ns=(stat.st_atime_ns, stat.st_mtime_ns + 1_000_000_000))
+    with pytest.raises(ValueError, match="chain is not the HPSM's"):
+        HpsmKinematics(urdf)
