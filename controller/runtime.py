@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 from controller.forces import sensor_to_base
-from controller.kinematics import HpsmKinematics
+from controller.kinematics import HpsmKinematics, Pose
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator
 from controller.scenario import Scenario
@@ -56,10 +56,12 @@ class ControllerRuntime:
                    robot.point_on_axis(np.asarray(q_mm, dtype=float), params.rcm_depth_mm))
 
     def step(self, q_mm: np.ndarray, tau_abc_mN: np.ndarray, command: OperatorCommand,
-             step_s: float) -> StepOutput:
-        """The controller's command for one step; the learning is kept only on commit."""
+             step_s: float, *, pose: Pose | None = None) -> StepOutput:
+        """The controller's command for one step; the learning is kept only on commit.
+        pose: robot.pose(q_mm), if the caller has it already."""
         return controller_step(self.params, self.robot, self.approximator, self.learning,
-                               q_mm, tau_abc_mN, command, step_s, self.rcm_point_mm)
+                               q_mm, tau_abc_mN, command, step_s, self.rcm_point_mm,
+                               pose=pose)
 
     def commit(self, output: StepOutput) -> None:
         """Keep the learning of a step whose command went to the plant."""

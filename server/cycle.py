@@ -64,9 +64,10 @@ class ControlCycle:
 
         previous_clamps = supervisor.clamping
         limited: Limited | None = None
+        pose = self.runtime.robot.pose(reading.q_mm)  # once, for the controller and sample
         if supervisor.motion_allowed:
             output = self.runtime.step(reading.q_mm, reading.tau_abc_mN, command,
-                                       plant.period_s)
+                                       plant.period_s, pose=pose)
             verdict = supervisor.limit(output.qdot_mm_s, reading.q_mm, plant.period_s,
                                        step, t_s)
             if isinstance(verdict, Trip):
@@ -88,7 +89,7 @@ class ControlCycle:
         sample = assemble_sample(step, t_s, reading.q_mm, reading.tau_abc_mN, output, qdot,
                                  runtime.robot, runtime.rcm_point_mm, runtime.params.strategy,
                                  given, np.asarray(plant_at_limit, dtype=bool) | stopped,
-                                 reading.truth)
+                                 reading.truth, pose=pose)
         started = tuple(c for c in supervisor.clamping if c not in previous_clamps)
         return CycleResult(sample, tuple(trips), started,
                            limited.detail if limited is not None and started else "")
