@@ -144,8 +144,7 @@ def test_the_child_exits_when_its_parent_is_killed() -> None:
     script = textwrap.dedent("""
         import time
         from controller.scenario import load_scenario
-        from server.app import Console, create_app, live_scenario
-from server.cli_serve import bind_listening_socket, serving_in_thread
+        from server.app import live_scenario
         from server.loop import LoopSpec
         from server.loop_process import LoopProcess
         loop = LoopProcess(LoopSpec(live_scenario(load_scenario("phantom-master-slave"),
