@@ -10,6 +10,7 @@ and timed beside it.
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import multiprocessing
 import multiprocessing.process
@@ -171,27 +172,44 @@ def headless_realtime_factor(repeats: int = 3) -> float:
 
 # ---- the live loop ------------------------------------------------------------------
 
-def _stream_viewer(url: str, seconds: float, counts: Any, index: int) -> None:
-    """A viewer in a process of its own (as a browser would be): read the stream."""
+def _viewer(ws_url: str, seconds: float, counts: Any, index: int) -> None:
+    """A viewer in a process of its own, as a browser tab would be: it reads the
+    console's stream and its 3D scene (viser, through the console's proxy, decoding
+    every frame); counts[2 * index] and counts[2 * index + 1] count their messages."""
+    import threading
+
     from websockets.sync.client import connect
 
+    from server.viser_wire import CAMERA, SUBPROTOCOL, decode_frame, encode
+
     end = time.monotonic() + seconds
-    with connect(url, open_timeout=10) as socket:
+
+    def read(socket: Any, slot: int, decode: Callable[[Any], Any]) -> None:
         while time.monotonic() < end:
             try:
-                socket.recv(timeout=1.0)
+                decode(socket.recv(timeout=1.0))
             except TimeoutError:
                 continue
-            counts[index] += 1
+            counts[slot] += 1
+
+    with connect(f"{ws_url}/api/stream", open_timeout=10) as stream, \
+            connect(f"{ws_url}/viser", subprotocols=[SUBPROTOCOL],  # type: ignore[list-item]
+                    open_timeout=10, max_size=None) as scene:
+        scene.send(encode(CAMERA))  # viser serves a client once it has its camera
+        scene_reader = threading.Thread(target=read,
+                                        args=(scene, 2 * index + 1, decode_frame))
+        scene_reader.start()
+        read(stream, 2 * index, json.loads)
+        scene_reader.join()
 
 
 def live_loop(seconds: float, viewers: int, record: bool,
               progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """The console at 1 kHz on the twin, as `rcm-console serve` runs it (the loop in its
     own process; phantom-sweep's sweep preset playing, adaptive, learning), with its
-    scene publisher, `viewers` stream clients and, if asked, a recording through the
-    console's own recording path; returns the period error percentiles and the overrun
-    fraction, counted by the loop itself."""
+    scene publisher, `viewers` viewers (stream and scene) and, if asked, a recording
+    through the console's own recording path; returns the period error percentiles and
+    the overrun fraction, counted by the loop itself."""
     from server.app import Console, create_app
     from server.cli_serve import bind_listening_socket, serving_in_thread
 
@@ -200,17 +218,17 @@ def live_loop(seconds: float, viewers: int, record: bool,
                           sessions_dir=folder)
         processes: list[multiprocessing.process.BaseProcess] = []
         spawn = multiprocessing.get_context("spawn")
-        counts = spawn.Array("l", viewers)
+        counts = spawn.Array("l", 2 * viewers)
         recorded: dict[str, Any] = {}
         with contextlib.ExitStack() as stack:
             try:
                 console.start()
                 base = stack.enter_context(serving_in_thread(
                     create_app(console), bind_listening_socket("127.0.0.1", 0)))
-                url = base.replace("http://", "ws://") + "/api/stream"
+                ws_url = base.replace("http://", "ws://")
                 for index in range(viewers):
-                    viewer = spawn.Process(target=_stream_viewer,
-                                           args=(url, seconds + 30.0, counts, index),
+                    viewer = spawn.Process(target=_viewer,
+                                           args=(ws_url, seconds + 30.0, counts, index),
                                            daemon=True)
                     viewer.start()
                     processes.append(viewer)
@@ -246,7 +264,8 @@ def live_loop(seconds: float, viewers: int, record: bool,
         "loop_ticks": int(ticks),
         "loop_samples_recorded": int(recorded.get("samples", 0)),
         "loop_recording_dropped": int(recorded.get("dropped", 0)),
-        "loop_viewer_messages": [int(c) for c in counts],
+        "loop_viewer_messages": [int(c) for c in counts[0::2]],
+        "loop_viewer_scene_frames": [int(c) for c in counts[1::2]],
     }
 
 

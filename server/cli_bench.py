@@ -30,7 +30,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     bench.add_argument("--seconds", type=float, default=60.0,
                        help="how long the 1 kHz loop runs (default 60)")
     bench.add_argument("--viewers", type=int, default=2,
-                       help="stream clients reading the console during the loop run "
+                       help="viewers during the loop run, each in a process of its own "
+                            "reading the stream and the 3D scene as a browser tab does "
                             "(default 2)")
     bench.add_argument("--steps", type=int, default=3000,
                        help="controller and twin steps timed (default 3000)")
@@ -107,7 +108,8 @@ def format_table(results: dict[str, Any]) -> str:
     ]
     lines = [f"rcm-console bench on {results['machine']}",
              f"1 kHz loop: {results['loop_seconds']:g} s, recording on, scene publisher on, "
-             f"{results['loop_viewers']} stream viewers; {results['loop_ticks']} ticks, "
+             f"{results['loop_viewers']} viewers (stream and scene); "
+             f"{results['loop_ticks']} ticks, "
              f"{results['loop_recording_dropped']} recorded samples dropped", ""]
     for key, unit in rows:
         value = results[key]

@@ -51,7 +51,8 @@ def test_bench_json_prints_every_key() -> None:
     for key in KEYS:
         assert isinstance(report[key], float) and report[key] >= 0, key
     assert report["loop_ticks"] > 1000
-    assert report["loop_viewer_messages"][0] > 0
+    assert report["loop_viewer_messages"][0] > 0  # the viewer read the stream
+    assert report["loop_viewer_scene_frames"][0] > 0  # and the 3D scene
     assert report["reference_step_us_median"] > 0
 
 

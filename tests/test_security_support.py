@@ -13,16 +13,14 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import msgspec
-import viser
 import websockets.sync.client as ws_client
-import zstandard
-from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
+from viser._messages import GuiUpdateMessage, Message
 
 from controller.scenario import load_scenario
 from server.app import Console, create_app
 from server.auth import OperatorAccess, OperatorToken
 from server.cli_serve import bind_listening_socket, serving_in_thread
+from server.viser_wire import CAMERA, SUBPROTOCOL, decode_frame, encode
 
 TOKEN = "test-operator-token-7f3a"
 BEARER = {"Authorization": f"Bearer {TOKEN}"}
@@ -71,27 +69,6 @@ def wait_for(condition: Callable[[], Any], timeout_s: float = 15.0, what: str = 
     raise AssertionError(f"timed out waiting for {what or 'a condition'}")
 
 
-def encode(message: Message) -> bytes:
-    """A client-to-server viser message as viser's client sends it (plain msgpack)."""
-    return msgspec.msgpack.encode(message.as_serializable_dict())
-
-
-def decode_frame(frame: bytes) -> list[dict[str, Any]]:
-    """The messages of one server-to-client viser frame: two little-endian uint64 sizes,
-    the zstd-compressed msgpack, then raw binary buffers (viser/infra/_infra.py)."""
-    size = int.from_bytes(frame[0:8], "little")
-    compressed = int.from_bytes(frame[8:16], "little")
-    inner = zstandard.ZstdDecompressor().decompress(frame[16:16 + compressed],
-                                                    max_output_size=size)
-    return list(msgspec.msgpack.decode(inner)["messages"])
-
-
-CAMERA = ViewerCameraMessage(
-    wxyz=(1.0, 0.0, 0.0, 0.0), position=(30.0, -40.0, 20.0), fov=1.0, near=0.5,
-    far=5000.0, image_height=600, image_width=800, look_at=(0.0, 0.0, 0.0),
-    up_direction=(0.0, 0.0, 1.0))
-
-
 def small_socket(ws_url: str, receive_buffer_bytes: int) -> socket.socket:
     """A TCP connection to the server of ws_url with a small receive buffer."""
     host, port = ws_url.removeprefix("ws://").split("/")[0].split(":")
@@ -113,7 +90,7 @@ class ViserTestClient:
         sock = None if receive_buffer_bytes is None else small_socket(ws_url,
                                                                       receive_buffer_bytes)
         self.socket = ws_client.connect(
-            f"{ws_url}/viser", subprotocols=[f"viser-v{viser.__version__}"],  # type: ignore[list-item]
+            f"{ws_url}/viser", subprotocols=[SUBPROTOCOL],  # type: ignore[list-item]
             open_timeout=10, max_size=None, proxy=None, sock=sock, max_queue=max_queue)
         self.messages: list[dict[str, Any]] = []
         self.frames = 0
