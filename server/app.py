@@ -44,6 +44,7 @@ import io
 import json
 import logging
 import math
+import os
 import urllib.error
 import urllib.request
 from collections.abc import AsyncIterator, Sequence
@@ -93,7 +94,7 @@ from server.loop import (
     command_dict,
     paper_presets,
 )
-from server.loop_process import LoopProcess
+from server.loop_process import LoopProcess, pin_process
 from server.scene import ConsoleScene, hold_still_for_replay
 from server.stream import SampleBuffer, StreamHub, cancel_task
 from sessions.api import make_router as make_sessions_router
@@ -198,6 +199,9 @@ class Console:
     safety limits.
     spin_s: the loop waits actively for the last spin_s of each period (`ControlLoop`);
     the default, DEFAULT_SPIN_S, is all of a 1 kHz period and a tenth of the 10 ms one.
+    loop_cpu: give the loop's process this CPU alone: it runs there only and this
+    process (with whatever it starts later) on the others (see
+    `server.loop_process.dedicated_cpu`); None leaves both to the scheduler.
     """
 
     def __init__(self, scenario: Scenario, period_s: float = 0.01,
@@ -205,7 +209,7 @@ class Console:
                  stream_rate_hz: float = 50.0,
                  sessions_dir: str | Path | None = None,
                  access: OperatorAccess = OPEN_ACCESS, robot_url: str | None = None,
-                 spin_s: float = DEFAULT_SPIN_S) -> None:
+                 spin_s: float = DEFAULT_SPIN_S, loop_cpu: int | None = None) -> None:
         if not 0.001 <= period_s <= 1.0:
             raise ValueError(f"loop period must be in [0.001, 1] s, got {period_s}")
         self.scenario = scenario
@@ -217,7 +221,7 @@ class Console:
         self.robot = HpsmKinematics(Path(scenario.urdf) if scenario.urdf else None)
         # The loop runs in a child process of its own (server/loop_process.py), so that
         # the web server, the scene and the recorder cannot delay it.
-        self.loop = LoopProcess(spec)
+        self.loop = LoopProcess(spec, loop_cpu)
         self.sessions_dir = Path(sessions_dir).expanduser() if sessions_dir is not None \
             else default_sessions_dir()
         self.recording = LiveRecording(self.loop, self.sessions_dir)
@@ -274,6 +278,8 @@ class Console:
 
     def start(self) -> None:
         """Start the control loop, viser (internal port) and the scene updater."""
+        if self.loop.cpu is not None and (others := os.sched_getaffinity(0) - {self.loop.cpu}):
+            pin_process(others)
         self.loop.start()  # first: the scene's panel shows the loop's status
         # viser prints its own (internal) URL; the user must see only the console's.
         with contextlib.redirect_stdout(io.StringIO()):

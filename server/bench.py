@@ -14,6 +14,7 @@ import json
 import math
 import multiprocessing
 import multiprocessing.process
+import os
 import statistics
 import tempfile
 import time
@@ -206,16 +207,19 @@ def _viewer(ws_url: str, seconds: float, counts: Any, index: int) -> None:
 def live_loop(seconds: float, viewers: int, record: bool,
               progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """The console at 1 kHz on the twin, as `rcm-console serve` runs it (the loop in its
-    own process; phantom-sweep's sweep preset playing, adaptive, learning), with its
-    scene publisher, `viewers` viewers (stream and scene) and, if asked, a recording
-    through the console's own recording path; returns the period error percentiles and
-    the overrun fraction, counted by the loop itself."""
+    own process, on a CPU of its own when there are two or more; phantom-sweep's sweep
+    preset playing, adaptive, learning), with its scene publisher, `viewers` viewers
+    (stream and scene) and, if asked, a recording through the console's own recording
+    path; returns the period error percentiles and the overrun fraction, counted by the
+    loop itself."""
     from server.app import Console, create_app
     from server.cli_serve import bind_listening_socket, serving_in_thread
+    from server.loop_process import dedicated_cpu, pin_process
 
+    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
     with tempfile.TemporaryDirectory() as folder:
         console = Console(load_scenario("phantom-sweep"), period_s=LOOP_PERIOD_S,
-                          sessions_dir=folder)
+                          sessions_dir=folder, loop_cpu=dedicated_cpu())
         processes: list[multiprocessing.process.BaseProcess] = []
         spawn = multiprocessing.get_context("spawn")
         counts = spawn.Array("l", 2 * viewers)
@@ -255,6 +259,8 @@ def live_loop(seconds: float, viewers: int, record: bool,
                     viewer.join(10)
                 stack.close()
                 console.stop()
+                if allowed:
+                    pin_process(allowed)  # the console kept its loop's CPU for itself
     ticks = after["ticks"] - before["ticks"]
     counts_per_bin = after["period_error_counts"] - before["period_error_counts"]
     return {

@@ -61,6 +61,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             "since waking from a sleep can be late by up to a "
                             "millisecond (default 0.001: all of a 1 kHz period, a tenth "
                             "of a core at 0.01; 0 sleeps only)")
+    serve.add_argument("--loop-cpu", default="auto", metavar="CPU|auto|none",
+                       help="give the control loop's process this CPU alone, the console "
+                            "the others (default auto: the last CPU, when there are two "
+                            "or more; none: leave both to the scheduler)")
     serve.add_argument("--scene-rate", type=float, default=30.0, metavar="HZ",
                        help="3D scene update rate (default 30 Hz)")
     serve.add_argument("--robot", default=None, metavar="udp://HOST:P|tcp://HOST:P",
@@ -133,6 +137,10 @@ def _serve(args: argparse.Namespace) -> int:
         return fail(f"--period must be in [0.001, 1] s, got {args.period}")
     if args.spin is not None and not 0.0 <= args.spin <= 1.0:
         return fail(f"--spin must be in [0, 1] s, got {args.spin}")
+    try:
+        loop_cpu = _loop_cpu(args.loop_cpu)
+    except ValueError as exc:
+        return fail(str(exc))
     if not 1.0 <= args.scene_rate <= 120.0:
         return fail(f"--scene-rate must be in [1, 120] Hz, got {args.scene_rate}")
     from server.safety import SafetyConfigError, split_safety_overrides, with_safety_overrides
@@ -188,7 +196,8 @@ def _serve(args: argparse.Namespace) -> int:
     console = Console(scenario, period_s=args.period, scene_rate_hz=args.scene_rate,
                       sessions_dir=args.sessions_dir, access=OperatorAccess(token),
                       robot_url=args.robot,
-                      spin_s=DEFAULT_SPIN_S if args.spin is None else args.spin)
+                      spin_s=DEFAULT_SPIN_S if args.spin is None else args.spin,
+                      loop_cpu=loop_cpu)
     try:
         console.start()
     except RuntimeError as exc:
@@ -218,6 +227,22 @@ def _serve(args: argparse.Namespace) -> int:
         sock.close()
     print("rcm-console: stopped", flush=True)
     return 0
+
+
+def _loop_cpu(text: str) -> int | None:
+    """--loop-cpu: a CPU this process may use, "auto" or "none"."""
+    from server.loop_process import dedicated_cpu
+
+    if text == "auto":
+        return dedicated_cpu()
+    if text == "none":
+        return None
+    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    if not text.isdigit() or int(text) not in allowed:
+        raise ValueError(f"--loop-cpu must be auto, none or one of the CPUs this process "
+                         f"may use ({', '.join(map(str, allowed)) or 'none here'}), "
+                         f"got {text!r}")
+    return int(text)
 
 
 class _StopRequestedError(Exception):

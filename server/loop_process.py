@@ -152,9 +152,27 @@ class _DataWriter:
         return _HEADER.pack(len(payload), kind, seq) + payload
 
 
-def _tighten_timing() -> None:
-    """Best effort: a higher priority and a 1 us timer slack (Linux's default slack of
-    50 us shows in every period). Neither is needed; both may be refused."""
+def dedicated_cpu() -> int | None:
+    """A CPU for the loop's process alone: the last one this process may use, if it may
+    use two or more (Linux; None elsewhere or on one CPU)."""
+    allowed = sorted(getattr(os, "sched_getaffinity", lambda _: set())(0))
+    return allowed[-1] if len(allowed) >= 2 else None
+
+
+def pin_process(cpus: set[int]) -> None:
+    """Run every thread of this process, and those it starts later, on `cpus` only
+    (best effort: Linux; refused or elsewhere, nothing changes)."""
+    with contextlib.suppress(OSError, AttributeError):
+        for thread_id in os.listdir("/proc/self/task"):  # one thread's affinity each
+            os.sched_setaffinity(int(thread_id), cpus)
+
+
+def _tighten_timing(cpu: int | None) -> None:
+    """Best effort: the CPU `cpu` for every thread of this process, a higher priority
+    and a 1 us timer slack (Linux's default slack of 50 us shows in every period). None
+    of these is needed; each may be refused."""
+    if cpu is not None:
+        pin_process({cpu})
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, -10)
     with contextlib.suppress(OSError, AttributeError):
@@ -168,16 +186,16 @@ def child_entry() -> None:
     first request is the `LoopSpec`."""
     requests = multiprocessing.connection.Connection(int(sys.argv[1]))
     data_fd = int(sys.argv[2])
-    _, spec = requests.recv()
-    _child_main(spec, requests, data_fd)
+    _, spec, cpu = requests.recv()
+    _child_main(spec, cpu, requests, data_fd)
 
 
-def _child_main(spec: LoopSpec, requests: multiprocessing.connection.Connection,
-                data_fd: int) -> None:
+def _child_main(spec: LoopSpec, cpu: int | None,
+                requests: multiprocessing.connection.Connection, data_fd: int) -> None:
     """Build the loop, run it, serve requests until told to stop (or the parent goes)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the parent, which stops us
     sys.setswitchinterval(CHILD_SWITCH_INTERVAL_S)
-    _tighten_timing()
+    _tighten_timing(cpu)
     try:
         loop = spec.build()
     except Exception as exc:
@@ -278,14 +296,16 @@ class _Registered:
 class LoopProcess:
     """A `ControlLoop` (server/loop.py) run in a child process, with its API.
 
-    spec: what the child builds the loop from. Requests return `Future`s with the same
-    results and errors as `ControlLoop`'s; `status`, `latest`, `safety_state`, `stats()`
-    and `state_dict()` read what the child last sent (the status at most
-    STATE_PERIOD_S old, and current once a request's future is done).
+    spec: what the child builds the loop from. cpu: run the child on this CPU only
+    (`dedicated_cpu()`; keep the caller's other work off it). Requests return `Future`s
+    with the same results and errors as `ControlLoop`'s; `status`, `latest`,
+    `safety_state`, `stats()` and `state_dict()` read what the child last sent (the
+    status at most STATE_PERIOD_S old, and current once a request's future is done).
     """
 
-    def __init__(self, spec: LoopSpec) -> None:
+    def __init__(self, spec: LoopSpec, cpu: int | None = None) -> None:
         self.spec = spec
+        self.cpu = cpu
         self.scenario = spec.scenario
         self.presets: dict[str, Preset] = dict(spec.presets)
         self.period_s = float(spec.scenario.step_s)
@@ -326,13 +346,15 @@ class LoopProcess:
             self._process = subprocess.Popen(
                 [sys.executable, "-c", "from server.loop_process import child_entry; "
                  "child_entry()", str(child_socket.fileno()), str(data_write)],
-                pass_fds=(child_socket.fileno(), data_write), stdin=subprocess.DEVNULL)
+                pass_fds=(child_socket.fileno(), data_write), stdin=subprocess.DEVNULL,
+                # numpy's BLAS must not start helper threads that compete with the loop.
+                env={**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"})
         finally:
             child_socket.close()
             os.close(data_write)
         self._requests = multiprocessing.connection.Connection(parent_socket.detach())
         self._data_fd = data_read
-        self._requests.send(("spec", self.spec))
+        self._requests.send(("spec", self.spec, self.cpu))
         self._reader = threading.Thread(target=self._read_forever, name="loop-reader",
                                         daemon=True)
         self._reader.start()

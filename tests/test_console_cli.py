@@ -107,6 +107,7 @@ def test_a_busy_port_gives_a_clear_error() -> None:
 @pytest.mark.parametrize(("args", "words"), [
     (["--period", "5"], "--period"),
     (["--spin", "-0.001"], "--spin"),
+    (["--loop-cpu", "999"], "--loop-cpu"),
     (["--scenario", "no-such-scenario"], "unknown scenario"),
     (["--set", "beta_mN=-4"], "beta_mN"),
     (["--port", "70000"], "--port"),

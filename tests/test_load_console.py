@@ -91,12 +91,13 @@ class StreamReader:
 
 
 @contextlib.contextmanager
-def cpus_for_clients(server_pid: int) -> Iterator[str]:
-    """Server on CPU 0, this process (and what it starts) on the others, if there are
-    two or more; and the server ahead of unrelated processes (nice -10) where that is
-    allowed, since this machine is shared. Restored afterwards (the server exits)."""
+def cpus_for_clients(server_pids: list[int]) -> Iterator[str]:
+    """Server (its process and its loop's) on CPU 0, this process (and what it starts)
+    on the others, if there are two or more; and the server ahead of unrelated
+    processes (nice -10) where that is allowed, since this machine is shared. Restored
+    afterwards (the server exits)."""
     # Per thread on Linux: every thread the server has now (later ones inherit).
-    server_threads = [int(t) for t in os.listdir(f"/proc/{server_pid}/task")]
+    server_threads = [int(t) for pid in server_pids for t in os.listdir(f"/proc/{pid}/task")]
     placement = []
     try:
         for thread_id in server_threads:
@@ -145,13 +146,15 @@ def check_not_blocked(phase: dict[str, Any], what: str) -> None:
 def test_twenty_stream_clients_and_three_browsers(tmp_path: Path,
                                                   monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("RCM_CONSOLE_TOKEN", TOKEN)
-    console = RunningConsole(tmp_path, "serve", "--port", "0", "--sessions-dir",
-                             str(tmp_path / "sessions"))
+    # The test places the server's processes itself (below), so not --loop-cpu auto.
+    console = RunningConsole(tmp_path, "serve", "--port", "0", "--loop-cpu", "none",
+                             "--sessions-dir", str(tmp_path / "sessions"))
     ws_url = console.url.rstrip("/").replace("http://", "ws://")
     readers: list[StreamReader] = []
     stalled: list[Any] = []
     try:
-        with cpus_for_clients(console.process.pid) as placement, \
+        loop_pid = console.get_json("/api/stats")["process"]["pid"]
+        with cpus_for_clients([console.process.pid, loop_pid]) as placement, \
                 playwright_sync.sync_playwright() as playwright:
             time.sleep(2.0)  # past start-up
             idle = measure(console, WINDOW_S)

@@ -23,7 +23,7 @@ from controller.scenario import load_scenario
 from server.app import Console, create_app, live_scenario
 from server.cli_serve import bind_listening_socket, serving_in_thread
 from server.loop import CommandRejectedError, LoopSpec, paper_presets
-from server.loop_process import LoopProcess
+from server.loop_process import LoopProcess, dedicated_cpu
 
 PERIOD_S = 0.005
 
@@ -146,7 +146,7 @@ def test_the_child_exits_when_its_parent_is_killed() -> None:
         from controller.scenario import load_scenario
         from server.app import live_scenario
         from server.loop import LoopSpec
-        from server.loop_process import LoopProcess
+        from server.loop_process import LoopProcess, dedicated_cpu
         loop = LoopProcess(LoopSpec(live_scenario(load_scenario("phantom-master-slave"),
                                                   0.005), {}))
         loop.start()
@@ -212,3 +212,17 @@ def test_a_console_whose_loop_died_says_so_and_refuses_motion(tmp_path: Any) -> 
                 assert refused.status_code == 409 and "exited" in refused.text
     finally:
         console.stop()
+
+
+@pytest.mark.skipif(dedicated_cpu() is None, reason="one CPU: nothing to dedicate")
+def test_the_loop_process_runs_on_its_dedicated_cpu_with_all_its_threads() -> None:
+    cpu = dedicated_cpu()
+    process = LoopProcess(spec(), cpu)
+    process.start()
+    try:
+        pid = process.stats()["process"]["pid"]
+        threads = os.listdir(f"/proc/{pid}/task")
+        assert len(threads) >= 3  # the loop, its sender and the request reader
+        assert all(os.sched_getaffinity(int(t)) == {cpu} for t in threads)
+    finally:
+        process.stop()
