@@ -317,6 +317,9 @@ class ControlLoop:
         self._periods_s = _Ring(1000)
         self._period_errors = np.zeros(PERIOD_ERROR_BINS, dtype=np.int64)
         self.spin_s = float(spin_s)
+        # Called on the loop's thread after every tick of the thread (paused or not),
+        # within the tick's compute time; must return at once.
+        self.after_tick: Callable[[], None] | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._closed = False
@@ -361,6 +364,8 @@ class ControlLoop:
             started = clock()
             try:
                 self.tick(started)
+                if self.after_tick is not None:
+                    self.after_tick()
             except Exception:  # the loop must survive a bad tick
                 log.exception("control loop tick failed")
             finished = time.monotonic()

@@ -11,10 +11,11 @@ parent keeps everything that talks to users, browsers and files.
 
 - *requests* (a socket pair, as a `multiprocessing.connection.Connection`): the parent sends
   ("call", id, name, kwargs) for one of CALLS, and ("stop",); the child answers each
-  call with ("reply", id, ok, value, state) and sends ("state", state) every
-  STATE_PERIOD_S, where state = (version, LoopStatus, safety dict, stats dict); the
-  parent keeps the highest version, so a late message cannot turn the status back.
-- *data* (a one-way pipe): every sample and event, in the loop's order, as frames
+  call with ("reply", id, ok, value, state), where state = (version, LoopStatus,
+  safety dict, stats dict); the parent keeps the highest version, so a late message
+  cannot turn the status back.
+- *data* (a one-way pipe): every sample and event, in the loop's order, and the state
+  every STATE_PERIOD_S, as frames
   [u32 payload length][u8 kind][u64 sequence number][payload], written in batches of
   at most PIPE_BUF bytes, so each write is atomic; the child writes without blocking: if
   the parent falls behind by the pipe's capacity (about a second of samples), frames
@@ -61,7 +62,6 @@ from controller.simulation import Sample
 from server.loop import (
     Attachment,
     CommandRejectedError,
-    ControlLoop,
     EventListener,
     LoopSpec,
     LoopStatus,
@@ -85,7 +85,7 @@ STOP_TIMEOUT_S = 5.0
 CHILD_SWITCH_INTERVAL_S = 0.0002
 
 _HEADER = struct.Struct("<IBQ")
-_SAMPLE, _EVENT = 1, 2
+_SAMPLE, _EVENT, _STATE = 1, 2, 3
 _PIPE_BUF = 4096
 _PIPE_SIZE_BYTES = 1 << 20
 _F_SETPIPE_SZ = 1031
@@ -96,23 +96,31 @@ BATCH_S = 0.004
 # ---- the child ----------------------------------------------------------------------
 
 class _DataWriter:
-    """The child's sink and event listener: frames onto the data pipe, never blocking.
+    """The child's sink, event listener and after-tick hook: frames onto the data pipe,
+    never blocking, all on the loop's thread.
 
-    Samples are sent in batches of up to PIPE_BUF bytes or BATCH_S of loop time,
-    whichever fills first: one write (and one wake-up of the parent) per batch instead
-    of per step. An event goes out at once, with the samples before it.
+    Samples go in batches of up to PIPE_BUF bytes or BATCH_S of loop time, whichever
+    fills first: one write (and one wake-up of the parent) per batch instead of per
+    step. An event goes out at once, with the samples before it. Every STATE_PERIOD_S
+    the loop's state (status, safety, statistics) follows, also when no sample is made
+    (paused, or a robot that sends nothing): on this pipe it costs the loop no hand-over
+    of the interpreter lock to another thread of its own.
     """
 
     name = "pipe"
 
-    def __init__(self, fd: int) -> None:
+    def __init__(self, fd: int, state: Callable[[], Any],
+                 oversize: Callable[[bytes], None]) -> None:
         self.fd = fd
+        self.state = state
+        self.oversize = oversize  # for a state too large for one atomic write
         self.row = np.empty(ROW_FLOATS)
         self.next_seq = 0
         self.dropped = 0
         self._batch = bytearray()
         self._batch_frames = 0
         self._batch_started_s = 0.0
+        self._next_state_s = 0.0
 
     def sample(self, sample: Sample) -> None:
         frame = self._frame(_SAMPLE, encode_sample(sample, self.row))
@@ -122,19 +130,22 @@ class _DataWriter:
             self._batch_started_s = time.monotonic()
         self._batch += frame
         self._batch_frames += 1
-        if time.monotonic() - self._batch_started_s >= BATCH_S:
-            self.flush()
 
     def event(self, kind: str, step: int, t_s: float, data: dict[str, Any]) -> None:
-        frame = self._frame(_EVENT, pickle.dumps((kind, step, t_s, data)))
-        self.flush()
-        if len(frame) > _PIPE_BUF:  # not atomic: it would interleave; no event is this big
-            log.error("dropping a %d-byte %s event (at most %d)", len(frame), kind, _PIPE_BUF)
-            self.dropped += 1
-            return
-        self._batch += frame
-        self._batch_frames += 1
-        self.flush()
+        self._send_now(_EVENT, pickle.dumps((kind, step, t_s, data)), what=kind)
+
+    def after_tick(self) -> None:
+        now = time.monotonic()
+        if now >= self._next_state_s:
+            self._next_state_s = now + STATE_PERIOD_S
+            state = self.state()
+            payload = pickle.dumps(state)
+            if len(payload) + _HEADER.size > _PIPE_BUF:
+                self.oversize(pickle.dumps(("state", state)))
+            else:
+                self._send_now(_STATE, payload, what="state")
+        elif self._batch and now - self._batch_started_s >= BATCH_S:
+            self.flush()
 
     def flush(self) -> None:
         if not self._batch:
@@ -145,6 +156,18 @@ class _DataWriter:
             self.dropped += self._batch_frames
         self._batch.clear()
         self._batch_frames = 0
+
+    def _send_now(self, kind: int, payload: bytes, what: str) -> None:
+        frame = self._frame(kind, payload)
+        self.flush()
+        if len(frame) > _PIPE_BUF:  # not atomic: it would interleave; no event is this big
+            log.error("dropping a %d-byte %s frame (at most %d)", len(frame), what,
+                      _PIPE_BUF)
+            self.dropped += 1
+            return
+        self._batch += frame
+        self._batch_frames += 1
+        self.flush()
 
     def _frame(self, kind: int, payload: bytes) -> bytes:
         seq = self.next_seq
@@ -209,19 +232,20 @@ def _child_main(spec: LoopSpec, cpu: int | None,
         import fcntl
 
         fcntl.fcntl(data_fd, _F_SETPIPE_SZ, _PIPE_SIZE_BYTES)
-    writer = _DataWriter(data_fd)
-    loop.add_sink(writer)
-    loop.add_event_listener(writer.event)
     versions = itertools.count(1)
 
     def state() -> tuple[int, LoopStatus, dict[str, Any], dict[str, Any]]:
         version = next(versions)  # taken before reading, so a newer status wins
         return version, loop.status, loop.safety_state, loop.stats()
 
-    # Messages are pickled where they are made, on the loop's thread between two steps:
+    # Replies are pickled where they are made, on the loop's thread between two steps:
     # the sender thread then only writes, and never holds the GIL the loop is waiting for.
     outbox: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
-    sender = threading.Thread(target=_send_forever, args=(loop, requests, outbox, state),
+    writer = _DataWriter(data_fd, state, outbox.put)
+    loop.add_sink(writer)
+    loop.add_event_listener(writer.event)
+    loop.after_tick = writer.after_tick
+    sender = threading.Thread(target=_send_forever, args=(requests, outbox),
                               name="loop-sender", daemon=True)
     loop.start()
     outbox.put(pickle.dumps(("ready", state())))
@@ -263,24 +287,14 @@ def _reply(outbox: queue.SimpleQueue, call_id: int, state: Callable[[], Any],
     outbox.put(pickle.dumps(("reply", call_id, False, error, state())))
 
 
-def _send_forever(loop: ControlLoop, requests: multiprocessing.connection.Connection,
-                  outbox: queue.SimpleQueue, state: Callable[[], Any]) -> None:
-    """The child's sender thread: replies as they come, the state every STATE_PERIOD_S
-    (taken on the loop's thread)."""
-    next_state_s = time.monotonic()
+def _send_forever(requests: multiprocessing.connection.Connection,
+                  outbox: queue.SimpleQueue) -> None:
+    """The child's sender thread: the replies, as they come."""
     try:
-        while True:
-            try:
-                message = outbox.get(timeout=max(0.0, next_state_s - time.monotonic()))
-            except queue.Empty:
-                message = loop.submit(lambda: pickle.dumps(("state", state()))
-                                      ).result(STOP_TIMEOUT_S)
-                next_state_s = time.monotonic() + STATE_PERIOD_S
-            if message is None:
-                return
+        while (message := outbox.get()) is not None:
             requests.send_bytes(message)
-    except (BrokenPipeError, EOFError, OSError, CommandRejectedError, TimeoutError):
-        return  # the parent or the loop is gone
+    except (BrokenPipeError, EOFError, OSError):
+        return  # the parent is gone
 
 
 # ---- the parent ---------------------------------------------------------------------
@@ -610,6 +624,9 @@ class LoopProcess:
                 break
             payload = bytes(pending[offset + _HEADER.size:end])
             offset = end
+            if kind == _STATE:
+                self._take_state(pickle.loads(payload))
+                continue
             item = decode_sample(payload) if kind == _SAMPLE else pickle.loads(payload)
             if kind == _SAMPLE:
                 self.latest = item

@@ -109,6 +109,17 @@ def test_an_attached_sink_starts_exactly_at_the_captured_state(loop: LoopProcess
     assert len(collector.samples) == count
 
 
+def test_the_state_keeps_coming_while_no_sample_is_made(loop: LoopProcess) -> None:
+    loop.set_paused(True).result(5)
+    assert loop.status.paused
+    before = loop.stats()
+    time.sleep(0.5)
+    after = loop.stats()
+    assert after["ticks"] > before["ticks"] + 0.2 / PERIOD_S  # the loop ticks, paused
+    assert after["steps"] == before["steps"]
+    loop.set_paused(False).result(5)
+
+
 def test_timing_counts_every_period(loop: LoopProcess) -> None:
     before = loop.timing()
     time.sleep(0.3)
