@@ -158,7 +158,7 @@ def mcap_us_per_sample(count: int) -> float:
     return elapsed / len(samples) * 1e6
 
 
-def headless_realtime_factor(repeats: int = 3) -> float:
+def headless_realtime_factor(repeats: int = 5) -> float:
     """Simulated seconds per wall second of a headless run at the paper's 0.1 s step
     (phantom-sweep, adaptive, metrics included); the median of `repeats` runs."""
     scenario = load_scenario("phantom-sweep")
