@@ -278,7 +278,8 @@ class Console:
 
     def start(self) -> None:
         """Start the control loop, viser (internal port) and the scene updater."""
-        if self.loop.cpu is not None and (others := os.sched_getaffinity(0) - {self.loop.cpu}):
+        if self.loop.cpu is not None and hasattr(os, "sched_getaffinity") and \
+                (others := os.sched_getaffinity(0) - {self.loop.cpu}):
             pin_process(others)
         self.loop.start()  # first: the scene's panel shows the loop's status
         # viser prints its own (internal) URL; the user must see only the console's.

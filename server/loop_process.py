@@ -16,10 +16,10 @@ parent keeps everything that talks to users, browsers and files.
   cannot turn the status back.
 - *data* (a one-way pipe): every sample and event, in the loop's order, and the state
   every STATE_PERIOD_S, as frames
-  [u32 payload length][u8 kind][u64 sequence number][payload], written in batches of
-  at most PIPE_BUF bytes, so each write is atomic; the child writes without blocking: if
-  the parent falls behind by the pipe's capacity (about a second of samples), frames
-  are dropped and counted ("pipe" in the loop's `dropped`); the loop never waits.
+  [u32 payload length][u8 kind][u64 sequence number][payload], in batches; the child
+  writes without blocking: if the parent falls behind by the pipe's capacity and the
+  child's backlog (about two seconds of samples at 1 kHz), new frames are dropped and
+  counted ("pipe" in the loop's `dropped`); the loop never waits.
 
 Sinks and listeners run on the parent's reader thread, in frame order. `attach`
 (a recorder's way in) takes the twin's state in the child between two steps, together
@@ -77,102 +77,99 @@ log = logging.getLogger(__name__)
 
 # The ControlLoop requests the parent may call by name.
 CALLS = ("set_params", "set_master", "play_preset", "rotate_eye", "estop", "estop_reset",
-         "reset", "reset_learning", "set_paused", "capture", "timing")
+         "reset", "reset_learning", "set_paused", "capture", "mark", "timing")
 STATE_PERIOD_S = 0.1
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 5.0
 # The child's interpreter hands the GIL to its helper threads within this (s).
 CHILD_SWITCH_INTERVAL_S = 0.0002
 
+# Samples wait at most this long (s) or this many bytes to be sent together.
+BATCH_S = 0.004
+BATCH_BYTES = 4096
+# What the child holds for a parent that has stopped reading before it drops frames.
+BACKLOG_BYTES = 1 << 20
+
 _HEADER = struct.Struct("<IBQ")
 _SAMPLE, _EVENT, _STATE = 1, 2, 3
-_PIPE_BUF = 4096
 _PIPE_SIZE_BYTES = 1 << 20
-_F_SETPIPE_SZ = 1031
+_F_SETPIPE_SZ = 1031  # fcntl's F_SETPIPE_SZ (Linux): a 1 MB pipe, about 1 s of samples
 _HISTORY_FRAMES = 4096
-BATCH_S = 0.004
 
 
 # ---- the child ----------------------------------------------------------------------
 
 class _DataWriter:
     """The child's sink, event listener and after-tick hook: frames onto the data pipe,
-    never blocking, all on the loop's thread.
+    never blocking, all on the loop's thread (the pipe's only writer, so a write that
+    the pipe takes only in part just leaves the rest for the next).
 
-    Samples go in batches of up to PIPE_BUF bytes or BATCH_S of loop time, whichever
-    fills first: one write (and one wake-up of the parent) per batch instead of per
-    step. An event goes out at once, with the samples before it. Every STATE_PERIOD_S
-    the loop's state (status, safety, statistics) follows, also when no sample is made
-    (paused, or a robot that sends nothing): on this pipe it costs the loop no hand-over
-    of the interpreter lock to another thread of its own.
+    Samples go out in batches: when BATCH_BYTES are waiting, or when the next tick would
+    make the oldest BATCH_S old (at a 10 ms period, every tick). One write, and one
+    wake-up of the parent, per batch instead of per step. An event goes out at once, with
+    the samples before it. Every STATE_PERIOD_S the loop's state (status, safety,
+    statistics) follows, also when no sample is made (paused, or a robot that sends
+    nothing): sent from here it costs the loop no hand-over of the interpreter lock to
+    another thread of its own. If the parent falls behind by BACKLOG_BYTES, new frames
+    are dropped and counted; the loop never waits.
     """
 
     name = "pipe"
 
-    def __init__(self, fd: int, state: Callable[[], Any],
-                 oversize: Callable[[bytes], None]) -> None:
+    def __init__(self, fd: int, period_s: float, state: Callable[[], Any]) -> None:
         self.fd = fd
+        self.period_s = period_s
         self.state = state
-        self.oversize = oversize  # for a state too large for one atomic write
         self.row = np.empty(ROW_FLOATS)
         self.next_seq = 0
         self.dropped = 0
-        self._batch = bytearray()
-        self._batch_frames = 0
-        self._batch_started_s = 0.0
+        self._unsent = bytearray()
+        self._oldest_s: float | None = None  # when the oldest unsent sample was made
         self._next_state_s = 0.0
 
     def sample(self, sample: Sample) -> None:
-        frame = self._frame(_SAMPLE, encode_sample(sample, self.row))
-        if len(self._batch) + len(frame) > _PIPE_BUF:
+        if self._queue(_SAMPLE, encode_sample(sample, self.row)) and self._oldest_s is None:
+            self._oldest_s = time.monotonic()
+        if len(self._unsent) >= BATCH_BYTES:
             self.flush()
-        if not self._batch:
-            self._batch_started_s = time.monotonic()
-        self._batch += frame
-        self._batch_frames += 1
 
     def event(self, kind: str, step: int, t_s: float, data: dict[str, Any]) -> None:
-        self._send_now(_EVENT, pickle.dumps((kind, step, t_s, data)), what=kind)
+        self._queue(_EVENT, pickle.dumps((kind, step, t_s, data)))
+        self.flush()
 
     def after_tick(self) -> None:
         now = time.monotonic()
         if now >= self._next_state_s:
             self._next_state_s = now + STATE_PERIOD_S
-            state = self.state()
-            payload = pickle.dumps(state)
-            if len(payload) + _HEADER.size > _PIPE_BUF:
-                self.oversize(pickle.dumps(("state", state)))
-            else:
-                self._send_now(_STATE, payload, what="state")
-        elif self._batch and now - self._batch_started_s >= BATCH_S:
+            self._queue(_STATE, pickle.dumps(self.state()))
+            self.flush()
+        elif self._oldest_s is not None and now + self.period_s - self._oldest_s >= BATCH_S:
             self.flush()
 
     def flush(self) -> None:
-        if not self._batch:
+        """Write what the pipe takes now; keep the rest (never wait)."""
+        if not self._unsent:
             return
         try:
-            os.write(self.fd, self._batch)
-        except BlockingIOError:  # the parent is behind by a full pipe: drop, never wait
-            self.dropped += self._batch_frames
-        self._batch.clear()
-        self._batch_frames = 0
+            written = os.write(self.fd, self._unsent)
+        except BlockingIOError:
+            return  # the parent is behind: the frames wait here (up to BACKLOG_BYTES)
+        except OSError:  # the parent is gone; the request loop ends this process
+            written = len(self._unsent)
+        del self._unsent[:written]
+        if not self._unsent:
+            self._oldest_s = None
 
-    def _send_now(self, kind: int, payload: bytes, what: str) -> None:
-        frame = self._frame(kind, payload)
-        self.flush()
-        if len(frame) > _PIPE_BUF:  # not atomic: it would interleave; no event is this big
-            log.error("dropping a %d-byte %s frame (at most %d)", len(frame), what,
-                      _PIPE_BUF)
-            self.dropped += 1
-            return
-        self._batch += frame
-        self._batch_frames += 1
-        self.flush()
-
-    def _frame(self, kind: int, payload: bytes) -> bytes:
+    def _queue(self, kind: int, payload: bytes) -> bool:
+        """Append one frame (False: dropped, the backlog is full)."""
         seq = self.next_seq
         self.next_seq += 1
-        return _HEADER.pack(len(payload), kind, seq) + payload
+        if len(self._unsent) >= BACKLOG_BYTES:
+            self.dropped += 1
+            return False
+        self._unsent += _HEADER.pack(len(payload), kind, seq)
+        self._unsent += payload
+        return True
 
 
 def dedicated_cpu() -> int | None:
@@ -185,8 +182,10 @@ def dedicated_cpu() -> int | None:
 def pin_process(cpus: set[int]) -> None:
     """Run every thread of this process, and those it starts later, on `cpus` only
     (best effort: Linux; refused or elsewhere, nothing changes)."""
-    with contextlib.suppress(OSError, AttributeError):
-        for thread_id in os.listdir("/proc/self/task"):  # one thread's affinity each
+    if not hasattr(os, "sched_setaffinity") or not os.path.isdir("/proc/self/task"):
+        return
+    for thread_id in os.listdir("/proc/self/task"):  # one thread's affinity each
+        with contextlib.suppress(OSError):  # refused, or the thread has just ended
             os.sched_setaffinity(int(thread_id), cpus)
 
 
@@ -216,7 +215,9 @@ def child_entry() -> None:
 def _child_main(spec: LoopSpec, cpu: int | None,
                 requests: multiprocessing.connection.Connection, data_fd: int) -> None:
     """Build the loop, run it, serve requests until told to stop (or the parent goes)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C stops the parent, which stops us
+    # Ctrl-C (or a SIGTERM to the whole group) stops the parent, which stops us in order.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     sys.setswitchinterval(CHILD_SWITCH_INTERVAL_S)
     _tighten_timing(cpu)
     try:
@@ -241,7 +242,7 @@ def _child_main(spec: LoopSpec, cpu: int | None,
     # Replies are pickled where they are made, on the loop's thread between two steps:
     # the sender thread then only writes, and never holds the GIL the loop is waiting for.
     outbox: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
-    writer = _DataWriter(data_fd, state, outbox.put)
+    writer = _DataWriter(data_fd, loop.period_s, state)
     loop.add_sink(writer)
     loop.add_event_listener(writer.event)
     loop.after_tick = writer.after_tick
@@ -259,32 +260,46 @@ def _child_main(spec: LoopSpec, cpu: int | None,
             if message[0] == "stop":
                 break
             _, call_id, name, kwargs = message
-            if name not in CALLS:
-                future: Future[Any] = Future()
-                future.set_exception(ValueError(f"unknown loop request {name!r}"))
-            elif name == "capture":
-                future = loop.submit(lambda: (loop.capture(), writer.next_seq))
-            elif name == "timing":  # counters only: read them now, not between steps
+            future: Future[Any] = Future()
+            with_state: Callable[[], Any] | None = state  # read on the loop's thread only
+            try:
+                if name not in CALLS:
+                    raise ValueError(f"unknown loop request {name!r}")
+                if name == "capture":
+                    future = loop.submit(lambda: (loop.capture(), writer.next_seq))
+                elif name == "mark":  # what has been sent so far, for a detach
+                    future = loop.submit(lambda: (writer.flush(), writer.next_seq)[1])
+                elif name == "timing":  # counters only: read them now, not between steps
+                    with_state = None
+                    future.set_result(loop.timing())
+                else:
+                    future = getattr(loop, name)(**kwargs)
+            except Exception as exc:  # a malformed request: answer it, keep serving
+                with_state = None
                 future = Future()
-                future.set_result(loop.timing())
-            else:
-                future = getattr(loop, name)(**kwargs)
-            future.add_done_callback(partial(_reply, outbox, call_id, state))
+                future.set_exception(exc)
+            future.add_done_callback(partial(_reply, outbox, call_id, with_state))
     finally:
         loop.stop()
+        writer.flush()  # the last batch, on this thread now that the loop's has ended
         outbox.put(None)
         sender.join(STOP_TIMEOUT_S)
 
 
-def _reply(outbox: queue.SimpleQueue, call_id: int, state: Callable[[], Any],
+def _reply(outbox: queue.SimpleQueue, call_id: int, state: Callable[[], Any] | None,
            future: Future[Any]) -> None:
+    """Answer one request, whatever happens (the parent waits on it)."""
     error = future.exception()
-    if error is None:
-        outbox.put(pickle.dumps(("reply", call_id, True, future.result(), state())))
-        return
+    try:
+        now = None if state is None else state()
+        if error is None:
+            outbox.put(pickle.dumps(("reply", call_id, True, future.result(), now)))
+            return
+    except Exception as exc:  # the answer itself failed (e.g. did not pickle)
+        error, now = exc, None
     if not isinstance(error, ValueError | CommandRejectedError):
         error = RuntimeError(f"{type(error).__name__}: {error}")
-    outbox.put(pickle.dumps(("reply", call_id, False, error, state())))
+    outbox.put(pickle.dumps(("reply", call_id, False, error, now)))
 
 
 def _send_forever(requests: multiprocessing.connection.Connection,
@@ -300,11 +315,13 @@ def _send_forever(requests: multiprocessing.connection.Connection,
 # ---- the parent ---------------------------------------------------------------------
 
 class _Registered:
-    """A parent-side sink or listener, fed frames numbered from_seq on."""
+    """A parent-side sink or listener, fed the frames numbered from_seq on (and, once
+    it is being detached, before until_seq)."""
 
     def __init__(self, target: Any, from_seq: int) -> None:
         self.target = target
         self.from_seq = from_seq
+        self.until_seq: int | None = None
 
 
 class LoopProcess:
@@ -347,6 +364,8 @@ class LoopProcess:
         self._start_error: str | None = None
         self._ended: str | None = None
         self._stopping = False
+        self._next_seq = 0  # the number of the next frame the reader expects
+        self._detaching: list[tuple[int, Future[None]]] = []
 
     # ---- lifecycle -------------------------------------------------------------------
 
@@ -363,15 +382,20 @@ class LoopProcess:
                 pass_fds=(child_socket.fileno(), data_write), stdin=subprocess.DEVNULL,
                 # numpy's BLAS must not start helper threads that compete with the loop.
                 env={**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"})
+        except BaseException:
+            parent_socket.close()
+            os.close(data_read)
+            raise
         finally:
             child_socket.close()
             os.close(data_write)
         self._requests = multiprocessing.connection.Connection(parent_socket.detach())
         self._data_fd = data_read
-        self._requests.send(("spec", self.spec, self.cpu))
         self._reader = threading.Thread(target=self._read_forever, name="loop-reader",
                                         daemon=True)
         self._reader.start()
+        with contextlib.suppress(OSError):  # a child gone at once: the reader reports it
+            self._requests.send(("spec", self.spec, self.cpu))
         if not self._ready.wait(START_TIMEOUT_S) or self._start_error is not None \
                 or self._ended is not None:
             why = self._start_error or self._ended or "it did not start in time"
@@ -383,18 +407,29 @@ class LoopProcess:
         if self._process is None:
             return
         self._stopping = True
-        with self._send_lock, contextlib.suppress(OSError):
-            assert self._requests is not None
-            self._requests.send(("stop",))
+        # A caller stuck sending to a frozen child holds the lock: then kill, not wait.
+        if self._send_lock.acquire(timeout=timeout_s):
+            try:
+                assert self._requests is not None
+                with contextlib.suppress(OSError):
+                    self._requests.send(("stop",))
+            finally:
+                self._send_lock.release()
         try:
             self._process.wait(timeout_s)
         except subprocess.TimeoutExpired:
             log.error("the control loop process did not stop; killing it")
-            self._process.kill()
-            self._process.wait(timeout_s)
+            self._kill_child()
         if self._reader is not None:
             self._reader.join(timeout_s)
         self._end("the control loop has stopped")
+        if self._requests is not None:
+            self._requests.close()
+
+    def _kill_child(self) -> None:
+        if self._process is not None and self._process.poll() is None:
+            self._process.kill()
+            self._process.wait(STOP_TIMEOUT_S)
 
     @property
     def died(self) -> bool:
@@ -420,11 +455,12 @@ class LoopProcess:
         try:
             with self._send_lock:
                 self._requests.send(("call", call_id, call, kwargs))
-        except (OSError, pickle.PicklingError, TypeError) as exc:
+        except OSError:
             self._calls.pop(call_id, None)
-            future.set_exception(ValueError(f"cannot send {call}: {exc}")
-                                 if not isinstance(exc, OSError) else
-                                 CommandRejectedError("the control loop process is gone"))
+            future.set_exception(CommandRejectedError("the control loop process is gone"))
+        except Exception as exc:  # the request does not pickle: a bad value
+            self._calls.pop(call_id, None)
+            future.set_exception(ValueError(f"cannot send {call}: {exc}"))
         return future
 
     def set_params(self, changes: dict[str, Any], source: str = "api") -> Future[Any]:
@@ -483,14 +519,53 @@ class LoopProcess:
         return self._call("capture", on_reply=register)
 
     def detach(self, sink: SampleSink, listener: EventListener) -> Future[None]:
-        """Disconnect what `attach` connected; once done, neither is called again (a
-        recorder may close at once)."""
-        with self._delivering:  # not in the middle of handing them a frame
+        """As `ControlLoop.detach`: the sink and listener get everything the loop made
+        before the request reached it, and nothing after; once the future is done,
+        neither is called again (a recorder may close at once)."""
+        done: Future[None] = Future()
+
+        def cut_at(until_seq: int) -> None:
+            with self._delivering:
+                for entry in (*self._sinks, *self._listeners):
+                    if entry.target is sink or entry.target == listener:
+                        entry.until_seq = until_seq
+                self._drop_finished()
+            self._detaching.append((until_seq, done))
+            self._resolve_detaches()
+
+        def unanswered(marked: Future[Any]) -> None:
+            if marked.exception() is not None:
+                self._cut_now(sink, listener, done)
+
+        self._call("mark", on_reply=cut_at).add_done_callback(unanswered)
+        return done
+
+    def _cut_now(self, sink: SampleSink, listener: EventListener,
+                 done: Future[None]) -> None:
+        """No loop to ask (stopped or gone): disconnect at once."""
+        with self._delivering:
             self.remove_sink(sink)
             self.remove_event_listener(listener)
-        future: Future[None] = Future()
-        future.set_result(None)
-        return future
+        if not done.done():
+            done.set_result(None)
+
+    def _drop_finished(self) -> None:
+        """Disconnect the entries that have had every frame before their until_seq."""
+        def keep(entry: _Registered) -> bool:
+            return entry.until_seq is None or entry.until_seq > self._next_seq
+
+        self._sinks = tuple(filter(keep, self._sinks))
+        self._listeners = tuple(filter(keep, self._listeners))
+
+    def _resolve_detaches(self) -> None:
+        still = []
+        for until_seq, done in self._detaching:
+            if until_seq <= self._next_seq:
+                if not done.done():  # a caller may have given up (cancelled) meanwhile
+                    done.set_result(None)
+            else:
+                still.append((until_seq, done))
+        self._detaching = still
 
     def add_sink(self, sink: SampleSink) -> None:
         self._sinks = (*self._sinks, _Registered(sink, 0))
@@ -575,8 +650,9 @@ class LoopProcess:
                     break
         except (EOFError, OSError):
             pass
-        except Exception:  # pragma: no cover - a bug here must not hang the callers
-            log.exception("the loop reader failed")
+        except Exception:  # a bug here: nobody could reach the loop any more, so stop it
+            log.exception("the loop reader failed; stopping the loop process")
+            self._kill_child()
         finally:
             selector.close()
             os.close(self._data_fd)
@@ -609,7 +685,9 @@ class LoopProcess:
                 future.set_exception(exc)
 
     def _take_state(self, state: tuple[int, LoopStatus, dict[str, Any], dict[str, Any]]
-                    ) -> None:
+                    | None) -> None:
+        if state is None:  # a reply that carries no state
+            return
         version, status, safety, stats = state
         if version > self._version:
             self._version = version
@@ -624,6 +702,7 @@ class LoopProcess:
                 break
             payload = bytes(pending[offset + _HEADER.size:end])
             offset = end
+            self._next_seq = seq + 1
             if kind == _STATE:
                 self._take_state(pickle.loads(payload))
                 continue
@@ -633,12 +712,16 @@ class LoopProcess:
             self._history.append((seq, kind, item))
             self._deliver(kind, item, self._sinks, self._listeners, seq)
         del pending[:offset]
+        if self._detaching:
+            self._drop_finished()
+            self._resolve_detaches()
 
     def _deliver(self, kind: int, item: Any, sinks: tuple[_Registered, ...],
                  listeners: tuple[_Registered, ...], seq: int | None = None) -> None:
         """Hand one frame to the sinks (a sample) or listeners (an event) due it."""
         for entry in (sinks if kind == _SAMPLE else listeners):
-            if seq is not None and seq < entry.from_seq:
+            if seq is not None and (seq < entry.from_seq or (
+                    entry.until_seq is not None and seq >= entry.until_seq)):
                 continue
             try:
                 if kind == _SAMPLE:
@@ -652,6 +735,13 @@ class LoopProcess:
     def _end(self, why: str) -> None:
         if self._ended is None:
             self._ended = why
+        with self._delivering:  # nothing more will come for a detach to wait for
+            self._sinks = tuple(e for e in self._sinks if e.until_seq is None)
+            self._listeners = tuple(e for e in self._listeners if e.until_seq is None)
+            for _, done in self._detaching:
+                if not done.done():
+                    done.set_result(None)
+            self._detaching = []
         for call_id in list(self._calls):
             future, _ = self._calls.pop(call_id, (None, None))
             if future is not None and future.set_running_or_notify_cancel():

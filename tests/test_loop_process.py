@@ -109,6 +109,29 @@ def test_an_attached_sink_starts_exactly_at_the_captured_state(loop: LoopProcess
     assert len(collector.samples) == count
 
 
+def test_a_detached_recorder_has_everything_before_the_detach_and_nothing_after(
+        loop: LoopProcess) -> None:
+    collector = FakeRecorder()
+    loop.attach(collector, collector.event).result(5)
+    time.sleep(0.05)
+    rotated = loop.rotate_eye(0.05, (0.0, -1.0, 0.0), 0.1, source="test").result(5)
+    loop.detach(collector, collector.event).result(5)  # at once after the change
+    assert [e[1] for e in collector.events if e[0] == "eye-rotation"] == [rotated["step"]]
+    steps = [s.step for s in collector.samples]
+    assert steps == list(range(steps[0], steps[0] + len(steps)))
+    count = len(collector.samples)
+    time.sleep(0.1)
+    assert len(collector.samples) == count
+
+
+def test_a_malformed_request_is_answered_and_the_loop_keeps_serving(
+        loop: LoopProcess) -> None:
+    with pytest.raises(RuntimeError, match="TypeError"):
+        loop._call("set_master", no_such_argument=1.0).result(5)
+    assert loop.set_params({"c_mN": 90.0}).result(5)["params"]["c_mN"] == 90.0
+    assert loop.running
+
+
 def test_the_state_keeps_coming_while_no_sample_is_made(loop: LoopProcess) -> None:
     loop.set_paused(True).result(5)
     assert loop.status.paused
