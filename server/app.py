@@ -400,8 +400,8 @@ async def applied(future: Future[Any]) -> dict[str, Any]:
         return await asyncio.wait_for(asyncio.wrap_future(future), APPLY_TIMEOUT_S)
     except TimeoutError as exc:
         future.cancel()
-        raise HTTPException(503, "the control loop did not apply the change in time") \
-            from exc
+        raise HTTPException(503, "the control loop did not apply the change in time (it "
+                                 "may still take effect; read /api/state)") from exc
     except CommandRejectedError as exc:
         raise HTTPException(409, str(exc)) from exc
     except ValueError as exc:

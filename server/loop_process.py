@@ -332,6 +332,8 @@ class LoopProcess:
     with the same results and errors as `ControlLoop`'s; `status`, `latest`,
     `safety_state`, `stats()` and `state_dict()` read what the child last sent (the
     status at most STATE_PERIOD_S old, and current once a request's future is done).
+    Cancelling a request's future does not reach the child: the change may still be
+    applied.
     """
 
     def __init__(self, spec: LoopSpec, cpu: int | None = None) -> None:
