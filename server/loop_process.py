@@ -95,6 +95,7 @@ _SAMPLE, _EVENT, _STATE = 1, 2, 3
 _PIPE_SIZE_BYTES = 1 << 20
 _F_SETPIPE_SZ = 1031  # fcntl's F_SETPIPE_SZ (Linux): a 1 MB pipe, about 1 s of samples
 _HISTORY_FRAMES = 4096
+_EXITED = "the control loop process has exited"
 
 
 # ---- the child ----------------------------------------------------------------------
@@ -457,9 +458,9 @@ class LoopProcess:
         try:
             with self._send_lock:
                 self._requests.send(("call", call_id, call, kwargs))
-        except OSError:
+        except OSError:  # the child has just died; the reader will say so in a moment
             self._calls.pop(call_id, None)
-            future.set_exception(CommandRejectedError("the control loop process is gone"))
+            future.set_exception(CommandRejectedError(self._ended or _EXITED))
         except Exception as exc:  # the request does not pickle: a bad value
             self._calls.pop(call_id, None)
             future.set_exception(ValueError(f"cannot send {call}: {exc}"))
@@ -632,7 +633,7 @@ class LoopProcess:
         selector.register(self._requests, selectors.EVENT_READ, "requests")
         selector.register(self._data_fd, selectors.EVENT_READ, "data")
         pending = bytearray()
-        why = "the control loop process has exited"
+        why = _EXITED
         try:
             while True:
                 for key, _ in selector.select(timeout=1.0):
