@@ -6,18 +6,18 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import httpx
 import numpy as np
+import polling
 import pytest
 import websockets.sync.client as ws_client
+from test_security_support import served_console
 
-from controller.scenario import load_scenario
 from controller.step import MODULES
-from server.app import Console, create_app
-from server.cli_serve import bind_listening_socket, serving_in_thread
+from server.app import Console
 
 STATE_KEYS = {"step", "t_s", "q_mm", "force_mN", "theta_rad", "rcm_point_mm", "trocar_mm",
               "strategy", "module", "estop", "params", "paused", "loop", "master_command",
@@ -45,15 +45,9 @@ class Server:
 
 
 @pytest.fixture(scope="module")
-def server() -> Iterator[Server]:
-    console = Console(load_scenario("phantom-master-slave"), period_s=0.01)
-    console.start()
-    try:
-        with serving_in_thread(create_app(console),
-                               bind_listening_socket("127.0.0.1", 0)) as url:
-            yield Server(console, url)
-    finally:
-        console.stop()
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    with served_console(tmp_path_factory.mktemp("sessions"), token=None) as served:
+        yield Server(served.console, served.url)
 
 
 @pytest.fixture(autouse=True)
@@ -68,14 +62,7 @@ def fresh_twin(server: Server) -> Iterator[None]:
     server.post("/api/reset")
 
 
-def wait_for(condition: Callable[[], Any], timeout_s: float = 10.0) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError("condition not met in time")
+wait_for = polling.waiter(10.0)
 
 
 def test_health_and_state_contract(server: Server) -> None:

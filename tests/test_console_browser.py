@@ -8,10 +8,11 @@ import json
 import shutil
 import time
 import urllib.request
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import polling
 import pytest
 from test_console_cli import RunningConsole
 
@@ -37,14 +38,7 @@ def api(url: str, path: str, body: dict[str, Any] | None = None,
         return json.load(response)
 
 
-def wait_for(condition: Callable[[], Any], timeout_s: float = 20.0, what: str = "") -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what or 'a condition'}")
+wait_for = polling.waiter(20.0, poll_s=0.1)
 
 
 @pytest.fixture(scope="module")

@@ -6,17 +6,17 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
+import polling
 import pytest
 import websockets.sync.client as ws_client
+from test_security_support import served_console
 
-from controller.scenario import load_scenario
-from server.app import Console, create_app
-from server.cli_serve import bind_listening_socket, serving_in_thread
+from server.app import Console
 from sessions.reader import load_session
 
 
@@ -45,28 +45,13 @@ class Server:
             return json.loads(socket.recv(timeout=10))
 
 
-def wait_for(condition: Callable[[], Any], timeout_s: float = 15.0) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError("condition not met in time")
+wait_for = polling.waiter(15.0)
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    sessions_dir = tmp_path_factory.mktemp("sessions")
-    console = Console(load_scenario("phantom-master-slave"), period_s=0.01,
-                      sessions_dir=sessions_dir)
-    console.start()
-    try:
-        with serving_in_thread(create_app(console),
-                               bind_listening_socket("127.0.0.1", 0)) as url:
-            yield Server(console, url)
-    finally:
-        console.stop()
+    with served_console(tmp_path_factory.mktemp("sessions"), token=None) as served:
+        yield Server(served.console, served.url)
 
 
 @pytest.fixture(autouse=True)

@@ -10,18 +10,18 @@ import sys
 import textwrap
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
-import httpx
 import numpy as np
+import polling
 import pytest
 import websockets.sync.client as ws_client
 from test_console_loop import FakeRecorder
+from test_security_support import served_console
 
 from controller.scenario import load_scenario
-from server.app import Console, create_app, live_scenario
-from server.cli_serve import bind_listening_socket, serving_in_thread
+from server.app import live_scenario
 from server.loop import CommandRejectedError, LoopSpec, paper_presets
 from server.loop_process import LoopProcess, dedicated_cpu
 
@@ -33,13 +33,7 @@ def spec(period_s: float = PERIOD_S) -> LoopSpec:
     return LoopSpec(live_scenario(scenario, period_s), paper_presets(scenario))
 
 
-def wait_for(condition: Callable[[], Any], timeout_s: float = 10.0) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if value := condition():
-            return value
-        time.sleep(0.01)
-    raise AssertionError("condition not met in time")
+wait_for = polling.waiter(10.0, poll_s=0.01)
 
 
 @pytest.fixture
@@ -225,27 +219,19 @@ def test_the_reader_keeps_up_with_a_1_khz_loop() -> None:
 
 
 def test_a_console_whose_loop_died_says_so_and_refuses_motion(tmp_path: Any) -> None:
-    console = Console(load_scenario("phantom-master-slave"), period_s=PERIOD_S,
-                      sessions_dir=tmp_path)
-    console.start()
-    try:
-        with serving_in_thread(create_app(console),
-                               bind_listening_socket("127.0.0.1", 0)) as url, \
-                ws_client.connect(url.replace("http://", "ws://") + "/api/stream") as stream:
-            json.loads(stream.recv(timeout=10))
-            os.kill(console.loop.stats()["process"]["pid"], signal.SIGKILL)
+    with served_console(tmp_path, token=None, period_s=PERIOD_S) as served, \
+            ws_client.connect(served.ws_url + "/api/stream") as stream:
+        json.loads(stream.recv(timeout=10))
+        os.kill(served.console.loop.stats()["process"]["pid"], signal.SIGKILL)
 
-            def told() -> bool:
-                message = json.loads(stream.recv(timeout=10))
-                return not message["loop"]["process"]["alive"]
+        def told() -> bool:
+            message = json.loads(stream.recv(timeout=10))
+            return not message["loop"]["process"]["alive"]
 
-            wait_for(told)
-            with httpx.Client(base_url=url, timeout=10, trust_env=False) as http:
-                assert http.get("/api/state").json()["loop"]["process"]["alive"] is False
-                refused = http.post("/api/master", json={"theta1_rad_s": 0.1})
-                assert refused.status_code == 409 and "exited" in refused.text
-    finally:
-        console.stop()
+        wait_for(told)
+        assert served.http.get("/api/state").json()["loop"]["process"]["alive"] is False
+        refused = served.http.post("/api/master", json={"theta1_rad_s": 0.1})
+        assert refused.status_code == 409 and "exited" in refused.text
 
 
 @pytest.mark.skipif(dedicated_cpu() is None, reason="one CPU: nothing to dedicate")

@@ -7,12 +7,12 @@ from __future__ import annotations
 import contextlib
 import socket
 import threading
-import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
+import polling
 import websockets.sync.client as ws_client
 from viser._messages import GuiUpdateMessage, Message
 
@@ -59,14 +59,7 @@ def served_console(sessions_dir: Path, token: str | None = TOKEN,
         console.stop()
 
 
-def wait_for(condition: Callable[[], Any], timeout_s: float = 15.0, what: str = "") -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = condition()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what or 'a condition'}")
+wait_for = polling.waiter(15.0)
 
 
 def small_socket(ws_url: str, receive_buffer_bytes: int) -> socket.socket:
