@@ -4,11 +4,12 @@ twin, the traces and the force, and save a screenshot."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import time
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -50,30 +51,39 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningConsole
         running.stop()
 
 
-@pytest.fixture(scope="module")
-def page(console: RunningConsole) -> Iterator[Any]:
+@contextlib.contextmanager
+def console_page(url: str, panel_ready: Callable[[Any], Any]) -> Iterator[Any]:
+    """A headless Chromium page on the console at `url`, once viser counts it as a
+    client, the locator `panel_ready(scene_frame(page))` shows and the stream flows;
+    viser's software-WebGL notice closed."""
     with playwright_sync.sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
             page = browser.new_page(viewport=VIEWPORT)
-            page.goto(console.url)
+            page.goto(url)
             # The panel only takes a client's input after its first camera message,
             # which is also when the server counts it as connected.
-            wait_for(lambda: api(console.url, "/api/health")["viser_clients"] >= 1, 60,
+            wait_for(lambda: api(url, "/api/health")["viser_clients"] >= 1, 60,
                      "the viser client to connect")
-            page.frame_locator("#scene").get_by_text("beta (mN)").wait_for(timeout=30000)
+            panel_ready(scene_frame(page)).wait_for(timeout=30000)
             wait_for(lambda: page.evaluate("window.rcmConsole.messages") > 5, 20,
                      "the stream")
-            _dismiss_software_rendering_notice(page)
+            dismiss_software_rendering_notice(page)
             yield page
         finally:
             browser.close()
 
 
-def _dismiss_software_rendering_notice(page: Any) -> None:
+@pytest.fixture(scope="module")
+def page(console: RunningConsole) -> Iterator[Any]:
+    with console_page(console.url, lambda panel: panel.get_by_text("beta (mN)")) as page:
+        yield page
+
+
+def dismiss_software_rendering_notice(page: Any) -> None:
     """viser warns about software WebGL (the CI browser has no GPU); close the note."""
-    notice = page.frame_locator("#scene").locator(".mantine-Notification-root",
-                                                  has_text="Software WebGL")
+    notice = scene_frame(page).locator(".mantine-Notification-root",
+                                       has_text="Software WebGL")
     if notice.count():
         notice.locator("button").first.click()
 

@@ -6,19 +6,16 @@ re-simulate with another beta from the panel and see the re-run's |tau| overlaid
 from __future__ import annotations
 
 import re
-import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from test_console_browser import CHROMIUM_ARGS, VIEWPORT, api, wait_for
+from test_console_browser import CHROMIUM, api, console_page, scene_frame, wait_for
 from test_console_cli import RunningConsole
 
 playwright_sync = pytest.importorskip("playwright.sync_api")
-
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 
 pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(),
                                 reason="Debian's chromium is not installed (tests/run.sh)")
@@ -37,38 +34,22 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningConsole
 
 @pytest.fixture(scope="module")
 def page(console: RunningConsole) -> Iterator[Any]:
-    with playwright_sync.sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport=VIEWPORT)
-            page.goto(console.url)
-            wait_for(lambda: api(console.url, "/api/health")["viser_clients"] >= 1, 60,
-                     "the viser client to connect")
-            panel(page).get_by_role("button", name="Start recording").wait_for(timeout=30000)
-            wait_for(lambda: page.evaluate("window.rcmConsole.messages") > 5, 20,
-                     "the stream")
-            notice = panel(page).locator(".mantine-Notification-root",
-                                         has_text="Software WebGL")
-            if notice.count():
-                notice.locator("button").first.click()
-            yield page
-        finally:
-            browser.close()
+    def sessions_panel(panel: Any) -> Any:
+        return panel.get_by_role("button", name="Start recording")
 
-
-def panel(page: Any) -> Any:
-    return page.frame_locator("#scene")
+    with console_page(console.url, sessions_panel) as page:
+        yield page
 
 
 def click(page: Any, name: str) -> None:
-    button = panel(page).get_by_role("button", name=name, exact=True)
+    button = scene_frame(page).get_by_role("button", name=name, exact=True)
     button.scroll_into_view_if_needed()
     button.click()
 
 
 def panel_input(page: Any, label: str) -> Any:
     """The input of the panel control labelled `label` (viser labels the input)."""
-    frame = panel(page)
+    frame = scene_frame(page)
     target = frame.locator("label").get_by_text(label, exact=True).get_attribute("for")
     return frame.locator(f'[id="{target}"]')
 
@@ -83,12 +64,12 @@ def test_record_replay_scrub_and_resimulate_in_the_browser(
     click(page, "Start recording")
     recording = wait_for(lambda: (r := api(url, "/api/recording"))["recording"] and r,
                          what="the recording to start")
-    panel(page).get_by_text(recording["file"]).wait_for(timeout=10000)
+    scene_frame(page).get_by_text(recording["file"]).wait_for(timeout=10000)
     wait_for(lambda: page.locator("#chip-rec").is_visible(), what="the REC chip")
     click(page, "Rotate eye")
     wait_for(lambda: api(url, "/api/recording")["elapsed_s"] > 3.0, 20,
              what="three seconds of recording")
-    shown = panel(page).locator("p", has_text=recording["file"]).inner_text()
+    shown = scene_frame(page).locator("p", has_text=recording["file"]).inner_text()
     elapsed = re.search(r"Recording \S+ · ([0-9.]+) s · (\d+) samples", shown)
     assert elapsed and float(elapsed.group(1)) > 0 and int(elapsed.group(2)) > 0, shown
     click(page, "Stop recording")
@@ -107,7 +88,7 @@ def test_record_replay_scrub_and_resimulate_in_the_browser(
              what="the REPLAY label")
     assert page.locator("#replay-label").inner_text().startswith("REPLAY")
     assert page.evaluate("document.body.classList.contains('replaying')")
-    panel(page).get_by_text(f"REPLAY of session {session_id}").wait_for(timeout=10000)
+    scene_frame(page).get_by_text(f"REPLAY of session {session_id}").wait_for(timeout=10000)
 
     # Scrub: the page's timeline to the middle of the session.
     middle = round(replay["duration_s"] / 2, 2)
@@ -136,7 +117,7 @@ def test_record_replay_scrub_and_resimulate_in_the_browser(
     assert api(url, "/api/master")["theta1_rad_s"] == 0.0
 
     # Re-simulate with another beta from the panel: the re-run's |tau| is overlaid.
-    panel(page).get_by_text("Re-simulate", exact=True).first.click()  # open the folder
+    scene_frame(page).get_by_text("Re-simulate", exact=True).first.click()  # open the folder
     beta = panel_input(page, "beta (re-run, mN)")
     beta.scroll_into_view_if_needed()
     beta.fill("20")
@@ -149,7 +130,7 @@ def test_record_replay_scrub_and_resimulate_in_the_browser(
         "window.rcmConsole.columns.rerun.filter((v) => v != null).length") > 10, 10,
         what="the re-run trace")
     assert "β 20" in page.locator("#resim-note").inner_text()
-    panel(page).get_by_text(f"Re-run of {session_id}").wait_for(timeout=10000)
+    scene_frame(page).get_by_text(f"Re-run of {session_id}").wait_for(timeout=10000)
     shot = tmp_path / "console-replay-resim.png"
     page.screenshot(path=str(shot))
     print(f"\nscreenshot: {shot}")

@@ -16,7 +16,7 @@ from test_console_browser import (
     CHROMIUM,
     CHROMIUM_ARGS,
     VIEWPORT,
-    _dismiss_software_rendering_notice,
+    dismiss_software_rendering_notice,
     scene_frame,
     slider_thumb,
     wait_for,
@@ -90,7 +90,7 @@ def open_console(browser: Any, console: RunningConsole) -> Any:
              "the viser client to connect")
     scene_frame(page).get_by_text("beta (mN)").wait_for(timeout=30000)
     wait_for(lambda: page.evaluate("window.rcmConsole.messages") > 3, 20, "the stream")
-    _dismiss_software_rendering_notice(page)
+    dismiss_software_rendering_notice(page)
     return page
 
 
