@@ -44,7 +44,6 @@ import io
 import json
 import logging
 import math
-import os
 import urllib.error
 import urllib.request
 from collections.abc import AsyncIterator, Sequence
@@ -94,7 +93,7 @@ from server.loop import (
     command_dict,
     paper_presets,
 )
-from server.loop_process import LoopProcess, pin_process
+from server.loop_process import LoopProcess, allowed_cpus, pin_process
 from server.scene import ConsoleScene, hold_still_for_replay
 from server.stream import SampleBuffer, StreamHub, cancel_task
 from sessions.api import make_router as make_sessions_router
@@ -278,8 +277,7 @@ class Console:
 
     def start(self) -> None:
         """Start the control loop, viser (internal port) and the scene updater."""
-        if self.loop.cpu is not None and hasattr(os, "sched_getaffinity") and \
-                (others := os.sched_getaffinity(0) - {self.loop.cpu}):
+        if self.loop.cpu is not None and (others := allowed_cpus() - {self.loop.cpu}):
             pin_process(others)
         self.loop.start()  # first: the scene's panel shows the loop's status
         # viser prints its own (internal) URL; the user must see only the console's.

@@ -14,7 +14,6 @@ import json
 import math
 import multiprocessing
 import multiprocessing.process
-import os
 import statistics
 import tempfile
 import time
@@ -214,9 +213,9 @@ def live_loop(seconds: float, viewers: int, record: bool,
     loop itself."""
     from server.app import Console, create_app
     from server.cli_serve import bind_listening_socket, serving_in_thread
-    from server.loop_process import dedicated_cpu, pin_process
+    from server.loop_process import allowed_cpus, dedicated_cpu, pin_process
 
-    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+    allowed = allowed_cpus()
     with tempfile.TemporaryDirectory() as folder:
         console = Console(load_scenario("phantom-sweep"), period_s=LOOP_PERIOD_S,
                           sessions_dir=folder, loop_cpu=dedicated_cpu())

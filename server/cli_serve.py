@@ -231,13 +231,13 @@ def _serve(args: argparse.Namespace) -> int:
 
 def _loop_cpu(text: str) -> int | None:
     """--loop-cpu: a CPU this process may use, "auto" or "none"."""
-    from server.loop_process import dedicated_cpu
+    from server.loop_process import allowed_cpus, dedicated_cpu
 
     if text == "auto":
         return dedicated_cpu()
     if text == "none":
         return None
-    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    allowed = sorted(allowed_cpus())
     if not text.isdigit() or int(text) not in allowed:
         raise ValueError(f"--loop-cpu must be auto, none or one of the CPUs this process "
                          f"may use ({', '.join(map(str, allowed)) or 'none here'}), "

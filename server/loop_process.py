@@ -173,10 +173,15 @@ class _DataWriter:
         return True
 
 
+def allowed_cpus() -> set[int]:
+    """The CPUs this process may run on (empty where the system does not say)."""
+    return os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+
+
 def dedicated_cpu() -> int | None:
     """A CPU for the loop's process alone: the last one this process may use, if it may
     use two or more (Linux; None elsewhere or on one CPU)."""
-    allowed = sorted(getattr(os, "sched_getaffinity", lambda _: set())(0))
+    allowed = sorted(allowed_cpus())
     return allowed[-1] if len(allowed) >= 2 else None
 
 
