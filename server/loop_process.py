@@ -10,10 +10,11 @@ parent keeps everything that talks to users, browsers and files.
 (server/loop.py), which it runs, unchanged, in the child. Two channels join them:
 
 - *requests* (a socket pair, as a `multiprocessing.connection.Connection`): the parent sends
-  ("call", id, name, kwargs) for one of CALLS, and ("stop",); the child answers each
-  call with ("reply", id, ok, value, state), where state = (version, LoopStatus,
-  safety dict, stats dict); the parent keeps the highest version, so a late message
-  cannot turn the status back.
+  ("spec", LoopSpec, cpu) first, then ("call", id, name, kwargs) for one of CALLS,
+  and ("stop",); the child says ("ready", state) or ("failed", why) once, and answers
+  each call with ("reply", id, ok, value, state), where state = (version, LoopStatus,
+  safety dict, stats dict), or None for an answer not made on the loop's thread; the
+  parent keeps the highest version, so a late message cannot turn the status back.
 - *data* (a one-way pipe): every sample and event, in the loop's order, and the state
   every STATE_PERIOD_S, as frames
   [u32 payload length][u8 kind][u64 sequence number][payload], in batches; the child
@@ -676,8 +677,6 @@ class LoopProcess:
         elif kind == "failed":
             self._start_error = message[1]
             self._ready.set()
-        elif kind == "state":
-            self._take_state(message[1])
         elif kind == "reply":
             _, call_id, ok, value, state = message
             self._take_state(state)
