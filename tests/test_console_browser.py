@@ -128,8 +128,11 @@ def test_keyboard_master_moves_the_twin(console: RunningConsole, page: Any) -> N
     page.keyboard.up("ArrowRight")
     wait_for(lambda: api(console.url, "/api/master")["theta1_rad_s"] == 0.0,
              what="the master to stop on key release")
-    # Keys pressed while the 3D scene has focus drive the master as well.
-    scene_frame(page).locator("canvas[data-engine]").click(position={"x": 150, "y": 150})
+    # Keys pressed while the 3D scene has focus drive the master as well. The click
+    # must reach the canvas: viser's software-WebGL notice can appear after the page
+    # fixture closed it, over the scene's top left corner.
+    dismiss_software_rendering_notice(page)
+    scene_frame(page).locator("canvas[data-engine]").click(position={"x": 400, "y": 300})
     page.keyboard.down("KeyW")
     wait_for(lambda: api(console.url, "/api/master")["insertion_mm_s"] > 0,
              what="W to insert")
