@@ -322,11 +322,12 @@
     const socket = new WebSocket(`${scheme}://${location.host}/api/stream`);
     socket.onopen = () => {
       state.connected = true;
-      $("chip-link").hidden = true;
+      showLink();
     };
     socket.onmessage = (event) => {
       const s = JSON.parse(event.data);
       state.latest = s;
+      state.lastMessageAt = performance.now();
       state.messages += 1;
       state.moduleCounts[s.module] = (state.moduleCounts[s.module] || 0) + 1;
       showState(s);
@@ -335,10 +336,53 @@
     };
     socket.onclose = () => {
       state.connected = false;
-      $("chip-link").hidden = false;
-      setTimeout(connect, 1000);
+      showLink();
+      setTimeout(connect, 500);
     };
   }
+
+  // ---- link watchdog ---------------------------------------------------------------
+  // The page has a link while its stream is open and a state arrived in the last
+  // STALE_AFTER_MS (the server streams at 50 Hz, paused or not). Without one every value
+  // shown is old: the header and traces grey out, the chip says since when, and a stop
+  // pressed now is not delivered (sendEstop keeps trying and says so).
+
+  const STALE_AFTER_MS = 1000;
+  state.lastMessageAt = null;
+  state.link = "connecting";
+  state.linkChangedAt = performance.now();
+
+  function linkKind() {
+    if (!state.connected) return state.lastMessageAt === null ? "connecting" : "lost";
+    if (state.lastMessageAt === null) return "connecting";
+    return performance.now() - state.lastMessageAt > STALE_AFTER_MS ? "silent" : "ok";
+  }
+
+  function showLink() {
+    const kind = linkKind();
+    const stale = kind === "lost" || kind === "silent";
+    if (kind !== state.link) state.linkChangedAt = performance.now();
+    state.link = kind;
+    const chip = $("chip-link");
+    document.body.classList.toggle("nolink", stale);
+    chip.hidden = kind === "ok";
+    if (kind === "connecting") {
+      chip.textContent = "connecting…";
+      chip.title = "waiting for the console's stream";
+      return;
+    }
+    if (!stale) return;
+    const age = ((performance.now() - state.lastMessageAt) / 1000).toFixed(1);
+    chip.textContent = kind === "lost" ? `NO LINK: stop not delivered · values ${age} s old`
+      : `NO DATA for ${age} s: values stale`;
+    chip.title = kind === "lost"
+      ? "the console's server is unreachable: nothing shown is current and the " +
+        "emergency stop cannot reach the loop from this page (see README, Lost link)"
+      : "the stream is open but no state came for over a second: the loop or the " +
+        "robot may have stopped answering";
+  }
+
+  setInterval(showLink, 200);
 
   // ---- operator token --------------------------------------------------------------
   // With a token set on the server, every change needs it (server/auth.py); viewing and
@@ -397,21 +441,94 @@
 
   // ---- requests --------------------------------------------------------------------
 
+  // Every change carries X-RCM-Request, which a cross-site form or no-cors fetch cannot
+  // send: the server refuses a change without it.
+  function requestHeaders() {
+    return { "Content-Type": "application/json", "X-RCM-Request": "1", ...authHeaders() };
+  }
+
   async function post(path, body) {
     const response = await fetch(path, {
       method: "POST",
-      headers: { "Content-Type": "application/json", ...authHeaders() },
+      headers: requestHeaders(),
       body: body === undefined ? undefined : JSON.stringify(body),
     });
     if (response.status === 401) showOperator("needed");
     if (!response.ok) {
       const detail = await response.json().catch(() => ({}));
       console.warn(`${path}: ${response.status}`, detail.detail);
+      showRefusal(`${path} refused (${response.status}): ${detail.detail || "no reason"}`);
     }
     return response;
   }
 
-  $("estop").addEventListener("click", () => post("/api/estop"));
+  // A refused request says so on the page for a few seconds (for example a master
+  // command while the e-stop is latched), not only in the browser's console.
+  const REFUSAL_SHOWN_MS = 5000;
+  let refusalTimer = null;
+  function showRefusal(text) {
+    const el = $("refusal");
+    el.textContent = text;
+    el.title = text;
+    el.hidden = false;
+    clearTimeout(refusalTimer);
+    refusalTimer = setTimeout(() => { el.hidden = true; }, REFUSAL_SHOWN_MS);
+  }
+
+  // ---- emergency stop --------------------------------------------------------------
+  // A stop is sent until the server confirms it (2xx), every ESTOP_RETRY_MS, each try
+  // bounded by ESTOP_TIMEOUT_MS; the status next to the button says which it is.
+
+  const ESTOP_RETRY_MS = 250;
+  const ESTOP_TIMEOUT_MS = 1000;
+  const estop = { pending: false, tries: 0, delivered: null, error: "" };
+  state.estop = estop;
+
+  function showEstop() {
+    const el = $("estop-status");
+    el.hidden = !estop.pending && estop.delivered === null;
+    el.className = `estop-status ${estop.pending ? "undelivered" : "delivered"}`;
+    el.textContent = estop.pending
+      ? `stop NOT delivered (${estop.error || "sending"}) · retrying, try ${estop.tries}`
+      : `stop delivered ${estop.delivered}`;
+  }
+
+  async function tryEstop() {
+    const controller = new AbortController();
+    const timer = setTimeout(() => controller.abort(), ESTOP_TIMEOUT_MS);
+    try {
+      const response = await fetch("/api/estop", {
+        method: "POST", headers: requestHeaders(), signal: controller.signal });
+      if (response.ok) return "";
+      const detail = await response.json().catch(() => ({}));
+      return `${response.status} ${detail.detail || ""}`.trim();
+    } catch (err) {
+      return controller.signal.aborted ? "no answer" : "no link";
+    } finally {
+      clearTimeout(timer);
+    }
+  }
+
+  async function sendEstop() {
+    if (estop.pending) return; // a stop is on its way already: it keeps trying
+    estop.pending = true;
+    estop.tries = 0;
+    estop.error = "";
+    for (;;) {
+      estop.tries += 1;
+      showEstop();
+      const error = await tryEstop();
+      if (!error) break;
+      estop.error = error;
+      showEstop();
+      await new Promise((resolve) => setTimeout(resolve, ESTOP_RETRY_MS));
+    }
+    estop.pending = false;
+    estop.delivered = new Date().toLocaleTimeString();
+    showEstop();
+  }
+
+  $("estop").addEventListener("click", sendEstop);
   $("estop-reset").addEventListener("click", () => post("/api/estop/reset"));
 
   // ---- keyboard virtual master -----------------------------------------------------
@@ -439,11 +556,12 @@
   }
 
   function onKey(event, down) {
-    if (isEditable(event.target)) return;
-    if (down && event.code === "Escape") {
-      post("/api/estop");
+    // Esc stops from anywhere: a panel field, a slider, the scene, the page.
+    if (down && (event.code === "Escape" || event.key === "Escape")) {
+      sendEstop();
       return;
     }
+    if (isEditable(event.target)) return;
     if (!(event.code in MASTER_KEYS)) return;
     // These keys belong to the master in the console: keep viser's camera keys off them.
     event.preventDefault();
@@ -471,14 +589,30 @@
   }
 
   listenForKeys(window);
-  // The scene is same-origin, so keys pressed while it has focus drive the master too.
-  $("scene").addEventListener("load", () => {
+
+  // The scene is same-origin, so keys pressed while it has focus (the 3D view or a panel
+  // field) reach these listeners too. Its frame may have loaded before this script ran,
+  // or load again (viser reloads on a new server), so each of its documents is checked
+  // at load and every half second, and gets the listeners once.
+  const SCENE_KEYS = "__rcmConsoleKeys";
+  state.sceneKeys = 0; // documents of the scene frame that have the listeners (tests)
+
+  function listenInScene() {
     try {
-      listenForKeys($("scene").contentWindow);
+      const win = $("scene").contentWindow;
+      const doc = win && win.document;
+      if (!doc || doc.URL === "about:blank" || doc[SCENE_KEYS]) return;
+      doc[SCENE_KEYS] = true;
+      listenForKeys(win);
+      state.sceneKeys += 1;
     } catch (err) {
       console.warn("keyboard master unavailable inside the scene frame", err);
     }
-  });
+  }
+
+  $("scene").addEventListener("load", listenInScene);
+  listenInScene();
+  setInterval(listenInScene, 500);
 
   // ---- start -----------------------------------------------------------------------
 
