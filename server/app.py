@@ -195,7 +195,8 @@ class Console:
     ~/.local/share/rcm-console/sessions); created at the first recording.
     robot_url: drive the robot at this udp:// or tcp:// address (server/network_plant.py)
     instead of the twin; the scenario then gives the robot model, the parameters and the
-    safety limits.
+    safety limits. robot_key: the link's pre-shared key (server/robot_key.py); without
+    one, insecure_robot_link must say that the unauthenticated version 1 is wanted.
     spin_s: the loop waits actively for the last spin_s of each period (`ControlLoop`);
     the default, DEFAULT_SPIN_S, is all of a 1 kHz period and a tenth of the 10 ms one.
     loop_cpu: give the loop's process this CPU alone: it runs there only and this
@@ -208,14 +209,15 @@ class Console:
                  stream_rate_hz: float = 50.0,
                  sessions_dir: str | Path | None = None,
                  access: OperatorAccess = OPEN_ACCESS, robot_url: str | None = None,
-                 spin_s: float = DEFAULT_SPIN_S, loop_cpu: int | None = None) -> None:
+                 spin_s: float = DEFAULT_SPIN_S, loop_cpu: int | None = None,
+                 robot_key: bytes | None = None, insecure_robot_link: bool = False) -> None:
         if not 0.001 <= period_s <= 1.0:
             raise ValueError(f"loop period must be in [0.001, 1] s, got {period_s}")
         self.scenario = scenario
         self.access = access
         spec = LoopSpec(live_scenario(scenario, period_s),
                         paper_presets(scenario) if presets is None else presets, robot_url,
-                        spin_s)
+                        spin_s, robot_key, insecure_robot_link)
         self.live_scenario = spec.scenario
         self.robot = HpsmKinematics(Path(scenario.urdf) if scenario.urdf else None)
         # The loop runs in a child process of its own (server/loop_process.py), so that

@@ -1,9 +1,11 @@
 """`rcm-console fake-robot`: the digital twin served behind the robot protocol.
 
-    rcm-console fake-robot --port 9000 [--transport udp|tcp] [--scenario NAME]
-                           [--set KEY=VALUE ...] [--period S] [--fault SPEC ...]
+    rcm-console fake-robot --port 9000 --robot-key-file KEY [--transport udp|tcp]
+                           [--scenario NAME] [--set KEY=VALUE ...] [--period S]
+                           [--max-joint-speed MM_S] [--fault SPEC ...]
 
-Then `rcm-console serve --robot udp://127.0.0.1:9000` drives it over real sockets.
+Then `rcm-console serve --robot udp://127.0.0.1:9000 --robot-key-file KEY` drives it
+over real sockets (the key: server/robot_key.py; or RCM_ROBOT_KEY on both sides).
 Faults (server/fake_robot.py) are scheduled relative to motion start, the first
 enabled command: `--fault spike=2000@1+0.2` adds 2000 mN for 0.2 s one second in.
 """
@@ -12,11 +14,13 @@ from __future__ import annotations
 
 import argparse
 import errno
+import os
 import signal
 import threading
 
 from controller.scenario import ScenarioError, load_scenario
 from server.cli_common import fail
+from server.robot_key import RobotKeyError, add_link_arguments, link_key_from_args
 
 DEFAULT_PERIOD_S = 0.01
 
@@ -45,11 +49,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             "robot-fault, eye-rotation=RAD (repeatable)")
     robot.add_argument("--seed", type=int, default=0,
                        help="seed of the fault injection's randomness (loss, garbage)")
+    robot.add_argument("--max-joint-speed", type=float, default=None, metavar="MM_S",
+                       help="refuse (hold for) any command with a joint faster than this "
+                            "(default 25 mm/s, above the console's own clamp)")
+    add_link_arguments(robot)
     robot.set_defaults(handler=_fake_robot)
 
 
 def _fake_robot(args: argparse.Namespace) -> int:
-    from server.fake_robot import FakeRobot, parse_fault
+    from server.fake_robot import DEFAULT_MAX_JOINT_SPEED_MM_S, FakeRobot, parse_fault
 
     if not 1 <= args.port <= 65535:
         return fail(f"--port must be in 1..65535, got {args.port}")
@@ -63,9 +71,18 @@ def _fake_robot(args: argparse.Namespace) -> int:
         schedule = tuple(parse_fault(text) for text in args.faults)
     except ValueError as exc:
         return fail(str(exc))
+    speed = DEFAULT_MAX_JOINT_SPEED_MM_S if args.max_joint_speed is None \
+        else args.max_joint_speed
+    if not 0 < speed < float("inf"):
+        return fail(f"--max-joint-speed must be a positive number of mm/s, got {speed}")
+    try:
+        key = link_key_from_args(args, os.environ)
+    except RobotKeyError as exc:
+        return fail(str(exc))
     try:
         robot = FakeRobot(scenario, args.port, host=args.host, transport=args.transport,
-                          period_s=args.period, schedule=schedule, seed=args.seed)
+                          period_s=args.period, schedule=schedule, seed=args.seed,
+                          key=key, max_joint_speed_mm_s=speed)
     except OSError as exc:
         if exc.errno == errno.EADDRINUSE:
             return fail(f"{args.transport} port {args.port} on {args.host} is already in "
@@ -80,7 +97,8 @@ def _fake_robot(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
     faults = f", faults: {', '.join(args.faults)}" if args.faults else ""
-    print(f"fake-robot: {scenario.name} twin on {robot.url}, period "
+    link = "authenticated link" if key is not None else "INSECURE link (version 1)"
+    print(f"fake-robot: {scenario.name} twin on {robot.url}, {link}, period "
           f"{args.period * 1000:g} ms{faults}  (Ctrl-C stops)", flush=True)
     try:
         robot.run(stop)

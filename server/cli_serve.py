@@ -25,6 +25,7 @@ from typing import Any
 from controller.params import STRATEGIES
 from controller.scenario import ScenarioError, load_scenario
 from server.cli_common import fail
+from server.robot_key import RobotKeyError, add_link_arguments, link_key_from_args
 
 DEFAULT_PERIOD_S = 0.01
 # Python hands the GIL between threads every 5 ms by default: too coarse for a 10 ms
@@ -70,7 +71,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     serve.add_argument("--robot", default=None, metavar="udp://HOST:P|tcp://HOST:P",
                        help="drive a robot over the network (docs/robot-protocol.md, e.g. "
                             "rcm-console fake-robot) instead of the twin; motion waits for "
-                            "the robot and an operator reset")
+                            "the robot and an operator reset; needs --robot-key-file "
+                            "or RCM_ROBOT_KEY (or --insecure-robot-link)")
     serve.add_argument("--force-limit", type=float, default=None, metavar="MN",
                        help="the safety supervisor's hard limit on |tau| in mN (default: "
                             "the scenario's safety.force_limit_mN, else 1500); other "
@@ -78,6 +80,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     serve.add_argument("--sessions-dir", type=Path, default=None, metavar="DIR",
                        help="where recordings go and replays come from (default: "
                             "$RCM_SESSIONS_DIR, else ~/.local/share/rcm-console/sessions)")
+    add_link_arguments(serve)
     serve.set_defaults(handler=_serve)
 
 
@@ -158,13 +161,17 @@ def _serve(args: argparse.Namespace) -> int:
         scenario = replace(scenario, raw=with_safety_overrides(scenario.raw, safety))
     except (ScenarioError, SafetyConfigError) as exc:
         return fail(str(exc))
-    robot_address = None
+    robot_address, robot_key = None, None
     if args.robot is not None:
         from server.network_plant import parse_robot_url, resolve
         try:
             robot_address = parse_robot_url(args.robot)
             resolve(robot_address)
         except ValueError as exc:
+            return fail(str(exc))
+        try:
+            robot_key = link_key_from_args(args, os.environ)
+        except RobotKeyError as exc:
             return fail(str(exc))
     from server.auth import TOKEN_ENV, TokenError, is_loopback_host, token_from_options
     try:
@@ -195,7 +202,8 @@ def _serve(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _raise_stop)
     console = Console(scenario, period_s=args.period, scene_rate_hz=args.scene_rate,
                       sessions_dir=args.sessions_dir, access=OperatorAccess(token),
-                      robot_url=args.robot,
+                      robot_url=args.robot, robot_key=robot_key,
+                      insecure_robot_link=args.insecure_robot_link,
                       spin_s=DEFAULT_SPIN_S if args.spin is None else args.spin,
                       loop_cpu=loop_cpu)
     try:
@@ -212,8 +220,10 @@ def _serve(args: argparse.Namespace) -> int:
             print("rcm-console: changes need the operator token; viewing and the "
                   "emergency stop are open to everyone", flush=True)
         if robot_address is not None:
-            print(f"rcm-console: driving the robot at {robot_address}; motion stays held "
-                  f"until it answers and an operator resets", flush=True)
+            link = "authenticated link" if robot_key is not None else \
+                "INSECURE link (version 1)"
+            print(f"rcm-console: driving the robot at {robot_address} ({link}); motion "
+                  f"stays held until it answers and an operator resets", flush=True)
         # Browsers send small messages only (server/auth.py): a larger one is refused by
         # the protocol layer before it is buffered.
         config = uvicorn.Config(create_app(console), log_level="warning",

@@ -56,6 +56,7 @@ class ControlCycle:
         step, t_s = plant.step_index, plant.t_s
         reading = plant.read()
         trips = supervisor.check(reading, plant.health(), step, t_s)
+        plant.set_stop(supervisor.estop)
         if reading is None:  # nothing to control from: hold, and say so
             supervisor.no_clamp()
             plant.set_enabled(False)

@@ -5,7 +5,12 @@ accepts one TCP client), steps the twin every period with the newest valid comma
 and streams STATE packets and heartbeats to the console (docs/robot-protocol.md).
 Like a driver it keeps a watchdog: without a fresh enabled command (one received within
 `command_timeout_periods`) it holds the joints still and says so in its flags, and it
-stops streaming to a console it has not heard from for `peer_timeout_s`.
+stops streaming to a console it has not heard from for `peer_timeout_s`. With a key
+(protocol version 2) it pairs with one console (HELLO, WELCOME) and refuses every other
+peer while that console is alive; a new pairing only once its watchdog holds the
+robot. It keeps a stop latch of its own, set by the console's e-stop (COMMAND_STOP) and
+cleared only by an explicit COMMAND_RELEASE, and refuses (holds for) any command above
+its own joint-speed limit.
 
 Faults (`Faults`, set any time from any thread, or scheduled with `FaultEvent`s relative
 to the first enabled command, "motion start") act on what the robot sends:
@@ -22,6 +27,7 @@ from __future__ import annotations
 
 import contextlib
 import random
+import secrets
 import select
 import socket
 import threading
@@ -36,6 +42,11 @@ from controller.scenario import Scenario
 from controller.simulation import Simulation
 from server import robot_protocol as rp
 from server.plant import TwinPlant
+
+# The driver's own limit on any joint's commanded speed (mm/s): above the console's
+# default clamp (safety.max_joint_speed_mm_s, 20 mm/s), so that only a command the
+# console would never send reaches it.
+DEFAULT_MAX_JOINT_SPEED_MM_S = 25.0
 
 FAULT_KINDS = ("loss", "delay", "garbage", "nan-force", "spike", "silent", "robot-fault",
                "eye-rotation")
@@ -112,17 +123,23 @@ class FakeRobot:
     """The twin of `scenario` behind the protocol on HOST:PORT (port 0: a free one, see
     `port`). period_s: the robot's control period. Scripted eye rotations of the
     scenario are left out (inject them as faults); the sensor noise is the scenario's.
+    key: the pre-shared key (protocol version 2); None speaks the unauthenticated
+    version 1. max_joint_speed_mm_s: a command with any joint faster is refused.
     """
 
     def __init__(self, scenario: Scenario, port: int = 0, *, host: str = "127.0.0.1",
                  transport: str = "udp", period_s: float = 0.01,
                  schedule: tuple[FaultEvent, ...] = (), command_timeout_periods: int = 3,
-                 peer_timeout_s: float = 0.5, seed: int = 0,
+                 peer_timeout_s: float = 0.5, seed: int = 0, key: bytes | None = None,
+                 max_joint_speed_mm_s: float = DEFAULT_MAX_JOINT_SPEED_MM_S,
                  clock: Callable[[], float] = time.monotonic) -> None:
         if transport not in ("udp", "tcp"):
             raise ValueError(f"transport must be udp or tcp, got {transport!r}")
         if not 0.001 <= period_s <= 1.0:
             raise ValueError(f"period must be in [0.001, 1] s, got {period_s}")
+        if not max_joint_speed_mm_s > 0:
+            raise ValueError(f"the joint-speed limit must be > 0 mm/s, got "
+                             f"{max_joint_speed_mm_s}")
         self.transport = transport
         self.period_s = float(period_s)
         self.sim = Simulation.from_scenario(replace(scenario, step_s=self.period_s,
@@ -141,6 +158,14 @@ class FakeRobot:
         self._applied: set[int] = set()
         self._ended: set[int] = set()
         self._console = rp.SequenceTracker()
+        self._keys = None if key is None else rp.LinkKeys(bytes(key))
+        self._hello_nonce: bytes | None = None  # the console nonce of the pairing
+        self._welcome: bytes = b""  # its WELCOME, sent again to a repeated HELLO
+        self._confirmed = False  # the console of the pairing has used its link key
+        self.pairings = 0
+        self.max_joint_speed_mm_s = float(max_joint_speed_mm_s)
+        self.stop_latched = False
+        self._refused = False
         self._command: rp.Command | None = None
         self._command_age_ticks = 0
         self._peer: tuple | None = None
@@ -182,8 +207,10 @@ class FakeRobot:
 
     @property
     def moving(self) -> bool:
-        """The newest command is fresh and enabled (the joints follow it)."""
+        """The newest command is fresh and enabled, and the stop latch is clear (the
+        joints follow it)."""
         return self._command is not None and self._command.enabled and \
+            not self.stop_latched and \
             self._command_age_ticks <= self.command_timeout_periods
 
     # ---- one robot period --------------------------------------------------------------
@@ -208,16 +235,20 @@ class FakeRobot:
         flags |= rp.STATE_ENABLED if moving else rp.STATE_WATCHDOG
         if self.faults.robot_fault:
             flags |= rp.STATE_FAULT
+        if self.stop_latched:
+            flags |= rp.STATE_STOP_LATCHED
+        if self._refused:
+            flags |= rp.STATE_REFUSED
         state = rp.State(self.session, self._next_sequence(), self._time_us(now),
                          0 if self._command is None else self._command.sequence, flags,
                          tuple(float(v) for v in reading.q_mm),
                          tuple(float(v) for v in force))
-        self._send_state(rp.encode(state), now, clean=not self.faults.nan_force,
+        self._send_state(self._encode(state), now, clean=not self.faults.nan_force,
                          sequence=state.sequence)
         if now - self._last_heartbeat_s >= 0.1:
-            heartbeat = rp.encode(rp.Heartbeat(self.session, self._next_sequence(),
-                                               self._time_us(now),
-                                               round(self.period_s * 1e6)))
+            heartbeat = self._encode(rp.Heartbeat(self.session, self._next_sequence(),
+                                                  self._time_us(now),
+                                                  round(self.period_s * 1e6)))
             if self.faults.delay_s > 0:  # a slow link delays everything
                 self._delayed.append((now + self.faults.delay_s, heartbeat, None, 0))
             else:
@@ -277,24 +308,88 @@ class FakeRobot:
 
     def _receive(self, now: float) -> None:
         if self.transport == "tcp":
-            self._accept()
+            self._accept(now)
         for data, peer in self._incoming():
             if self.faults.silent:
                 continue
             try:
-                packet = rp.decode(data)
-                if isinstance(packet, rp.State):
-                    raise rp.PacketError("malformed", "a console does not send states")
+                packet = rp.decode(data, self._keys)
+                if isinstance(packet, rp.State | rp.Welcome):
+                    raise rp.PacketError("malformed", "a console does not send states "
+                                                      "or welcomes")
             except rp.PacketError as exc:
                 self.rejected[exc.reason] += 1
                 continue
-            if not self._console.accept(packet.session, packet.sequence, type(packet)):
-                self.rejected["out-of-order"] += 1
+            if isinstance(packet, rp.Hello):
+                self._hello(packet, peer, now)
                 continue
+            alive = self.console_alive(now)
+            if alive and self.transport == "udp" and peer != self._peer:
+                self.rejected["busy"] += 1  # not the console this robot serves
+                continue
+            if self._keys is None and not alive and self._console.session is not None:
+                # Version 1 has no handshake: after a silence, the next valid packet
+                # starts the count over.
+                self._console.resync(packet.session, packet.sequence, type(packet))
+                refused = None
+            else:
+                refused = self._console.check(packet.session, packet.sequence,
+                                              type(packet))
+            if refused is not None:
+                self.rejected[refused] += 1
+                continue
+            if self._keys is not None and not self._confirmed:
+                self._confirmed = True  # the console has the pairing's link key
+                self.pairings += 1
             self._peer, self._peer_heard_s = peer, now
             if isinstance(packet, rp.Command):
-                self._command = packet
-                self._command_age_ticks = 0
+                self._take_command(packet)
+
+    def console_alive(self, now: float) -> bool:
+        """A console to serve: paired (version 2) and heard from within peer_timeout_s."""
+        peer = self._peer if self.transport == "udp" else self._client
+        paired = self._keys is None or self._confirmed
+        return peer is not None and paired and now - self._peer_heard_s <= self.peer_timeout_s
+
+    def _hello(self, hello: rp.Hello, peer: tuple | None, now: float) -> None:
+        """A console asks to pair. The same HELLO again gets the same WELCOME; a new one
+        is refused while the paired console is alive or the robot still moves."""
+        assert self._keys is not None
+        if self._hello_nonce is not None and hello.console_nonce == self._hello_nonce:
+            self._send_to(self._welcome, peer)
+            return
+        if self.console_alive(now) or self.moving:
+            self.rejected["busy"] += 1
+            return
+        robot_nonce = secrets.token_bytes(rp.NONCE_BYTES)
+        self._keys = rp.LinkKeys(self._keys.pairing,
+                                 rp.link_key(self._keys.pairing, hello.console_nonce,
+                                             robot_nonce))
+        self._hello_nonce, self._confirmed = hello.console_nonce, False
+        self._console = rp.SequenceTracker()
+        self._command = None
+        self._peer = peer
+        self._welcome = rp.encode(rp.Welcome(self.session, self._next_sequence(),
+                                             hello.console_nonce, robot_nonce),
+                                  self._keys.pairing)
+        self._send_to(self._welcome, peer)
+
+    def _take_command(self, command: rp.Command) -> None:
+        """Apply the stop latch's bits; refuse (hold for) a command above the speed
+        limit: it can only come from a faulty console, and moving slower in its
+        direction would still be its motion."""
+        if command.flags & rp.COMMAND_STOP:
+            self.stop_latched = True
+        elif command.flags & rp.COMMAND_RELEASE:
+            self.stop_latched = False
+        self._refused = command.enabled and \
+            max(abs(v) for v in command.qdot_mm_s) > self.max_joint_speed_mm_s
+        if self._refused:
+            self.rejected["over-speed"] += 1
+            command = replace(command, flags=command.flags & ~rp.COMMAND_ENABLE,
+                              qdot_mm_s=(0.0,) * 5)
+        self._command = command
+        self._command_age_ticks = 0
 
     def _incoming(self) -> list[tuple[bytes, tuple | None]]:
         packets: list[tuple[bytes, tuple | None]] = []
@@ -325,7 +420,7 @@ class FakeRobot:
                 self._drop_client()
                 return packets
 
-    def _accept(self) -> None:
+    def _accept(self, now: float) -> None:
         try:
             client, _ = self.sock.accept()
         except (BlockingIOError, OSError):
@@ -333,11 +428,16 @@ class FakeRobot:
         if self.faults.silent:
             client.close()
             return
-        self._drop_client()  # a new console replaces the old one
+        if self.console_alive(now):  # the paired console stays; this one goes
+            client.close()
+            self.rejected["busy"] += 1
+            return
+        self._drop_client()  # a new console replaces one that has gone quiet
         client.setblocking(False)
         client.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._client, self._frames = client, rp.FrameReader()
         self._console = rp.SequenceTracker()
+        self._hello_nonce, self._confirmed = None, False
 
     def _drop_client(self) -> None:
         if self._client is not None:
@@ -372,16 +472,26 @@ class FakeRobot:
         if clean:
             self.last_clean_state = sequence
 
+    def _encode(self, packet: rp.Packet) -> bytes:
+        """Version 2 under the link key (empty before a pairing), or version 1."""
+        if self._keys is None:
+            return rp.encode(packet)
+        return b"" if self._keys.link is None else rp.encode(packet, self._keys.link)
+
     def _send(self, data: bytes) -> bool:
         """Send to the console, if there is one to send to; True if handed over."""
+        if not data or not self.console_alive(self.clock()):
+            return False
+        return self._send_to(data, self._peer)
+
+    def _send_to(self, data: bytes, peer: tuple | None) -> bool:
+        """Send to this UDP peer (over TCP, to the client); True if handed over."""
         if self.faults.silent:
             return False
         if self.transport == "udp":
-            if self._peer is None or self.clock() - self._peer_heard_s > self.peer_timeout_s:
-                return False
             try:
-                self.sock.sendto(data, self._peer)
-            except OSError:
+                self.sock.sendto(data, peer)  # type: ignore[arg-type]
+            except (OSError, TypeError):
                 return False
             return True
         if self._client is None:
@@ -406,9 +516,11 @@ class FakeRobot:
 
     @property
     def has_console(self) -> bool:
-        """A console to hear from: a UDP peer or a TCP client (and not silent)."""
+        """A console to hear from: a UDP peer or a TCP client, paired (version 2), and
+        not silent."""
         peer = self._peer if self.transport == "udp" else self._client
-        return peer is not None and not self.faults.silent
+        paired = self._keys is None or self._confirmed
+        return peer is not None and paired and not self.faults.silent
 
     @property
     def newest_command_sequence(self) -> int | None:

@@ -25,7 +25,8 @@ server/loop_process.py, which carries both across):
   `loop.add_event_listener(recorder.event)`, and out again with the matching `remove_*`.
   The supervisor's events are "safety-trip" {reason, detail, what} (its step: the first
   step held), "safety-clamp" {reasons, detail} (a clamp starts acting), "safety-reset"
-  {cleared} and "plant-link" {connected, robot_session, detail}.
+  {cleared} and "plant-link" {connected, detail} (no session id: recordings are
+  open to every viewer).
 
 Timing: absolute deadlines on the monotonic clock (deadline k = start + k * period), so
 jitter does not accumulate; a tick that finishes after the next deadline counts as an
@@ -50,7 +51,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import numpy as np
@@ -454,7 +455,6 @@ class ControlLoop:
         if link != self._link:
             self._link = link
             self._emit("plant-link", {"connected": health.connected,
-                                      "robot_session": health.robot_session,
                                       "detail": health.detail, "source": "plant"})
         if trips:
             self.status = self._make_status()
@@ -836,12 +836,16 @@ class LoopSpec:
     """What a console's loop is built from, in this process or in another one (it is
     picklable). scenario: the live scenario, whose step is the loop's period.
     presets: the master presets. robot_url: drive the robot there
-    (server/network_plant.py) instead of the twin. spin_s: see `ControlLoop`."""
+    (server/network_plant.py) instead of the twin. spin_s: see `ControlLoop`.
+    robot_key: the robot link's pre-shared key (kept out of repr); without one the
+    link is the unauthenticated version 1, which insecure_robot_link must ask for."""
 
     scenario: Scenario
     presets: dict[str, Preset]
     robot_url: str | None = None
     spin_s: float = 0.0
+    robot_key: bytes | None = field(default=None, repr=False)
+    insecure_robot_link: bool = False
 
     def build(self) -> ControlLoop:
         simulation = Simulation.from_scenario(self.scenario)
@@ -849,6 +853,8 @@ class LoopSpec:
         if self.robot_url is not None:
             from server.network_plant import NetworkPlant
 
+            if self.robot_key is None and not self.insecure_robot_link:
+                raise ValueError("a robot link needs a key (or insecure_robot_link)")
             plant = NetworkPlant.for_scenario(self.robot_url, self.scenario.step_s,
-                                              self.scenario)
+                                              self.scenario, key=self.robot_key)
         return ControlLoop(simulation, self.presets, plant=plant, spin_s=self.spin_s)

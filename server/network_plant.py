@@ -4,20 +4,28 @@
 robot driver (or `rcm-console fake-robot`). It never blocks the control loop: the socket
 is non-blocking and polled once per period, in `read()`:
 
-- everything that arrived is decoded and checked; malformed, non-finite, out-of-range
-  and out-of-order packets are rejected and counted by reason, never used;
+- version 2 (with a key): the plant pairs with the driver first (HELLO with a fresh
+  nonce, WELCOME with the driver's; both derive the link key, robot_protocol.link_key)
+  and pairs again when no valid STATE came for `REPAIR_AFTER_S` (keeping the old key
+  until the new pairing stands); version 1 (no key) is --insecure-robot-link;
+- everything that arrived is decoded and checked; malformed, unauthenticated,
+  non-finite, out-of-range, out-of-order and out-of-window packets are rejected and
+  counted by reason, never used;
 - the newest valid STATE is the reading; its age in periods comes from the command
   round trip (the STATE's `ack` names the newest COMMAND the robot had received, and
   the plant remembers in which period it sent each one), so data that is late, lost
   or rejected all shows as an old reading, whatever the two clocks say;
-- a HEARTBEAT goes out every `heartbeat_period_s`; the robot's own heartbeats and
-  states keep the link up; nothing valid for `disconnect_timeout_s` means
-  disconnected (over TCP a closed connection too), and the plant reconnects by itself
-  (TCP: with a growing back-off; UDP: as soon as the robot answers again);
+- a HEARTBEAT goes out every `heartbeat_period_s`; only valid STATEs keep the link
+  up (heartbeats tell the robot's period, nothing more); no valid STATE for
+  `disconnect_timeout_s` means disconnected (over TCP a closed connection too), and
+  the plant reconnects by itself (TCP: with a growing back-off; UDP: as soon as the
+  robot answers again);
 - a new robot session (the robot restarted) is counted in `health().restarts`.
 
 `command(qdot)` sends one COMMAND per period, with the enable flag the loop set
-(`set_enabled`), also while motion is held, so the round trip stays measured.
+(`set_enabled`), also while motion is held, so the round trip stays measured; while
+the console's e-stop is latched (`set_stop`) every command sets the robot's own stop
+latch, and `health()` says whether the robot reports it set.
 
 Units: mm, mm/s, mN, s; the time base of `t_s` is the loop's (step * period).
 """
@@ -25,7 +33,9 @@ Units: mm, mm/s, mN, s; the time base of `t_s` is the loop's (step * period).
 from __future__ import annotations
 
 import errno
+import hmac
 import random
+import secrets
 import select
 import socket
 import time
@@ -44,6 +54,9 @@ from server.safety import SafetyLimits
 
 TRANSPORTS = ("udp", "tcp")
 HEARTBEAT_PERIOD_S = 0.1
+# Pair again (a new HELLO) after this long without a valid STATE (s); the old pairing
+# stays in use until the robot welcomes the new one.
+REPAIR_AFTER_S = 0.1
 # How many sent commands the plant remembers to turn an ack into an age.
 _COMMAND_MEMORY = 256
 
@@ -249,11 +262,13 @@ class NetworkPlant:
     """A robot at `url` ('udp://HOST:PORT' or 'tcp://HOST:PORT') stepped every
     period_s seconds. joint_lower_mm, joint_upper_mm: the robot model's range; limits:
     the supervisor's (bounds of a valid reading, the disconnect timeout).
-    clock: a monotonic clock in s (tests may pass their own).
-    Raises ValueError for an address that does not parse or resolve."""
+    key: the pre-shared key (protocol version 2); None speaks the unauthenticated
+    version 1 (--insecure-robot-link). clock: a monotonic clock in s (tests may pass
+    their own). Raises ValueError for an address that does not parse or resolve."""
 
     def __init__(self, url: str, period_s: float, joint_lower_mm: np.ndarray,
                  joint_upper_mm: np.ndarray, limits: SafetyLimits | None = None, *,
+                 key: bytes | None = None,
                  heartbeat_period_s: float = HEARTBEAT_PERIOD_S,
                  clock: Callable[[], float] = time.monotonic) -> None:
         if not period_s > 0:
@@ -277,8 +292,15 @@ class NetworkPlant:
         self._sent_at_tick: OrderedDict[int, int] = OrderedDict()
         self._robot = rp.SequenceTracker()
         self._newest: rp.State | None = None
-        self._last_valid_s: float | None = None
+        self._last_valid_s: float | None = None  # of a valid STATE
         self._last_heartbeat_s = -float("inf")
+        self._keys = None if key is None else rp.LinkKeys(bytes(key))
+        self._hello_nonce: bytes | None = None  # while pairing
+        self._last_hello_s = -float("inf")
+        self._paired_s = -float("inf")
+        self._link_was_up = False
+        self.pairings = 0
+        self.stop_requested = False
         self.robot_period_s: float | None = None
         # Sequence of the last COMMAND handed to the socket (for tests and tools).
         self.last_command_sent: int | None = None
@@ -288,15 +310,17 @@ class NetworkPlant:
 
     @classmethod
     def for_scenario(cls, url: str, period_s: float, scenario: Scenario,
-                     limits: SafetyLimits | None = None) -> NetworkPlant:
+                     limits: SafetyLimits | None = None, *,
+                     key: bytes | None = None) -> NetworkPlant:
         """A plant for the robot of `scenario` (its URDF's joint range and, unless
-        given, its [safety] limits)."""
+        given, its [safety] limits); key as for the constructor."""
         from controller.kinematics import HpsmKinematics
 
         robot = HpsmKinematics(Path(scenario.urdf) if scenario.urdf else None)
         if limits is None:
             limits = SafetyLimits.from_scenario_raw(scenario.raw)
-        return cls(url, period_s, robot.joint_lower_mm, robot.joint_upper_mm, limits)
+        return cls(url, period_s, robot.joint_lower_mm, robot.joint_upper_mm, limits,
+                   key=key)
 
     # ---- the Plant interface ----------------------------------------------------------
 
@@ -308,9 +332,16 @@ class NetworkPlant:
     def t_s(self) -> float:
         return self._tick * self.period_s
 
+    @property
+    def authenticated(self) -> bool:
+        """Speaks version 2 (a key), not the insecure version 1."""
+        return self._keys is not None
+
     def read(self) -> PlantReading | None:
         now = self.poll()
-        if now - self._last_heartbeat_s >= self.heartbeat_period_s:
+        self._pair_if_needed(now)
+        if (self._keys is None or self._keys.link is not None) and \
+                now - self._last_heartbeat_s >= self.heartbeat_period_s:
             self._send(rp.Heartbeat(self.session, self._next_sequence(), self._time_us(now),
                                     round(self.period_s * 1e6)))
             self._last_heartbeat_s = now
@@ -325,12 +356,23 @@ class NetworkPlant:
     def set_enabled(self, enabled: bool) -> None:
         self.enabled = bool(enabled)
 
+    def set_stop(self, latched: bool) -> None:
+        """The console's e-stop: while latched, every command sets the robot's stop
+        latch; once released, the next enabled commands clear it."""
+        self.stop_requested = bool(latched)
+
     def command(self, qdot_mm_s: np.ndarray) -> np.ndarray:
-        qdot = np.asarray(qdot_mm_s, dtype=float) if self.enabled else np.zeros(5)
+        enabled = self.enabled and not self.stop_requested
+        qdot = np.asarray(qdot_mm_s, dtype=float) if enabled else np.zeros(5)
+        flags = rp.COMMAND_ENABLE if enabled else 0
+        if self.stop_requested:
+            flags |= rp.COMMAND_STOP
+        elif enabled and self.robot_stop_latched:
+            flags |= rp.COMMAND_RELEASE
         sequence = self._next_sequence()
-        if self._send(rp.Command(self.session, sequence, self._time_us(self.clock()),
-                                 rp.COMMAND_ENABLE if self.enabled else 0,
-                                 tuple(float(v) for v in qdot))):
+        if (self._keys is None or self._keys.link is not None) and \
+                self._send(rp.Command(self.session, sequence, self._time_us(self.clock()),
+                                      flags, tuple(float(v) for v in qdot))):
             self.last_command_sent = sequence
         self._sent_at_tick[sequence] = self._tick
         if len(self._sent_at_tick) > _COMMAND_MEMORY:
@@ -346,12 +388,20 @@ class NetworkPlant:
             if state is not None and not state.flags & rp.STATE_ENABLED:
                 detail += " (the robot holds"
                 detail += ": watchdog)" if state.flags & rp.STATE_WATCHDOG else ")"
+            if state is not None and state.flags & rp.STATE_REFUSED:
+                detail += "; the robot refused a command above its joint-speed limit"
+            if self.stop_requested:
+                detail += "; e-stop acknowledged by the robot's stop latch" \
+                    if self.robot_stop_latched else \
+                    "; e-stop sent, not yet acknowledged by the robot"
             if self.robot_period_s is not None and \
                     abs(self.robot_period_s - self.period_s) > 1e-6:
                 detail += (f"; the robot steps every {self.robot_period_s * 1000:g} ms, "
                            f"the loop every {self.period_s * 1000:g} ms")
         elif self._last_valid_s is None:
             detail = f"waiting for the robot at {self.address}"
+            if self._keys is not None and self._keys.link is None:
+                detail += " (pairing)"
             if self.link.detail:
                 detail += f" ({self.link.detail})"
         else:
@@ -361,13 +411,16 @@ class NetworkPlant:
                 detail += f"; {self.link.detail}"
         counters = {"received": self.received, "sent": self.sent,
                     "rejected": dict(self.rejected), "missed": self._robot.missed,
-                    "send_errors": self.link.send_errors}
+                    "send_errors": self.link.send_errors, "pairings": self.pairings}
         if isinstance(self.link, _TcpLink):
             counters["connects"] = self.link.connects
         return PlantHealth(kind=self.kind, address=str(self.address), connected=connected,
                            robot_session=self._robot.session,
                            restarts=max(0, self._robot.sessions_seen - 1),
-                           counters=counters, detail=detail)
+                           counters=counters, detail=detail,
+                           authenticated=self.authenticated,
+                           robot_stop_latched=None if state is None
+                           else self.robot_stop_latched)
 
     def close(self) -> None:
         self.link.close()
@@ -378,9 +431,50 @@ class NetworkPlant:
         """Take in whatever has arrived (read() starts with this); returns the time."""
         now = self.clock()
         self.link.poll(now)
+        if self._keys is not None and self._link_was_up and not self.link.up:
+            self._keys = rp.LinkKeys(self._keys.pairing)  # a new connection pairs anew
+            self._hello_nonce = None
+        self._link_was_up = self.link.up
         for data in self.link.receive():
             self._take(data, now)
         return now
+
+    @property
+    def robot_stop_latched(self) -> bool:
+        """The newest valid STATE reports the robot's stop latch set."""
+        return self._newest is not None and bool(self._newest.flags & rp.STATE_STOP_LATCHED)
+
+    def _pair_if_needed(self, now_s: float) -> None:
+        """Version 2: send a HELLO (every heartbeat period, one nonce per attempt) while
+        unpaired, or when no valid STATE came for REPAIR_AFTER_S since the pairing."""
+        keys = self._keys
+        if keys is None or not self.link.up:
+            return
+        heard_s = max(self._paired_s, self._last_valid_s or -float("inf"))
+        if keys.link is not None and now_s - heard_s <= REPAIR_AFTER_S:
+            return
+        if self._hello_nonce is None:
+            self._hello_nonce = secrets.token_bytes(rp.NONCE_BYTES)
+        if now_s - self._last_hello_s >= self.heartbeat_period_s:
+            self._send(rp.Hello(self.session, self._next_sequence(), self._hello_nonce),
+                       keys.pairing)
+            self._last_hello_s = now_s
+
+    def _welcome(self, welcome: rp.Welcome, now_s: float) -> None:
+        """The robot's answer to our HELLO: the pairing's link key from now on."""
+        assert self._keys is not None
+        if self._hello_nonce is None or \
+                not hmac.compare_digest(welcome.console_nonce, self._hello_nonce):
+            self._reject("out-of-order")  # a WELCOME to an earlier HELLO (or replayed)
+            return
+        self._keys = rp.LinkKeys(self._keys.pairing,
+                                 rp.link_key(self._keys.pairing, self._hello_nonce,
+                                             welcome.robot_nonce))
+        self._hello_nonce = None
+        self._robot.resync(welcome.session, welcome.sequence, rp.Welcome)
+        self._paired_s = now_s
+        self._last_heartbeat_s = -float("inf")
+        self.pairings += 1
 
     @property
     def newest_state_sequence(self) -> int | None:
@@ -410,8 +504,12 @@ class NetworkPlant:
     def _time_us(self, now_s: float) -> int:
         return max(0, round((now_s - self._start_s) * 1e6))
 
-    def _send(self, packet: rp.Packet) -> bool:
-        if not self.link.send(rp.encode(packet)):
+    def _send(self, packet: rp.Packet, key: bytes | None = None) -> bool:
+        """Send one packet: under `key`, else the link key (version 2), else version 1."""
+        if key is None and self._keys is not None:
+            key = self._keys.link
+            assert key is not None, "no version 2 packet but HELLO before pairing"
+        if not self.link.send(rp.encode(packet, key)):
             return False
         self.sent += 1
         return True
@@ -422,24 +520,35 @@ class NetworkPlant:
     def _take(self, data: bytes, now_s: float) -> None:
         """Decode and check one packet; keep it if it is valid and the newest."""
         try:
-            packet = rp.decode(data)
-            if isinstance(packet, rp.Command):
-                raise rp.PacketError("malformed", "a robot does not send commands")
+            packet = rp.decode(data, self._keys)
+            if isinstance(packet, rp.Command | rp.Hello):
+                raise rp.PacketError("malformed", "a robot does not send commands or "
+                                                  "hellos")
             if isinstance(packet, rp.State):
                 rp.check_state_ranges(packet, self.q_lower_mm, self.q_upper_mm,
                                       self.force_range_mN)
         except rp.PacketError as exc:
             self._reject(exc.reason)
             return
-        if not self._robot.accept(packet.session, packet.sequence, type(packet)):
-            self._reject("out-of-order")
+        if isinstance(packet, rp.Welcome):
+            self._welcome(packet, now_s)
+            return
+        if self._keys is None and not self.connected and self._robot.session is not None:
+            # Version 1 has no handshake: after a silence, the robot's next valid
+            # packet starts the count over (its sequence moved on meanwhile).
+            self._robot.resync(packet.session, packet.sequence, type(packet))
+            refused = None
+        else:
+            refused = self._robot.check(packet.session, packet.sequence, type(packet))
+        if refused is not None:
+            self._reject(refused)
             return
         self.received += 1
-        self._last_valid_s = now_s
         if isinstance(packet, rp.Heartbeat):
             self.robot_period_s = packet.period_us / 1e6
-        else:
+        else:  # only a valid STATE keeps the link up
             self._newest = packet
+            self._last_valid_s = now_s
 
     def _age_periods(self, state: rp.State) -> int:
         """Periods between the newest command the robot had seen and the one about to

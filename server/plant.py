@@ -6,6 +6,7 @@ period the loop calls, in this order:
 
     reading = plant.read()        # newest joints and force (None: none yet)
     ... controller and safety supervisor ...
+    plant.set_stop(estop_latched)
     plant.set_enabled(motion_allowed)
     at_limit = plant.command(qdot_mm_s)
 
@@ -55,10 +56,13 @@ class PlantReading:
 class PlantHealth:
     """How the plant's link is doing.
 
-    connected: data can flow (the twin always; a network plant while it hears from the
-    robot). robot_session: the robot's session id (changes when the robot restarts);
+    connected: data can flow (the twin always; a network plant while valid states
+    arrive). robot_session: the robot's session id (changes when the robot restarts;
+    kept out of `to_dict`, which every viewer sees, since it helps forge packets);
     restarts: how many times it changed. counters: packets received, sent, rejected
     (by reason), missed (sequence gaps). detail: a line for the operator.
+    authenticated: the link authenticates its packets (robot protocol version 2).
+    robot_stop_latched: the robot reports its own stop latch set (None: no report).
     """
 
     kind: str
@@ -68,11 +72,14 @@ class PlantHealth:
     restarts: int = 0
     counters: dict[str, Any] = field(default_factory=dict)
     detail: str = ""
+    authenticated: bool | None = None
+    robot_stop_latched: bool | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "address": self.address, "connected": self.connected,
-                "robot_session": self.robot_session, "restarts": self.restarts,
-                "counters": self.counters, "detail": self.detail}
+                "restarts": self.restarts, "counters": self.counters,
+                "detail": self.detail, "authenticated": self.authenticated,
+                "robot_stop_latched": self.robot_stop_latched}
 
 
 class Plant(Protocol):
@@ -97,6 +104,10 @@ class Plant(Protocol):
 
     def set_enabled(self, enabled: bool) -> None:
         """Allow motion, or hold the joints whatever `command` is given."""
+        ...
+
+    def set_stop(self, latched: bool) -> None:
+        """The operator's e-stop is latched (a robot sets its own stop latch)."""
         ...
 
     def command(self, qdot_mm_s: np.ndarray) -> np.ndarray:
@@ -148,6 +159,9 @@ class TwinPlant:
 
     def set_enabled(self, enabled: bool) -> None:
         self.enabled = bool(enabled)
+
+    def set_stop(self, latched: bool) -> None:
+        pass  # the twin has no latch of its own: the loop's hold is the stop
 
     def command(self, qdot_mm_s: np.ndarray) -> np.ndarray:
         if self._pending is None:

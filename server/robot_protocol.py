@@ -1,16 +1,26 @@
-"""The console-robot protocol, version 1: packet layout, encoding and decoding.
+"""The console-robot protocol, versions 1 and 2: packet layout, encoding and decoding.
 
 docs/robot-protocol.md is the description for driver authors; this module is the
 reference implementation. Every packet is little-endian:
 
     header   magic b"RM" | version u8 | type u8 | session u32 | sequence u32   12 bytes
     payload  by type (below)
-    trailer  CRC-32 (zlib.crc32) of header + payload, u32                     4 bytes
+    trailer  version 2: HMAC-SHA256 of header + payload, first 16 bytes
+             version 1: CRC-32 (zlib.crc32) of header + payload, u32
 
-    HEARTBEAT (1) both ways    time_us u64 | period_us u32                    28 bytes
+    type          direction    payload                                   v2 / v1 bytes
+    HEARTBEAT (1) both ways    time_us u64 | period_us u32                      40 / 28
     STATE     (2) robot->cons. time_us u64 | ack u32 | flags u32 |
-                               q_mm 5 x f64 | force_abc_mN 3 x f64            96 bytes
-    COMMAND   (3) cons.->robot time_us u64 | flags u32 | qdot_mm_s 5 x f64    68 bytes
+                               q_mm 5 x f64 | force_abc_mN 3 x f64             108 / 96
+    COMMAND   (3) cons.->robot time_us u64 | flags u32 | qdot_mm_s 5 x f64      80 / 68
+    HELLO     (4) cons.->robot console_nonce 16 bytes                          44 / -
+    WELCOME   (5) robot->cons. console_nonce 16 | robot_nonce 16               60 / -
+
+Version 2 authenticates: HELLO and WELCOME carry the tag under the pre-shared key
+(server/robot_key.py), every other packet under the link key both sides derive from
+it and the two nonces (`link_key`), so that a packet of another pairing, or of nobody
+holding the key, fails. Version 1 (only behind --insecure-robot-link) has a CRC, which
+catches noise, not forgery.
 
 session: a random number each side draws when it starts (a new one tells the other side
 it restarted); sequence: per sender and session, +1 per packet of any type; time_us:
@@ -25,29 +35,44 @@ are out of range. Decoded values are never trusted before both pass.
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
 import struct
 import zlib
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
+INSECURE_VERSION = 1
 MAGIC = b"RM"
 
 HEARTBEAT = 1
 STATE = 2
 COMMAND = 3
-PACKET_TYPES = {HEARTBEAT: "heartbeat", STATE: "state", COMMAND: "command"}
+HELLO = 4
+WELCOME = 5
+PACKET_TYPES = {HEARTBEAT: "heartbeat", STATE: "state", COMMAND: "command",
+                HELLO: "hello", WELCOME: "welcome"}
+HANDSHAKE_TYPES = (HELLO, WELCOME)
 
 # STATE flags
 STATE_ENABLED = 1 << 0    # the robot executes commands (motion enabled on its side)
 STATE_WATCHDOG = 1 << 1   # the robot holds: no fresh enabled command
 STATE_FAULT = 1 << 2      # a stop of the robot's own (hardware e-stop, drive fault)
+STATE_STOP_LATCHED = 1 << 3  # the robot's stop latch is set (COMMAND_STOP); it holds
+STATE_REFUSED = 1 << 4    # the newest command was refused (above the robot's speed limit)
 STATE_AT_LIMIT_SHIFT = 8  # bits 8..12: joint q1..q5 stopped at a limit
 # COMMAND flags
 COMMAND_ENABLE = 1 << 0   # move with qdot_mm_s; without it the robot holds still
+COMMAND_STOP = 1 << 1     # set the robot's stop latch (the console's e-stop)
+COMMAND_RELEASE = 1 << 2  # clear the robot's stop latch (after the operator's reset)
+
+NONCE_BYTES = 16
+TAG_BYTES = 16
+_LINK_KEY_LABEL = b"rcm-console robot link v2"
 
 _HEADER = struct.Struct("<2sBBII")
 _CRC = struct.Struct("<I")
@@ -55,15 +80,26 @@ _PAYLOADS = {
     HEARTBEAT: struct.Struct("<QI"),
     STATE: struct.Struct("<QII5d3d"),
     COMMAND: struct.Struct("<QI5d"),
+    HELLO: struct.Struct(f"<{NONCE_BYTES}s"),
+    WELCOME: struct.Struct(f"<{NONCE_BYTES}s{NONCE_BYTES}s"),
 }
-PACKET_SIZES = {kind: _HEADER.size + payload.size + _CRC.size
+_TRAILERS = {INSECURE_VERSION: _CRC.size, PROTOCOL_VERSION: TAG_BYTES}
+# Packet sizes by type: version 2, and version 1 (which has no handshake).
+PACKET_SIZES = {kind: _HEADER.size + payload.size + TAG_BYTES
                 for kind, payload in _PAYLOADS.items()}
-MAX_PACKET_SIZE = max(PACKET_SIZES.values())
+INSECURE_PACKET_SIZES = {kind: _HEADER.size + _PAYLOADS[kind].size + _CRC.size
+                         for kind in (HEARTBEAT, STATE, COMMAND)}
+MAX_PACKET_SIZE = max(*PACKET_SIZES.values(), *INSECURE_PACKET_SIZES.values())
 _LENGTH = struct.Struct("<H")
 
-# Why a packet was rejected (the counters the console shows).
-REJECT_REASONS = ("malformed", "version", "checksum", "non-finite", "out-of-range",
-                  "out-of-order")
+# Why a packet was rejected (the counters the console and the driver show).
+# authentication: no valid tag (no key, a wrong key, another pairing's link key);
+# unpaired: a packet that needs the link key before the handshake gave one;
+# out-of-window: a sequence too far ahead to be the peer's next; busy: a HELLO while
+# the driver's console is alive; over-speed: a command above the driver's speed limit.
+REJECT_REASONS = ("malformed", "version", "checksum", "authentication", "unpaired",
+                  "non-finite", "out-of-range", "out-of-order", "out-of-window", "busy",
+                  "over-speed")
 
 
 class PacketError(ValueError):
@@ -103,7 +139,7 @@ class State:
 
 @dataclass(frozen=True)
 class Command:
-    """A joint velocity command (mm/s); flags: COMMAND_ENABLE or 0."""
+    """A joint velocity command (mm/s); flags: COMMAND_* bits."""
 
     session: int
     sequence: int
@@ -116,7 +152,48 @@ class Command:
         return bool(self.flags & COMMAND_ENABLE)
 
 
-Packet = Heartbeat | State | Command
+@dataclass(frozen=True)
+class Hello:
+    """The console asks to pair, with a fresh nonce of its own."""
+
+    session: int
+    sequence: int
+    console_nonce: bytes
+
+
+@dataclass(frozen=True)
+class Welcome:
+    """The robot's answer: the console's nonce back and a fresh one of its own."""
+
+    session: int
+    sequence: int
+    console_nonce: bytes
+    robot_nonce: bytes
+
+
+Packet = Heartbeat | State | Command | Hello | Welcome
+
+
+@dataclass(frozen=True)
+class LinkKeys:
+    """The keys one side checks packets with (version 2): pairing, the pre-shared key
+    (HELLO, WELCOME); link, the current pairing's key (everything else), None before
+    the handshake. repr hides both."""
+
+    pairing: bytes = field(repr=False)
+    link: bytes | None = field(default=None, repr=False)
+
+
+def link_key(pairing_key: bytes, console_nonce: bytes, robot_nonce: bytes) -> bytes:
+    """The key of one pairing: HMAC-SHA256 under the pre-shared key of a label and both
+    nonces, so that neither side alone (nor a replay) chooses it."""
+    return hmac.new(pairing_key, _LINK_KEY_LABEL + console_nonce + robot_nonce,
+                    hashlib.sha256).digest()
+
+
+def tag(key: bytes, body: bytes) -> bytes:
+    """The authentication tag of a version 2 packet's header + payload."""
+    return hmac.new(key, body, hashlib.sha256).digest()[:TAG_BYTES]
 
 
 def at_limit_flags(at_limit: np.ndarray) -> int:
@@ -124,45 +201,74 @@ def at_limit_flags(at_limit: np.ndarray) -> int:
     return sum(1 << (STATE_AT_LIMIT_SHIFT + j) for j, v in enumerate(at_limit) if v)
 
 
-def encode(packet: Packet) -> bytes:
-    """The bytes of a packet (no TCP length prefix)."""
+def _kind_and_payload(packet: Packet) -> tuple[int, tuple]:
     if isinstance(packet, Heartbeat):
-        kind, payload = HEARTBEAT, (packet.time_us, packet.period_us)
-    elif isinstance(packet, State):
-        kind = STATE
-        payload = (packet.time_us, packet.ack, packet.flags, *packet.q_mm,
-                   *packet.force_abc_mN)
-    elif isinstance(packet, Command):
-        kind = COMMAND
-        payload = (packet.time_us, packet.flags, *packet.qdot_mm_s)
-    else:
-        raise TypeError(f"not a packet: {packet!r}")
-    body = _HEADER.pack(MAGIC, PROTOCOL_VERSION, kind, packet.session & 0xFFFFFFFF,
+        return HEARTBEAT, (packet.time_us, packet.period_us)
+    if isinstance(packet, State):
+        return STATE, (packet.time_us, packet.ack, packet.flags, *packet.q_mm,
+                       *packet.force_abc_mN)
+    if isinstance(packet, Command):
+        return COMMAND, (packet.time_us, packet.flags, *packet.qdot_mm_s)
+    if isinstance(packet, Hello):
+        return HELLO, (packet.console_nonce,)
+    if isinstance(packet, Welcome):
+        return WELCOME, (packet.console_nonce, packet.robot_nonce)
+    raise TypeError(f"not a packet: {packet!r}")
+
+
+def encode(packet: Packet, key: bytes | None = None) -> bytes:
+    """The bytes of a packet (no TCP length prefix): version 2 with its tag under `key`
+    (the pre-shared key for HELLO and WELCOME, the link key for the others), or, with
+    no key, version 1 with a CRC."""
+    kind, payload = _kind_and_payload(packet)
+    version = INSECURE_VERSION if key is None else PROTOCOL_VERSION
+    if key is None and kind in HANDSHAKE_TYPES:
+        raise ValueError("version 1 has no handshake: a HELLO or WELCOME needs a key")
+    body = _HEADER.pack(MAGIC, version, kind, packet.session & 0xFFFFFFFF,
                         packet.sequence & 0xFFFFFFFF) + _PAYLOADS[kind].pack(*payload)
-    return body + _CRC.pack(zlib.crc32(body))
+    if key is None:
+        return body + _CRC.pack(zlib.crc32(body))
+    return body + tag(key, body)
 
 
-def decode(data: bytes) -> Packet:
-    """Parse one packet; PacketError (with its reason) if it is not a valid one."""
+def decode(data: bytes, keys: LinkKeys | None = None) -> Packet:
+    """Parse one packet; PacketError (with its reason) if it is not a valid one. With
+    keys, only version 2 packets whose tag is right; without, only version 1."""
     if len(data) < _HEADER.size + _CRC.size:
         raise PacketError("malformed", f"{len(data)} bytes is too short for a packet")
     magic, version, kind, session, sequence = _HEADER.unpack_from(data)
     if magic != MAGIC:
         raise PacketError("malformed", f"bad magic {magic!r}")
-    if version != PROTOCOL_VERSION:
+    expected = INSECURE_VERSION if keys is None else PROTOCOL_VERSION
+    if version != expected:
         raise PacketError("version", f"protocol version {version}, this side speaks "
-                                     f"{PROTOCOL_VERSION}")
-    if kind not in _PAYLOADS:
+                                     f"{expected}")
+    sizes = INSECURE_PACKET_SIZES if keys is None else PACKET_SIZES
+    if kind not in sizes:
         raise PacketError("malformed", f"unknown packet type {kind}")
-    if len(data) != PACKET_SIZES[kind]:
+    if len(data) != sizes[kind]:
         raise PacketError("malformed", f"a {PACKET_TYPES[kind]} packet has "
-                                       f"{PACKET_SIZES[kind]} bytes, got {len(data)}")
-    (crc,) = _CRC.unpack_from(data, len(data) - _CRC.size)
-    if zlib.crc32(data[:-_CRC.size]) != crc:
-        raise PacketError("checksum", "CRC-32 mismatch")
+                                       f"{sizes[kind]} bytes, got {len(data)}")
+    trailer = _TRAILERS[version]
+    body, check = data[:-trailer], data[-trailer:]
+    if keys is None:
+        if zlib.crc32(body) != _CRC.unpack(check)[0]:
+            raise PacketError("checksum", "CRC-32 mismatch")
+    else:
+        key = keys.pairing if kind in HANDSHAKE_TYPES else keys.link
+        if key is None:
+            raise PacketError("unpaired", f"a {PACKET_TYPES[kind]} packet before the "
+                                          f"handshake")
+        if not hmac.compare_digest(tag(key, body), check):
+            raise PacketError("authentication", f"{PACKET_TYPES[kind]} packet with a "
+                                                f"wrong tag")
     values = _PAYLOADS[kind].unpack_from(data, _HEADER.size)
     if kind == HEARTBEAT:
         return Heartbeat(session, sequence, values[0], values[1])
+    if kind == HELLO:
+        return Hello(session, sequence, values[0])
+    if kind == WELCOME:
+        return Welcome(session, sequence, values[0], values[1])
     floats = values[3:] if kind == STATE else values[2:]
     if not all(math.isfinite(v) for v in floats):
         raise PacketError("non-finite", f"{PACKET_TYPES[kind]} packet holds NaN or "
@@ -220,14 +326,21 @@ def _ahead(sequence: int, than: int) -> int:
     return (sequence - than) & 0xFFFFFFFF
 
 
+# How far ahead of the newest packet a sequence may jump (about 4 s of a 1 kHz robot,
+# longer than the console waits before it pairs again and starts over).
+SEQUENCE_WINDOW = 4096
+
+
 class SequenceTracker:
     """Keeps the packets of one peer in order. A new session starts over. Each packet
     type is kept in order on its own: a packet at or below the newest of its type is
     out of order (a duplicate or late); a newer heartbeat does not make a late STATE
-    obsolete. Gaps in the shared sequence count as missed (until the packet turns up).
-    Sequences are u32 and wrap."""
+    obsolete. A packet more than `window` ahead of the newest is out of the window (a
+    forgery that would make every real packet look late). Gaps in the shared sequence
+    count as missed (until the packet turns up). Sequences are u32 and wrap."""
 
-    def __init__(self) -> None:
+    def __init__(self, window: int = SEQUENCE_WINDOW) -> None:
+        self.window = window
         self.session: int | None = None
         self.newest: int | None = None  # of any type
         self._newest_of: dict[type, int] = {}
@@ -236,15 +349,20 @@ class SequenceTracker:
 
     def accept(self, session: int, sequence: int, kind: type = object) -> bool:
         """True if the packet is the newest of its kind (and record it); False if it is
-        out of order. A new session is always accepted."""
+        out of order or out of the window."""
+        return self.check(session, sequence, kind) is None
+
+    def check(self, session: int, sequence: int, kind: type = object) -> str | None:
+        """None if the packet is the newest of its kind (and record it), else why not:
+        "out-of-order" or "out-of-window". A new session is always accepted."""
         if session != self.session:
-            self.session, self.newest = session, sequence
-            self._newest_of = {kind: sequence}
-            self.sessions_seen += 1
-            return True
+            self.resync(session, sequence, kind)
+            return None
         assert self.newest is not None
         ahead = _ahead(sequence, self.newest)
         if 0 < ahead < 0x80000000:
+            if ahead > self.window:
+                return "out-of-window"
             self.missed += ahead - 1
             self.newest = sequence
         elif ahead and self.missed:
@@ -253,6 +371,15 @@ class SequenceTracker:
         if newest_of_kind is not None:
             ahead = _ahead(sequence, newest_of_kind)
             if ahead == 0 or ahead >= 0x80000000:
-                return False
+                return "out-of-order"
         self._newest_of[kind] = sequence
-        return True
+        return None
+
+    def resync(self, session: int, sequence: int, kind: type = object) -> None:
+        """Take this packet as the newest, whatever came before (a fresh handshake
+        vouches for it); a new session counts as one more seen."""
+        if session != self.session:
+            self.session = session
+            self.sessions_seen += 1
+        self.newest = sequence
+        self._newest_of = {kind: sequence}

@@ -249,10 +249,8 @@ class Supervisor:
         restarted = self._restarts_seen is not None and health.restarts > self._restarts_seen
         if restarted and "robot-restarted" not in self.trips:
             new.append(self._trip("robot-restarted", step, t_s,
-                                  f"robot session {health.robot_session} "
-                                  f"(restart {health.restarts})",
-                                  {"robot_session": health.robot_session,
-                                   "restarts": health.restarts}))
+                                  f"restart {health.restarts}",
+                                  {"restarts": health.restarts}))
         self._restarts_seen = health.restarts
         if not self.motion_allowed:
             self.held_steps += 1

@@ -21,6 +21,8 @@ import pytest
 import websockets.sync.client as ws_client
 
 PERIOD_S = 0.02  # both sides; a little slack for a loaded test machine
+KEY = "the robot CLI tests' link key"  # both sides get it as RCM_ROBOT_KEY
+ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RCM_ROBOT_KEY": KEY}
 
 
 def free_port(kind: int) -> int:
@@ -32,7 +34,7 @@ def free_port(kind: int) -> int:
 def rcm(*args: str) -> subprocess.Popen[str]:
     return subprocess.Popen([sys.executable, "-m", "server.cli", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env=ENV)
 
 
 def stop(process: subprocess.Popen[str]) -> str:
@@ -161,7 +163,8 @@ def test_fake_robot_command_line_errors_are_one_line() -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
         busy.bind(("127.0.0.1", port))
         result = subprocess.run([sys.executable, "-m", "server.cli", "fake-robot", "--port",
-                                 str(port)], capture_output=True, text=True, timeout=60)
+                                 str(port)], capture_output=True, text=True, timeout=60,
+                                env=ENV)
     assert result.returncode == 2 and "already in use" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     for args, words in ((["--port", "0"], "--port"), (["--port", "9", "--fault", "x"],
@@ -169,12 +172,14 @@ def test_fake_robot_command_line_errors_are_one_line() -> None:
                         (["--port", "9", "--period", "5"], "--period"),
                         (["--port", "9", "--set", "nope=1"], "unknown key")):
         result = subprocess.run([sys.executable, "-m", "server.cli", "fake-robot", *args],
-                                capture_output=True, text=True, timeout=60)
+                                capture_output=True, text=True, timeout=60,
+                                env=ENV)
         assert result.returncode == 2 and words in result.stderr, result.stderr
     for args, words in ((["--robot", "udp://127.0.0.1"], "robot address"),
                         (["--robot", "http://x:1"], "udp:// or tcp://"),
                         (["--force-limit", "-5"], "force_limit_mN"),
                         (["--set", "safety.nope=1"], "unknown safety key")):
         result = subprocess.run([sys.executable, "-m", "server.cli", "serve", "--port", "0",
-                                 *args], capture_output=True, text=True, timeout=60)
+                                 *args], capture_output=True, text=True, timeout=60,
+                                env=ENV)
         assert result.returncode == 2 and words in result.stderr, result.stderr

@@ -33,6 +33,7 @@ from sessions.recording import Recorder, session_metadata
 
 PERIOD_S = 0.01
 STALE = 3  # the default bound, in periods
+KEY = b"the fault tests' robot link key"  # both sides' pre-shared key
 
 
 class Clock:
@@ -55,8 +56,10 @@ def live(scenario: Scenario) -> Scenario:
 class Rig:
     """A fake robot, the console's loop on a network plant talking to it, a recorder."""
 
-    def __init__(self, path: Path, transport: str, overrides: tuple[str, ...] = ()) -> None:
+    def __init__(self, path: Path, transport: str, overrides: tuple[str, ...] = (), *,
+                 key: bytes | None = KEY, robot_key: bytes | None = KEY) -> None:
         self.clock = Clock()
+        self.robot_key = robot_key
         self.scenario = live(load_scenario("phantom-master-slave", list(overrides)))
         self.transport = transport
         self.robot = self._new_robot(0)
@@ -64,7 +67,7 @@ class Rig:
         self.plant = NetworkPlant(self.robot.url, PERIOD_S, sim.robot.joint_lower_mm,
                                   sim.robot.joint_upper_mm,
                                   SafetyLimits.from_scenario_raw(self.scenario.raw),
-                                  clock=self.clock)
+                                  key=key, clock=self.clock)
         self.loop = ControlLoop(sim, plant=self.plant)
         self.path = path
         self.recorder = Recorder(path, session_metadata(self.scenario, sim.params, sim.seed,
@@ -78,7 +81,7 @@ class Rig:
 
     def _new_robot(self, port: int) -> FakeRobot:
         return FakeRobot(self.scenario, port, transport=self.transport, period_s=PERIOD_S,
-                         clock=self.clock, seed=3)
+                         clock=self.clock, seed=3, key=self.robot_key)
 
     def period(self) -> Sample | None:
         """One robot period, then one console period; the clock moves on by one.
@@ -360,12 +363,13 @@ def test_single_bad_packets_are_rejected_and_counted_without_stopping(tmp_path: 
     robot, peer = rig.robot, rig.robot._peer
     q = tuple(float(v) for v in robot.sim.plant_state.q_mm)
     outside = (float(rig.loop.robot.joint_upper_mm[0]) + 5.0, *q[1:])
+    link = robot._keys.link  # packets the robot itself could have sent
     bad = [
         rp.encode(rp.State(robot.session, robot._sequence + 1, 0, 0, 0, outside,
-                           (0.0, 0.0, 0.0))),                      # out of range
-        rp.encode(rp.State(robot.session, 1, 0, 0, 0, q, (0.0, 0.0, 0.0))),  # old
-        rp.encode(rp.Command(robot.session, robot._sequence + 2, 0, 1, (0.0,) * 5)),
-        b"RM\x02" + bytes(93),                                      # another version
+                           (0.0, 0.0, 0.0)), link),                # out of range
+        rp.encode(rp.State(robot.session, 1, 0, 0, 0, q, (0.0, 0.0, 0.0)), link),  # old
+        rp.encode(rp.Command(robot.session, robot._sequence + 2, 0, 1, (0.0,) * 5), link),
+        b"RM\x03" + bytes(97),                                      # another version
     ]
     for data in bad:
         robot.sock.sendto(data, peer)

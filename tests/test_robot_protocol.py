@@ -39,7 +39,7 @@ def with_crc(body: bytes) -> bytes:
 @pytest.mark.parametrize("packet", [STATE, COMMAND, HEARTBEAT])
 def test_packets_round_trip(packet: rp.Packet) -> None:
     data = rp.encode(packet)
-    assert len(data) == rp.PACKET_SIZES[{rp.State: rp.STATE, rp.Command: rp.COMMAND,
+    assert len(data) == rp.INSECURE_PACKET_SIZES[{rp.State: rp.STATE, rp.Command: rp.COMMAND,
                                          rp.Heartbeat: rp.HEARTBEAT}[type(packet)]]
     assert rp.decode(data) == packet
 
@@ -47,7 +47,7 @@ def test_packets_round_trip(packet: rp.Packet) -> None:
 def test_the_documented_bytes_are_what_encode_produces() -> None:
     assert documented_packets() == [rp.encode(STATE), rp.encode(COMMAND),
                                     rp.encode(HEARTBEAT)]
-    assert rp.PACKET_SIZES == {rp.HEARTBEAT: 28, rp.STATE: 96, rp.COMMAND: 68}
+    assert rp.INSECURE_PACKET_SIZES == {rp.HEARTBEAT: 28, rp.STATE: 96, rp.COMMAND: 68}
     assert STATE.at_limit.tolist() == [False, False, True, False, False]
 
 
