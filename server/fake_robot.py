@@ -352,14 +352,15 @@ class FakeRobot:
         return peer is not None and paired and now - self._peer_heard_s <= self.peer_timeout_s
 
     def _hello(self, hello: rp.Hello, peer: tuple | None, now: float) -> None:
-        """A console asks to pair. The same HELLO again gets the same WELCOME; a new one
-        is refused while the paired console is alive or the robot still moves."""
+        """A console asks to pair: refused while the paired console is alive or the
+        robot still moves; else the same HELLO again gets the same WELCOME, and a new
+        one a new pairing."""
         assert self._keys is not None
-        if self._hello_nonce is not None and hello.console_nonce == self._hello_nonce:
-            self._send_to(self._welcome, peer)
-            return
         if self.console_alive(now) or self.moving:
             self.rejected["busy"] += 1
+            return
+        if self._hello_nonce is not None and hello.console_nonce == self._hello_nonce:
+            self._send_to(self._welcome, peer)
             return
         robot_nonce = secrets.token_bytes(rp.NONCE_BYTES)
         self._keys = rp.LinkKeys(self._keys.pairing,
