@@ -90,7 +90,7 @@ def setup(request: pytest.FixtureRequest) -> Iterator[tuple[str, int, httpx.Clie
     finally:
         http.close()
         out = stop(server)
-        assert "Traceback" not in out, out
+        assert "Traceback" not in out and KEY not in out, out
 
 
 def state(http: httpx.Client) -> dict[str, Any]:
@@ -109,8 +109,8 @@ def connect_and_move(http: httpx.Client) -> None:
     # Motion waits for an operator reset; it is accepted once the data is fresh.
     wait_for(lambda: http.post("/api/estop/reset").status_code == 200 and
              state(http)["safety"]["motion_enabled"], "the reset to be accepted")
-    assert http.post("/api/master", json={"theta1_rad_s": 0.05,
-                                          "insertion_mm_s": 0.1}).status_code == 200
+    response = http.post("/api/master", json={"theta1_rad_s": 0.05, "insertion_mm_s": 0.1})
+    assert response.status_code == 200, (response.text, state(http)["safety"])
     wait_for(lambda: moving(http), "motion")
 
 
@@ -120,6 +120,14 @@ def test_kill_restart_reset_and_the_force_limit_end_to_end(setup) -> None:
     robot = Robot(transport, port)
     try:
         connect_and_move(http)
+        assert "robot_session" not in state(http)["safety"]["plant"]
+        # The e-stop sets the robot's own latch, and the console shows it acknowledged.
+        assert http.post("/api/estop").status_code == 200
+        plant = wait_for(lambda: state(http)["safety"]["plant"]["robot_stop_latched"] and
+                         state(http)["safety"]["plant"], "the robot's acknowledgement")
+        assert plant["authenticated"] and "acknowledged by the robot" in plant["detail"]
+        assert not moving(http)
+        connect_and_move(http)  # the reset releases the robot's latch: it moves again
         robot.kill()
         tripped = wait_for(lambda: state(http)["safety"]["tripped"], "a trip")
         assert set(tripped) & {"stale-sensor", "disconnected"}
@@ -183,3 +191,68 @@ def test_fake_robot_command_line_errors_are_one_line() -> None:
                                  *args], capture_output=True, text=True, timeout=60,
                                 env=ENV)
         assert result.returncode == 2 and words in result.stderr, result.stderr
+
+
+def without_key() -> dict[str, str]:
+    return {k: v for k, v in ENV.items() if k != "RCM_ROBOT_KEY"}
+
+
+def run_cli(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "server.cli", *args], capture_output=True,
+                          text=True, timeout=60, env=env)
+
+
+def test_the_robot_link_needs_a_key_or_the_insecure_flag(tmp_path) -> None:
+    port = str(free_port(socket.SOCK_DGRAM))
+    robot = ("fake-robot", "--port", port)
+    serve = ("serve", "--port", "0", "--robot", f"udp://127.0.0.1:{port}")
+    for command in (robot, serve):  # no key, no flag: one line on what to set up
+        result = run_cli(*command, env=without_key())
+        assert result.returncode == 2 and "RCM_ROBOT_KEY" in result.stderr
+        assert "--robot-key-file" in result.stderr and \
+            len(result.stderr.strip().splitlines()) == 1, result.stderr
+    files = {"open.key": (0o644, KEY, "chmod 600"), "empty.key": (0o600, "", "at least 16"),
+             "short.key": (0o600, "0123456789\n", "has 10 bytes")}
+    for name, (mode, text, words) in files.items():
+        path = tmp_path / name
+        path.write_text(text)
+        path.chmod(mode)
+        for command in (robot, serve):
+            result = run_cli(*command, "--robot-key-file", str(path), env=without_key())
+            assert result.returncode == 2 and words in result.stderr, result.stderr
+            assert KEY not in result.stderr
+    result = run_cli(*robot, "--robot-key-file", str(tmp_path / "missing"),
+                     env=without_key())
+    assert result.returncode == 2 and "cannot read" in result.stderr
+    result = run_cli(*robot, "--insecure-robot-link", env=ENV)  # a key and the flag
+    assert result.returncode == 2 and "exclude each other" in result.stderr
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:  # serve stops there
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        result = run_cli("serve", "--port", str(busy.getsockname()[1]), "--robot",
+                         f"udp://127.0.0.1:{port}", "--insecure-robot-link",
+                         env=without_key())
+    assert result.returncode == 2 and "already in use" in result.stderr
+    assert "WARNING: --insecure-robot-link" in result.stderr
+
+
+@pytest.mark.parametrize("insecure", [False, True], ids=["key-file", "insecure"])
+def test_fake_robot_starts_with_a_key_file_or_warns_without_one(tmp_path,
+                                                                insecure: bool) -> None:
+    path = tmp_path / "robot.key"
+    path.write_text(KEY + "\n")
+    path.chmod(0o600)
+    link = ["--insecure-robot-link"] if insecure else ["--robot-key-file", str(path)]
+    process = subprocess.Popen([sys.executable, "-m", "server.cli", "fake-robot", "--port",
+                                str(free_port(socket.SOCK_DGRAM)), *link],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               env=without_key())
+    line = process.stdout.readline()  # type: ignore[union-attr]
+    process.send_signal(signal.SIGINT)
+    out, errors = process.communicate(timeout=20)
+    out = line + out
+    assert process.returncode == 0, errors
+    assert ("INSECURE link" in line) == insecure and \
+        ("authenticated link" in line) != insecure, line
+    assert ("WARNING: --insecure-robot-link" in errors) == insecure
+    assert KEY not in out + errors

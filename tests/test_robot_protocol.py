@@ -1,5 +1,7 @@
-"""The robot protocol: packets round-trip, the documented bytes are what encode()
-produces, and every kind of bad packet is rejected with its reason."""
+"""The robot protocol: packets round-trip (version 2 under a key, version 1 without),
+the documented bytes (a pairing with a fixed key and fixed nonces, and version 1) are
+what encode() and link_key() produce, and every kind of bad packet is rejected with
+its reason."""
 
 from __future__ import annotations
 
@@ -24,6 +26,14 @@ STATE = rp.State(session=0x1234ABCD, sequence=42, time_us=1_000_000, ack=41,
 COMMAND = rp.Command(session=0x0BADF00D, sequence=7, time_us=250_000,
                      flags=rp.COMMAND_ENABLE, qdot_mm_s=(0.1, 0.0, -0.2, 0.0, 0.05))
 HEARTBEAT = rp.Heartbeat(session=0x0BADF00D, sequence=8, time_us=300_000, period_us=10_000)
+# The documented pairing: a fixed pre-shared key and fixed nonces.
+KEY = b"rcm-console example key 0123456789"
+CONSOLE_NONCE, ROBOT_NONCE = bytes(range(16)), bytes(range(0xA0, 0xB0))
+HELLO = rp.Hello(session=0x0BADF00D, sequence=1, console_nonce=CONSOLE_NONCE)
+WELCOME = rp.Welcome(session=0x1234ABCD, sequence=40, console_nonce=CONSOLE_NONCE,
+                     robot_nonce=ROBOT_NONCE)
+LINK = rp.link_key(KEY, CONSOLE_NONCE, ROBOT_NONCE)
+KEYS = rp.LinkKeys(KEY, LINK)
 
 
 def documented_packets() -> list[bytes]:
@@ -45,10 +55,64 @@ def test_packets_round_trip(packet: rp.Packet) -> None:
 
 
 def test_the_documented_bytes_are_what_encode_produces() -> None:
-    assert documented_packets() == [rp.encode(STATE), rp.encode(COMMAND),
-                                    rp.encode(HEARTBEAT)]
+    text = DOC.read_text()
+    assert f"pre-shared key `{KEY.decode()}` ({len(KEY)} bytes)" in text
+    assert "console\nnonce `00 01 .. 0f` and robot nonce `a0 a1 .. af`" in text
+    assert documented_packets() == [
+        LINK, rp.encode(HELLO, KEY), rp.encode(WELCOME, KEY), rp.encode(STATE, LINK),
+        rp.encode(COMMAND, LINK), rp.encode(HEARTBEAT, LINK),
+        rp.encode(STATE), rp.encode(COMMAND), rp.encode(HEARTBEAT)]  # version 1
+    assert rp.PACKET_SIZES == {rp.HEARTBEAT: 40, rp.STATE: 108, rp.COMMAND: 80,
+                               rp.HELLO: 44, rp.WELCOME: 60}
     assert rp.INSECURE_PACKET_SIZES == {rp.HEARTBEAT: 28, rp.STATE: 96, rp.COMMAND: 68}
+    assert rp.MAX_PACKET_SIZE == 108 and "largest packet (108 bytes)" in text
     assert STATE.at_limit.tolist() == [False, False, True, False, False]
+
+
+@pytest.mark.parametrize("packet", [HELLO, WELCOME, STATE, COMMAND, HEARTBEAT])
+def test_version_2_packets_round_trip_under_their_key(packet: rp.Packet) -> None:
+    key = KEY if isinstance(packet, rp.Hello | rp.Welcome) else LINK
+    assert rp.decode(rp.encode(packet, key), KEYS) == packet
+
+
+def test_version_2_refuses_no_key_a_wrong_key_another_pairing_and_version_1() -> None:
+    other_pairing = rp.link_key(KEY, CONSOLE_NONCE, bytes(16))
+    cases = {
+        "authentication": [rp.encode(STATE, b"a wrong key, 16+ bytes"),
+                           rp.encode(STATE, other_pairing),
+                           rp.encode(HELLO, LINK),       # a handshake under the link key
+                           rp.encode(COMMAND, KEY)],     # a command under the pairing key
+        "version": [rp.encode(STATE), rp.encode(COMMAND)],  # version 1: a valid CRC
+        "malformed": [rp.encode(STATE, LINK)[:-1]],
+    }
+    for reason, packets in cases.items():
+        for data in packets:
+            with pytest.raises(rp.PacketError) as caught:
+                rp.decode(data, KEYS)
+            assert caught.value.reason == reason, (reason, data)
+    tampered = bytearray(rp.encode(STATE, LINK))
+    tampered[30] ^= 1  # one bit of q1
+    with pytest.raises(rp.PacketError, match="wrong tag"):
+        rp.decode(bytes(tampered), KEYS)
+    with pytest.raises(rp.PacketError) as caught:  # before the handshake
+        rp.decode(rp.encode(STATE, LINK), rp.LinkKeys(KEY))
+    assert caught.value.reason == "unpaired"
+    with pytest.raises(rp.PacketError) as caught:  # a version 1 side
+        rp.decode(rp.encode(STATE, LINK))
+    assert caught.value.reason == "version"
+    with pytest.raises(ValueError, match="no handshake"):
+        rp.encode(HELLO)
+    assert KEY not in repr(KEYS).encode() and LINK.hex() not in repr(KEYS)
+
+
+def test_sequence_jumps_beyond_the_window_are_refused() -> None:
+    tracker = rp.SequenceTracker(window=100)
+    assert tracker.check(7, 10) is None
+    assert tracker.check(7, 111) == "out-of-window"
+    assert tracker.check(7, 110) is None and tracker.missed == 99
+    assert tracker.check(7, 110) == "out-of-order"
+    tracker.resync(7, 5000)  # a fresh handshake vouches for a new base
+    assert tracker.check(7, 5001) is None and tracker.sessions_seen == 1
 
 
 def test_bad_packets_are_rejected_with_their_reason() -> None:
