@@ -751,6 +751,10 @@ class ConsoleScene:
         lines = []
         if status.estop:
             lines.append("**EMERGENCY STOP LATCHED**: zero joint velocity, no learning")
+            latched = self.loop.safety_state.get("plant", {}).get("robot_stop_latched")
+            if latched is not None:  # a robot: does its own stop latch say so too?
+                lines.append("the robot's own stop latch: **acknowledged**" if latched
+                             else "the robot's own stop latch: **not acknowledged yet**")
         if status.tripped:
             lines.append(f"**SAFETY TRIP: {', '.join(status.tripped)}**: motion held until "
                          "Reset")

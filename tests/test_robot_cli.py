@@ -141,7 +141,10 @@ def test_kill_restart_reset_and_the_force_limit_end_to_end(setup) -> None:
             "/api/stream"
         with ws_client.connect(stream_url, open_timeout=10, proxy=None) as stream:
             streamed = json.loads(stream.recv(timeout=10))  # the stream says so too
-        assert set(streamed["safety"]["tripped"]) == set(state(http)["safety"]["tripped"])
+        # (disconnected may latch between the two reads, 0.5 s after the stale trip)
+        assert set(tripped) <= set(streamed["safety"]["tripped"]) <= \
+            set(state(http)["safety"]["tripped"])
+        assert "robot_session" not in streamed["safety"]["plant"]
         assert http.post("/api/estop/reset").status_code == 409  # robot still away
         assert http.post("/api/master", json={"theta1_rad_s": 0.05}).status_code == 409
 

@@ -19,14 +19,18 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
+import polling
 import pytest
 from test_robot_faults import KEY, PERIOD_S, STALE, Rig
 
+from controller.scenario import load_scenario
 from server import robot_protocol as rp
+from server.app import Console
 from server.fake_robot import FakeRobot
 from server.network_plant import NetworkPlant
 
 ROOT = Path(__file__).resolve().parents[1]
+wait_for = polling.waiter(20.0)
 
 # A third party on the robot's network: sends what it can make for `seconds`, then
 # prints what came back. Without the key it can only forge; with it (an insider, or a
@@ -338,3 +342,32 @@ def test_the_driver_refuses_a_command_above_its_own_speed_limit(udp_rig: Rig) ->
 
     with pytest.raises(ValueError, match="joint-speed limit"):
         FakeRobot(rig.scenario, max_joint_speed_mm_s=0.0)
+
+
+# ---- the console -------------------------------------------------------------------
+
+def test_the_panel_says_whether_the_robot_acknowledged_the_estop(tmp_path: Path) -> None:
+    scenario = load_scenario("phantom-master-slave")
+    robot = FakeRobot(scenario, key=KEY)
+    robot.start()
+    console = Console(scenario, sessions_dir=tmp_path, robot_url=robot.url, robot_key=KEY)
+    try:
+        console.start()
+        wait_for(lambda: console.loop.safety_state["plant"]["connected"], what="the robot")
+        assert "stop latch" not in console.scene.status_md.content
+        console.loop.estop().result(timeout=10)
+        wait_for(lambda: "the robot's own stop latch: **acknowledged**" in
+                 console.scene.status_md.content, what="the panel's acknowledgement")
+        assert robot.stop_latched
+    finally:
+        console.stop()
+        robot.close()
+
+
+def test_a_console_refuses_to_drive_a_robot_without_a_key_unless_told(
+        tmp_path: Path) -> None:
+    console = Console(load_scenario("phantom-master-slave"), sessions_dir=tmp_path,
+                      robot_url="udp://127.0.0.1:9")
+    with pytest.raises(RuntimeError, match="needs a key"):
+        console.start()
+    console.stop()
