@@ -66,7 +66,7 @@ class ControlCycle:
         previous_clamps = supervisor.clamping
         limited: Limited | None = None
         pose = self.runtime.robot.pose(reading.q_mm)  # once, for the controller and sample
-        if supervisor.motion_allowed:
+        if supervisor.motion_allowed and not supervisor.stale_hold(reading):
             output = self.runtime.step(reading.q_mm, reading.tau_abc_mN, command,
                                        plant.period_s, pose=pose)
             verdict = supervisor.limit(output.qdot_mm_s, reading.q_mm, plant.period_s,
@@ -77,7 +77,8 @@ class ControlCycle:
                 limited = verdict
                 self.runtime.commit(output)
         if limited is None:
-            supervisor.no_clamp()
+            if "stale-hold" not in supervisor.clamping:
+                supervisor.no_clamp()
             output = held_output(self.runtime, reading.q_mm, reading.tau_abc_mN)
             qdot, stopped, given = np.zeros(5), np.zeros(5, dtype=bool), \
                 OperatorCommand.zero()

@@ -289,7 +289,7 @@ class NetworkPlant:
         self._start_s = clock()
         self._tick = 0
         self.enabled = False
-        self._sent_at_tick: OrderedDict[int, int] = OrderedDict()
+        self._sent_at: OrderedDict[int, tuple[int, float]] = OrderedDict()  # tick, s
         self._robot = rp.SequenceTracker()
         self._newest: rp.State | None = None
         self._last_valid_s: float | None = None  # of a valid STATE
@@ -348,9 +348,10 @@ class NetworkPlant:
         state = self._newest
         if state is None:
             return None
+        age_periods, age_s = self._age(state, now)
         return PlantReading(
             q_mm=np.array(state.q_mm), tau_abc_mN=np.array(state.force_abc_mN),
-            t_s=self.t_s, age_periods=self._age_periods(state), at_limit=state.at_limit,
+            t_s=self.t_s, age_periods=age_periods, age_s=age_s, at_limit=state.at_limit,
             robot_fault=bool(state.flags & rp.STATE_FAULT))
 
     def set_enabled(self, enabled: bool) -> None:
@@ -370,13 +371,14 @@ class NetworkPlant:
         elif enabled and self.robot_stop_latched:
             flags |= rp.COMMAND_RELEASE
         sequence = self._next_sequence()
+        now = self.clock()
         if (self._keys is None or self._keys.link is not None) and \
-                self._send(rp.Command(self.session, sequence, self._time_us(self.clock()),
+                self._send(rp.Command(self.session, sequence, self._time_us(now),
                                       flags, tuple(float(v) for v in qdot))):
             self.last_command_sent = sequence
-        self._sent_at_tick[sequence] = self._tick
-        if len(self._sent_at_tick) > _COMMAND_MEMORY:
-            self._sent_at_tick.popitem(last=False)
+        self._sent_at[sequence] = (self._tick, now)
+        if len(self._sent_at) > _COMMAND_MEMORY:
+            self._sent_at.popitem(last=False)
         self._tick += 1
         return np.zeros(5, dtype=bool) if self._newest is None else self._newest.at_limit
 
@@ -550,10 +552,11 @@ class NetworkPlant:
             self._newest = packet
             self._last_valid_s = now_s
 
-    def _age_periods(self, state: rp.State) -> int:
+    def _age(self, state: rp.State, now_s: float) -> tuple[int, float]:
         """Periods between the newest command the robot had seen and the one about to
-        be sent; unknown (more than we remember, or none yet) counts as very old."""
-        sent_tick = self._sent_at_tick.get(state.ack)
-        if sent_tick is None:
-            return _COMMAND_MEMORY
-        return self._tick - 1 - sent_tick
+        be sent, and seconds since that command went out; unknown (more than we
+        remember, or none yet) counts as very old."""
+        sent = self._sent_at.get(state.ack)
+        if sent is None:
+            return _COMMAND_MEMORY, float("inf")
+        return self._tick - 1 - sent[0], now_s - sent[1]

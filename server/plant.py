@@ -38,6 +38,7 @@ class PlantReading:
     age_periods: how many loop periods old the reading is (0 = taken for this step).
         A network plant measures it by the command round trip (see
         docs/robot-protocol.md), so a delayed stream counts as old.
+    age_s: the same in seconds (since the command the reading acknowledges was sent).
     at_limit: joints the plant reports stopped at a limit (moving outward).
     robot_fault: the plant reports a fault of its own (a robot-side stop).
     truth: what only a simulated plant knows (None for a robot).
@@ -47,6 +48,7 @@ class PlantReading:
     tau_abc_mN: np.ndarray
     t_s: float
     age_periods: int = 0
+    age_s: float = 0.0
     at_limit: np.ndarray = field(default_factory=lambda: np.zeros(5, dtype=bool))
     robot_fault: bool = False
     truth: TwinTruth | None = None

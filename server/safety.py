@@ -10,7 +10,11 @@ per step the control cycle (server/cycle.py) asks it two things:
    - force-limit: the measured |tau| is above `force_limit_mN` (the step that reads
      it already commands zero, so motion stops within one period);
    - stale-sensor: the newest reading is `max_stale_periods` or more periods old
-     (missing, lost, rejected or delayed data);
+     (missing, lost, rejected or delayed data) and at least `max_stale_s` old. From
+     `max_stale_periods` on the cycle already holds the plant (`stale_hold`, counted
+     as the "stale-hold" clamp), so motion stops within that bound; only data that
+     stays stale for `max_stale_s` latches the trip, so that a loaded machine whose
+     robot process is late for a few periods pauses instead of tripping;
    - disconnected: the plant's link is down (a reconnect does not resume motion);
    - robot-restarted: the robot came back with a new session (its state is new);
    - robot-fault: the robot reports a stop of its own;
@@ -50,7 +54,7 @@ TRIP_REASONS = {
     "robot-fault": "the robot reports a fault",
     "invalid-command": "the controller commanded a non-finite joint velocity",
 }
-CLAMP_REASONS = ("joint-speed", "joint-limit")
+CLAMP_REASONS = ("joint-speed", "joint-limit", "stale-hold")
 
 
 class SafetyConfigError(ValueError):
@@ -69,7 +73,9 @@ class SafetyLimits:
     max_joint_speed_mm_s: per joint; the default sits above what the twin's scenarios
         command (about 12 mm/s at most) and what the virtual master can ask for.
     joint_lower_mm, joint_upper_mm: 5 values each; empty = the robot model's range.
-    max_stale_periods: a reading this many periods old stops motion.
+    max_stale_periods: a reading this many periods old stops motion (a hold).
+    max_stale_s: a reading that old as well (s, by the command round trip) latches the
+        stale-sensor trip; 0 latches it at max_stale_periods.
     sensor_range_mN: a force component beyond it is out of range (packet rejected).
     joint_reading_margin_mm: a joint reading further than this outside the robot's
         range is out of range (packet rejected).
@@ -82,6 +88,7 @@ class SafetyLimits:
     joint_lower_mm: tuple[float, ...] = ()
     joint_upper_mm: tuple[float, ...] = ()
     max_stale_periods: int = 3
+    max_stale_s: float = 0.25
     sensor_range_mN: float = 10_000.0
     joint_reading_margin_mm: float = 1.0
     disconnect_timeout_s: float = 0.5
@@ -93,10 +100,11 @@ class SafetyLimits:
             if not _is_number(value) or not value > 0 or not math.isfinite(value):
                 raise SafetyConfigError(f"safety.{name} must be a finite number > 0, "
                                         f"got {value!r}")
-        if not _is_number(self.joint_reading_margin_mm) or \
-                not 0 <= self.joint_reading_margin_mm < math.inf:
-            raise SafetyConfigError("safety.joint_reading_margin_mm must be a finite "
-                                    f"number >= 0, got {self.joint_reading_margin_mm!r}")
+        for name in ("joint_reading_margin_mm", "max_stale_s"):
+            value = getattr(self, name)
+            if not _is_number(value) or not 0 <= value < math.inf:
+                raise SafetyConfigError(f"safety.{name} must be a finite number >= 0, "
+                                        f"got {value!r}")
         if isinstance(self.max_stale_periods, bool) or \
                 not isinstance(self.max_stale_periods, int) or self.max_stale_periods < 1:
             raise SafetyConfigError("safety.max_stale_periods must be an integer >= 1, "
@@ -267,11 +275,13 @@ class Supervisor:
             if health.connected:
                 causes.append(("stale-sensor", "no reading yet", {}))
             return causes
-        limit = self.limits.max_stale_periods
-        if reading.age_periods >= limit:
-            causes.append(("stale-sensor", f"newest reading {reading.age_periods} periods "
-                                           f"old (limit {limit})",
-                           {"age_periods": reading.age_periods, "limit_periods": limit}))
+        limit, limit_s = self.limits.max_stale_periods, self.limits.max_stale_s
+        if reading.age_periods >= limit and reading.age_s >= limit_s:
+            causes.append(("stale-sensor", f"newest reading {reading.age_periods} periods, "
+                                           f"{reading.age_s:.3f} s old (limits {limit}, "
+                                           f"{limit_s:g} s)",
+                           {"age_periods": reading.age_periods, "limit_periods": limit,
+                            "age_s": reading.age_s, "limit_s": limit_s}))
         force = math.hypot(*reading.tau_abc_mN.tolist())
         if force > self.limits.force_limit_mN:
             causes.append(("force-limit", f"|tau| {force:.0f} mN > "
@@ -334,6 +344,16 @@ class Supervisor:
     def no_clamp(self) -> None:
         """A held step: no command, so no clamp is acting."""
         self.clamping = ()
+
+    def stale_hold(self, reading: PlantReading) -> bool:
+        """Hold this step for stale data (max_stale_periods old, trip or not): True
+        (counted as the stale-hold clamp) or False."""
+        if reading.age_periods < self.limits.max_stale_periods:
+            return False
+        self.clamp_counts = {**self.clamp_counts,
+                             "stale-hold": self.clamp_counts["stale-hold"] + 1}
+        self.clamping = ("stale-hold",)
+        return True
 
     # ---- operator actions ---------------------------------------------------------------
 

@@ -32,7 +32,9 @@ from sessions.reader import load_session
 from sessions.recording import Recorder, session_metadata
 
 PERIOD_S = 0.01
-STALE = 3  # the default bound, in periods
+STALE = 3  # the default bound, in periods: motion is held from then on
+# ... and the stale-sensor trip latches once the data is this many periods old.
+STALE_TRIP = round(SafetyLimits().max_stale_s / PERIOD_S)
 KEY = b"the fault tests' robot link key"  # both sides' pre-shared key
 
 
@@ -180,6 +182,15 @@ def periods_until_still(rig: Rig, limit: int = 50) -> tuple[int, list[Sample]]:
     raise AssertionError(f"motion did not stop within {limit} periods")
 
 
+def periods_until_tripped(rig: Rig, reason: str, limit: int = 100) -> int:
+    """Run until `reason` is latched; how many periods that took (0: it already was)."""
+    for n in range(limit + 1):
+        if reason in rig.loop.status.tripped:
+            return n
+        rig.period()
+    raise AssertionError(f"{reason} did not trip within {limit} periods")
+
+
 def assert_still_serving(rig: Rig) -> None:
     """The loop goes on stepping and its state (what /api/state serves) is there."""
     before = rig.loop.steps
@@ -215,10 +226,15 @@ def test_total_packet_loss_stops_motion_within_3_periods(rig: Rig) -> None:
     rig.start_moving()
     rig.robot.inject("loss", 1.0)
     periods, samples = periods_until_still(rig)
-    assert periods == STALE
-    assert [r for _, r, _ in rig.trips()][-1] == "stale-sensor"
-    assert rig.trips()[-1][2]["values"]["age_periods"] == STALE
-    assert rig.trips()[-1][0] == samples[-1].step
+    assert periods == STALE  # held from the third period without data ...
+    assert "stale-sensor" not in rig.loop.status.tripped
+    assert rig.loop.safety_state["clamping"] == ["stale-hold"]
+    periods += periods_until_tripped(rig, "stale-sensor")
+    assert periods in (STALE_TRIP, STALE_TRIP + 1)  # ... latched once 0.25 s old
+    step, reason, data = rig.trips()[-1]
+    assert reason == "stale-sensor" and data["values"]["age_s"] >= 0.25
+    assert data["values"]["age_periods"] >= STALE_TRIP - 1
+    assert step == samples[-1].step + periods - STALE
     assert_still_serving(rig)
     assert recorded(rig.close(), "stale-sensor")
 
@@ -241,7 +257,31 @@ def test_partial_loss_stops_only_after_3_periods_without_data(tmp_path: Path) ->
     assert lost_in_a_row == STALE  # it stopped at the third period without data ...
     assert max(gaps) < STALE and max(gaps) >= 1  # ... and not for shorter gaps
     assert rig.loop.safety_state["plant"]["counters"]["missed"] > 0
-    assert recorded(rig.close(), "stale-sensor")
+    # Short gaps hold the robot; they do not latch a trip: motion resumes by itself.
+    resumed = [s for s in rig.periods(100) if np.any(s.qdot_cmd_mm_s != 0.0)]
+    assert resumed and "stale-sensor" not in rig.loop.status.tripped
+    assert not recorded(rig.close(), "stale-sensor")
+
+
+def test_a_robot_late_by_a_few_periods_is_held_without_a_trip(rig: Rig) -> None:
+    """A loaded machine: the robot's process misses its periods for a while, then
+    catches up. The console holds the robot meanwhile and goes on without a trip."""
+    rig.start_moving()
+    for late in (STALE, 10, STALE_TRIP - 2):
+        for _ in range(late):  # the console keeps time; the robot process does not run
+            sample = rig.loop.tick()
+            rig.clock.now += PERIOD_S
+        assert sample is not None and np.all(sample.qdot_cmd_mm_s == 0.0)  # held
+        assert rig.loop.safety_state["clamping"] == ["stale-hold"]
+        caught_up = rig.periods(STALE + 2)
+        assert np.any(caught_up[-1].qdot_cmd_mm_s != 0.0), late  # moving again
+    assert rig.loop.status.tripped == ()
+    assert [reason for _, reason, _ in rig.trips()] == ["disconnected"]  # before the start
+    counters = rig.loop.safety_state["counters"]
+    assert counters["clamped_steps"]["stale-hold"] > 0 and counters["trips"]["stale-sensor"] == 0
+    assert not recorded(rig.close(), "stale-sensor")
+    assert any(e["kind"] == "safety-clamp" and e["data"]["reasons"] == ["stale-hold"]
+               for e in load_session(rig.path).events)
 
 
 def test_a_delay_beyond_the_bound_stops_motion_and_a_short_one_does_not(rig: Rig) -> None:
@@ -249,11 +289,16 @@ def test_a_delay_beyond_the_bound_stops_motion_and_a_short_one_does_not(rig: Rig
     rig.robot.inject("delay", PERIOD_S)  # one period late: still within the bound
     still = rig.periods(40)
     assert all(np.any(s.qdot_cmd_mm_s != 0.0) for s in still)
-    rig.robot.inject("delay", 10 * PERIOD_S)  # from now on, ten periods late
+    rig.robot.inject("delay", 10 * PERIOD_S)  # from now on, ten periods late: held
     periods, _ = periods_until_still(rig)
     assert periods <= STALE
+    held = rig.periods(40)
+    assert all(np.all(s.qdot_cmd_mm_s == 0.0) for s in held)
+    assert "stale-sensor" not in rig.loop.status.tripped  # 0.1 s old: not latched
+    rig.robot.inject("delay", 2 * STALE_TRIP * PERIOD_S)  # older than the time bound
+    periods_until_tripped(rig, "stale-sensor")
     trip = rig.trips()[-1]
-    assert trip[1] == "stale-sensor" and trip[2]["values"]["age_periods"] >= STALE
+    assert trip[1] == "stale-sensor" and trip[2]["values"]["age_s"] >= 0.25
     assert_still_serving(rig)
     assert recorded(rig.close(), "stale-sensor")
 
@@ -264,7 +309,8 @@ def test_garbage_is_rejected_counted_and_stops_motion_within_3_periods(rig: Rig)
     periods, _ = periods_until_still(rig)
     rejected = rig.loop.safety_state["plant"]["counters"]["rejected"]
     assert periods == STALE
-    assert rejected["malformed"] + rejected["checksum"] + rejected["version"] >= STALE
+    assert rejected["malformed"] + rejected["authentication"] + rejected["version"] >= STALE
+    assert periods + periods_until_tripped(rig, "stale-sensor") <= STALE_TRIP + 1
     assert_still_serving(rig)
     assert recorded(rig.close(), "stale-sensor")
 
@@ -276,6 +322,7 @@ def test_a_nan_force_is_never_used_and_stops_motion_within_3_periods(rig: Rig) -
     assert periods == STALE
     assert all(np.isfinite(s.tau_abc_mN).all() for s in samples)
     assert rig.loop.safety_state["plant"]["counters"]["rejected"]["non-finite"] >= STALE
+    assert periods + periods_until_tripped(rig, "stale-sensor") <= STALE_TRIP + 1
     assert_still_serving(rig)
     assert recorded(rig.close(), "stale-sensor")
 
@@ -340,6 +387,7 @@ def test_a_robot_killed_and_restarted_needs_a_reset_before_it_moves(rig: Rig) ->
     rig.kill_robot()
     periods, _ = periods_until_still(rig)
     assert periods <= STALE
+    periods_until_tripped(rig, "stale-sensor")
     assert_still_serving(rig)
     rig.restart_robot()
     rig.periods(int(3.0 / PERIOD_S) if rig.transport == "tcp" else 20)

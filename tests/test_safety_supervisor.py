@@ -23,9 +23,11 @@ LINK_UP = PlantHealth(kind="udp", connected=True, robot_session=1)
 
 
 def reading(force_mN: float = 100.0, age: int = 0, q: float = 0.0,
-            fault: bool = False) -> PlantReading:
+            fault: bool = False, age_s: float | None = None) -> PlantReading:
+    """age: in periods; age_s: in s (default: age periods of 10 ms)."""
     return PlantReading(q_mm=np.full(5, q), tau_abc_mN=np.array([force_mN, 0.0, 0.0]),
-                        t_s=0.0, age_periods=age, robot_fault=fault)
+                        t_s=0.0, age_periods=age,
+                        age_s=age * 0.01 if age_s is None else age_s, robot_fault=fault)
 
 
 def supervisor(**limits: object) -> Supervisor:
@@ -54,8 +56,27 @@ def test_a_force_above_the_limit_trips_at_once_and_stays_latched() -> None:
     assert sup.state_dict()["counters"]["trips"]["force-limit"] == 1
 
 
-def test_stale_data_trips_at_the_configured_age() -> None:
-    sup = supervisor(max_stale_periods=3)
+def test_stale_data_holds_at_the_periods_bound_and_trips_at_the_time_bound() -> None:
+    sup = supervisor(max_stale_periods=3, max_stale_s=0.25)
+    for age in (0, 1, 2):
+        assert sup.check(reading(age=age), LINK_UP, age, 0.0) == []
+        assert not sup.stale_hold(reading(age=age))
+    # 3 to 24 periods of 10 ms: held (no command), not latched.
+    for age in (3, 10, 24):
+        assert sup.check(reading(age=age), LINK_UP, age, 0.0) == []
+        assert sup.stale_hold(reading(age=age)) and sup.clamping == ("stale-hold",)
+    assert sup.state_dict()["counters"]["clamped_steps"]["stale-hold"] == 3
+    # Old in periods but not in time (the console's own loop was late): no trip either.
+    assert sup.check(reading(age=30, age_s=0.1), LINK_UP, 30, 0.0) == []
+    trips = sup.check(reading(age=25), LINK_UP, 25, 0.0)
+    assert reasons(trips) == ["stale-sensor"] and trips[0].values["age_periods"] == 25
+    assert trips[0].values["age_s"] == pytest.approx(0.25)
+    sup.check(reading(age=0), LINK_UP, 26, 0.0)
+    assert sup.reset() == ["stale-sensor"]
+
+
+def test_stale_data_trips_at_the_configured_age_without_a_time_bound() -> None:
+    sup = supervisor(max_stale_periods=3, max_stale_s=0.0)
     for age in (0, 1, 2):
         assert sup.check(reading(age=age), LINK_UP, age, 0.0) == []
     trips = sup.check(reading(age=3), LINK_UP, 3, 0.0)
@@ -144,6 +165,7 @@ def test_limits_come_from_a_safety_table_and_bad_values_are_named() -> None:
                          ({"force_limit_mN": "high"}, "force_limit_mN"),
                          ({"max_stale_periods": 0}, "max_stale_periods"),
                          ({"max_stale_periods": 2.5}, "max_stale_periods"),
+                         ({"max_stale_s": -0.1}, "max_stale_s"),
                          ({"joint_lower_mm": [1, 2]}, "joint_lower_mm"),
                          ({"joint_lower_mm": [5] * 5, "joint_upper_mm": [4] * 5}, "below")):
         with pytest.raises(SafetyConfigError, match=words):
