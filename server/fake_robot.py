@@ -490,9 +490,11 @@ class FakeRobot:
         if self.faults.silent:
             return False
         if self.transport == "udp":
+            if peer is None:
+                return False
             try:
-                self.sock.sendto(data, peer)  # type: ignore[arg-type]
-            except (OSError, TypeError):
+                self.sock.sendto(data, peer)
+            except OSError:
                 return False
             return True
         if self._client is None:

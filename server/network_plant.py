@@ -402,9 +402,9 @@ class NetworkPlant:
                            f"the loop every {self.period_s * 1000:g} ms")
         elif self._last_valid_s is None:
             detail = f"waiting for the robot at {self.address}"
-            if self._keys is not None and self._keys.link is None:
+            if self._keys is not None and self._keys.link is None and self.link.up:
                 detail += " (pairing)"
-            if self.link.detail:
+            elif self.link.detail:
                 detail += f" ({self.link.detail})"
         else:
             silent = self.clock() - self._last_valid_s
