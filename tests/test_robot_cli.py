@@ -20,6 +20,10 @@ import httpx
 import pytest
 import websockets.sync.client as ws_client
 
+from controller.scenario import load_scenario
+from server.loop import LoopSpec
+from server.robot_key import RobotKeyError, key_from_options
+
 PERIOD_S = 0.02  # both sides; a little slack for a loaded test machine
 KEY = "the robot CLI tests' link key"  # both sides get it as RCM_ROBOT_KEY
 ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RCM_ROBOT_KEY": KEY}
@@ -259,3 +263,18 @@ def test_fake_robot_starts_with_a_key_file_or_warns_without_one(tmp_path,
         ("authenticated link" in line) != insecure, line
     assert ("WARNING: --insecure-robot-link" in errors) == insecure
     assert KEY not in out + errors
+
+
+def test_the_key_from_the_environment_is_checked_and_never_shown(tmp_path) -> None:
+    key = key_from_options(None, {"RCM_ROBOT_KEY": f"  {KEY}\n"})
+    assert key is not None and key.secret == KEY.encode() and KEY not in repr(key)
+    assert key_from_options(None, {"RCM_ROBOT_KEY": ""}) is None
+    with pytest.raises(RobotKeyError, match="has 5 bytes"):
+        key_from_options(None, {"RCM_ROBOT_KEY": "short"})
+    path = tmp_path / "robot.key"
+    path.write_text("file key, 16 bytes or more")
+    path.chmod(0o600)  # the file wins over the variable
+    assert key_from_options(path, {"RCM_ROBOT_KEY": KEY}).secret == path.read_bytes()
+    assert KEY.encode() not in repr(LoopSpec(load_scenario("phantom-master-slave"), {},
+                                             "udp://127.0.0.1:9", robot_key=KEY.encode()
+                                             )).encode()
