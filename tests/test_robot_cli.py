@@ -162,7 +162,8 @@ def test_kill_restart_reset_and_the_force_limit_end_to_end(setup) -> None:
 
         # A force above the hard limit (a spike the robot's sensor reports).
         limit = state(http)["safety"]["limits"]["force_limit_mN"]
-        robot = Robot(transport, port, f"spike={2 * limit:g}@0.5")
+        # (2 s after the reset enables it: time for the test to see motion first)
+        robot = Robot(transport, port, f"spike={2 * limit:g}@2")
         connect_and_move(http)
         trip = wait_for(lambda: [t for t in state(http)["safety"]["trips"]
                                  if t["reason"] == "force-limit"], "the force trip")[0]
