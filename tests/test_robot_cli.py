@@ -138,8 +138,10 @@ def test_kill_restart_reset_and_the_force_limit_end_to_end(setup) -> None:
         now = state(http)
         assert not moving(http) and not now["safety"]["motion_enabled"]
         stale = [t for t in now["safety"]["trips"] if t["reason"] == "stale-sensor"]
-        if stale and now["loop"]["overruns"] == 0:  # the loop kept time: exactly at 3
-            assert stale[0]["values"]["age_periods"] == 3
+        if stale:  # held from 3 periods on, latched once the data is max_stale_s old
+            values = stale[0]["values"]
+            assert values["age_s"] >= now["safety"]["limits"]["max_stale_s"]
+            assert values["age_periods"] >= now["safety"]["limits"]["max_stale_periods"]
         assert http.get("/api/health").json()["status"] == "ok"  # still serving
         stream_url = str(http.base_url).replace("http://", "ws://").rstrip("/") + \
             "/api/stream"
