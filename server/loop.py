@@ -395,24 +395,24 @@ class ControlLoop:
             return None
         command = self._next_command()
         result = self.cycle.step(command)
+        # Sinks and listeners see everything in step order: this step's trips and
+        # clamps, its sample, then what holds from the next step on (the master zeroed
+        # by a trip, the end of a preset, a link change), so that a recording can be
+        # re-run record by record (sessions/resim.py).
         self._publish_safety(result.trips, result.sample, result.clamps_started,
                              result.clamp_detail)
         sample = result.sample
-        if sample is None:
-            return None
-        self.steps += 1
-        self._last_q_mm = sample.q_mm
-        if self._preset_run is not None:
-            self._preset_run.observe(sample)
-            if self._preset_run.done(self.plant.t_s):
-                self._end_preset("finished")
-        self.latest = sample
-        for sink in self._sinks:
-            try:
-                sink.sample(sample)
-            except Exception:  # one bad sink must not stop the others
-                self.sink_errors += 1
-                log.exception("sample sink %r failed", sink)
+        if sample is not None:
+            self.steps += 1
+            self._last_q_mm = sample.q_mm
+            self.latest = sample
+            for sink in self._sinks:
+                try:
+                    sink.sample(sample)
+                except Exception:  # one bad sink must not stop the others
+                    self.sink_errors += 1
+                    log.exception("sample sink %r failed", sink)
+        self._after_step(result.trips, sample)
         return sample
 
     def _next_command(self) -> OperatorCommand:
@@ -432,23 +432,31 @@ class ControlLoop:
 
     def _publish_safety(self, trips: tuple[Trip, ...], sample: Sample | None,
                         clamps_started: tuple[str, ...], clamp_detail: str) -> None:
-        """Events for this cycle's trips, clamps and link changes (before its sample
-        goes out, so a recording holds them in step order); a trip ends the preset and
-        zeroes the master, as the emergency stop does."""
+        """Events for this cycle's trips and clamps, at the cycle's step (before its
+        sample goes out)."""
         for trip in trips:
             described = trip.to_dict()
             self._emit("safety-trip", {"reason": trip.reason, "detail": trip.detail,
                                        "what": described["what"],
                                        "values": described["values"],
                                        "source": "supervisor"}, where=(trip.step, trip.t_s))
-        if trips:
-            if self._preset_run is not None:
-                self._end_preset("safety trip")
-            self._master = OperatorCommand.zero()
         if clamps_started and sample is not None:
             self._emit("safety-clamp", {"reasons": list(clamps_started),
                                         "detail": clamp_detail, "source": "supervisor"},
                        where=(sample.step, sample.t_s))
+
+    def _after_step(self, trips: tuple[Trip, ...], sample: Sample | None) -> None:
+        """What holds from the next step on, after this cycle's sample has gone out: a
+        trip ends the preset and zeroes the master, as the emergency stop does; a preset
+        that has played out ends; a change of the plant's link is told."""
+        if trips:
+            if self._preset_run is not None:
+                self._end_preset("safety trip")
+            self._master = OperatorCommand.zero()
+        elif sample is not None and self._preset_run is not None:
+            self._preset_run.observe(sample)
+            if self._preset_run.done(self.plant.t_s):
+                self._end_preset("finished")
         health = self.plant.health()
         link = (health.connected, health.robot_session)
         if link != self._link:

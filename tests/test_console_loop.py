@@ -18,6 +18,7 @@ from server.loop import (
     ControlLoop,
     paper_presets,
 )
+from server.safety import SafetyLimits
 from server.stream import SampleBuffer
 
 PERIOD_S = 0.01
@@ -192,6 +193,64 @@ def test_signal_set_preset_plays_the_script_by_twin_time() -> None:
     assert loop.latest.t_s - start_t == pytest.approx(total_s, abs=2 * PERIOD_S)
     assert loop.status.master.theta_rad_s[0] == 0.0
     assert recorder.events[-1][3]["preset_ended"] == "signal-set"
+
+
+class InterleavedRecorder:
+    """Samples and events in the one order the loop hands them out: ("sample" | kind,
+    step)."""
+
+    def __init__(self) -> None:
+        self.records: list[tuple[str, int]] = []
+
+    def sample(self, sample: Sample) -> None:
+        self.records.append(("sample", sample.step))
+
+    def event(self, kind: str, step: int, t_s: float, data: dict[str, Any]) -> None:
+        self.records.append((kind, step))
+
+
+def assert_in_step_order(records: list[tuple[str, int]]) -> None:
+    """Every event comes after the sample of the step before its own and before the
+    sample of its step (what sessions/resim.py relies on to re-run a recording)."""
+    last_sample = -1
+    for kind, step in records:
+        if kind == "sample":
+            assert step > last_sample, records
+            last_sample = step
+        else:
+            assert step == last_sample + 1, (kind, step, last_sample)
+
+
+def test_a_preset_that_plays_out_ends_after_its_last_sample() -> None:
+    loop = make_loop()
+    recorder = InterleavedRecorder()
+    loop.add_sink(recorder)
+    loop.add_event_listener(recorder.event)
+    run(loop, 3)
+    loop.play_preset("signal-set")
+    while loop.tick() is not None and loop.status.preset is not None:
+        pass
+    run(loop, 2)
+    events = [kind for kind, _ in recorder.records if kind != "sample"]
+    assert events[-1] == "master" and loop.status.preset is None  # the preset's end
+    assert_in_step_order(recorder.records)
+
+
+def test_a_trip_during_a_preset_ends_it_after_the_held_sample() -> None:
+    base = load_scenario("phantom-master-slave")
+    live = replace(base, step_s=PERIOD_S, events=())
+    loop = ControlLoop(Simulation.from_scenario(live), paper_presets(base),
+                       limits=SafetyLimits(force_limit_mN=150.0))
+    recorder = InterleavedRecorder()
+    loop.add_sink(recorder)
+    loop.add_event_listener(recorder.event)
+    loop.play_preset("signal-set")
+    while not loop.status.tripped:
+        assert loop.tick() is not None
+    run(loop, 2)
+    kinds = [kind for kind, _ in recorder.records]
+    assert "safety-trip" in kinds and loop.status.preset is None
+    assert_in_step_order(recorder.records)
 
 
 def test_sweep_preset_reverses_and_a_master_command_replaces_it() -> None:
