@@ -127,8 +127,7 @@ class SimulationRuntime(ControllerRuntime):
 def held_output(runtime: ControllerRuntime, q_mm: np.ndarray,
                 tau_abc_mN: np.ndarray) -> StepOutput:
     """The controller's report for a step held by the supervisor: zero joint velocity,
-    no learning, module idle; the force as measured. It equals what the fixed strategy
-    computes from a zero command, so a held step matches `sessions.resim.hold_step`."""
+    no learning, module idle; the force as measured."""
     return StepOutput(
         qdot_mm_s=np.zeros(5), state=runtime.learning, module="idle", learning=False,
         tau_xyz_mN=sensor_to_base(tau_abc_mN, runtime.robot.angles(q_mm)),

@@ -8,8 +8,8 @@ command the plant, and describe the step as a `Sample`.
     plant.command(limited.qdot)                    (zero while held)
 
 A held step (emergency stop or a trip) runs no controller: it commands zero, learns
-nothing and is reported as `controller.runtime.held_output` describes (module idle),
-which is how `sessions.resim.hold_step` holds the twin too. Learning is committed only
+nothing and is reported as `controller.runtime.held_output` describes (module idle);
+the re-simulation holds its twin through this same cycle. Learning is committed only
 for a step whose command went to the plant.
 
 The console's control loop (server/loop.py) runs one cycle per period; the

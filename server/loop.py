@@ -204,12 +204,15 @@ def paper_presets(scenario: Scenario) -> dict[str, Preset]:
 @dataclass(frozen=True)
 class Attachment:
     """Where an attached sink starts: the twin's state before its first step (a
-    `sessions.snapshot.TwinState`; None on a robot), the parameters then in force and
-    the index of that first step."""
+    `sessions.snapshot.TwinState`; None on a robot), the parameters then in force, the
+    index of that first step, and whether the emergency stop and which safety trips
+    then hold the plant."""
 
     twin_state: Any
     params: ControllerParams
     step: int
+    estop: bool = False
+    trips: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -754,7 +757,8 @@ class ControlLoop:
         from sessions.snapshot import copy_state
 
         return Attachment(None if self.sim is None else copy_state(self.sim),
-                          self.runtime.params, self.plant.step_index)
+                          self.runtime.params, self.plant.step_index,
+                          self.supervisor.estop, tuple(self.supervisor.trips))
 
     def detach(self, sink: SampleSink, listener: EventListener) -> Future[None]:
         """Disconnect what `attach` connected, between two steps."""

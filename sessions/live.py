@@ -250,6 +250,8 @@ class LiveRecording:
                 where = {"plant": loop.plant_kind}
             metadata = session_metadata(loop.scenario, attachment.params,
                                         loop.scenario.seed, source="console", label=label,
+                                        held={"estop": attachment.estop,
+                                              "trips": list(attachment.trips)},
                                         **where)
             recorder = Recorder(path, metadata)
         except BaseException:

@@ -7,12 +7,12 @@ The twin is rebuilt from the recording's metadata: the scenario from its raw TOM
 the twin state snapshot when the recording started mid-run. Then the records are
 replayed in order: an event with step k is applied when the twin is about to take
 step k (params -> `set_params`, eye-rotation -> `rotate_eye`, which starts at the
-twin's current time, reset, reset-learning, strategy; from estop, or a safety trip,
-to the operator's reset the twin is held as the console's loop holds it: zero command,
-fixed strategy, no learning), and each recorded sample's master command drives the step
-of the same number. A console session's other steps run through the console's own
-control cycle (server/cycle.py `twin_cycle`, its supervisor clamping only: the trips come
-from the recording), so the supervisor's speed and joint-limit clamps re-run exactly.
+twin's current time, reset, reset-learning, strategy), and each recorded sample's
+master command drives the step of the same number. A console session's steps run
+through the console's own control cycle (server/cycle.py `twin_cycle`), whose supervisor
+only clamps (the trips come from the recording) and holds the twin from an estop, or a
+safety trip, to the operator's reset, as the console's did (zero command, no learning):
+the supervisor's speed and joint-limit clamps and its held steps re-run exactly.
 Steps whose samples the recorder dropped are driven by the last master command known
 (from "master" events or the sample before).
 
@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -93,20 +93,6 @@ class ResimResult:
         }
 
 
-def hold_step(sim: Simulation) -> Sample:
-    """One step held by the emergency stop or a safety trip, exactly as the console's
-    control loop takes it (server/cycle.py, controller/runtime.py `held_output`): zero
-    command under the fixed strategy (qdot = 0, no learning), the sample labelled with
-    the strategy in force."""
-    params = sim.params
-    sim.params = params.updated(strategy="fixed")
-    try:
-        sample = sim.step(OperatorCommand.zero())
-    finally:
-        sim.params = params
-    return replace(sample, strategy=params.strategy)
-
-
 def _param_changes(data: dict[str, Any]) -> dict[str, Any]:
     """The changes of a "params" event: {"changes": {...}} (the console's loop) or bare."""
     if isinstance(data.get("changes"), dict):
@@ -143,13 +129,16 @@ def split_overrides(overrides: list[str]) -> tuple[dict[str, Any], list[tuple[st
 
 
 def _values_equal(a: Any, b: Any) -> bool:
-    """Exact equality of JSON-like values, with NaN equal to NaN and True unequal to 1."""
+    """Bit-for-bit equality of JSON-like values: 0.0 unequal to -0.0, NaN equal to NaN
+    (JSON keeps no NaN payload), True unequal to 1."""
     if isinstance(a, dict) and isinstance(b, dict):
         return a.keys() == b.keys() and all(_values_equal(a[k], b[k]) for k in a)
     if isinstance(a, list) and isinstance(b, list):
         return len(a) == len(b) and all(_values_equal(x, y) for x, y in zip(a, b, strict=True))
-    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
-        return True
+    if isinstance(a, float) and isinstance(b, float):
+        if math.isnan(a) or math.isnan(b):
+            return math.isnan(a) and math.isnan(b)
+        return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
     return isinstance(a, bool) == isinstance(b, bool) and bool(a == b)
 
 
@@ -204,17 +193,32 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
     # recording of the re-run holds): scripted ones kept, pinned changes left out.
     rerun_events: dict[int, dict[str, Any]] = {}
     held_command = OperatorCommand.zero()
-    estopped = False
-    tripped = False  # the console's safety supervisor held the plant
+    # A console recording says whether the emergency stop or the supervisor's trips held
+    # the plant when it started (its "held" metadata).
+    held_at_start = meta.get("held") or {}
+    if not isinstance(held_at_start, dict):
+        raise SessionError(f"{session.path}: session metadata 'held' is not an object")
+    estopped = bool(held_at_start.get("estop"))
+    tripped = bool(held_at_start.get("trips"))  # the console's supervisor held the plant
     filled = 0
 
-    # A headless run ("run") had no supervisor; the console's loop clamped every command.
-    cycle = None if meta.get("source") == "run" else twin_cycle(sim, trips=False)
+    # The console's control cycle on the re-run's twin. Its supervisor only clamps (the
+    # trips come from the recording) and holds the twin, as the console's did, while the
+    # recording says it was held. A headless run ("run") had no supervisor: its steps
+    # are the Simulation's own.
+    cycle = twin_cycle(sim, trips=False)
+    clamped = meta.get("source") != "run"
+
+    def hold(held: bool) -> None:
+        if held:
+            cycle.supervisor.latch_estop()
+        else:
+            cycle.supervisor.release_estop()
+
+    hold(estopped or tripped)
 
     def take_step(command: OperatorCommand) -> Sample:
-        if estopped or tripped:
-            return hold_step(sim)
-        if cycle is None:
+        if not clamped and cycle.supervisor.motion_allowed:
             return sim.step(command)
         sample = cycle.step(command).sample
         assert sample is not None  # the twin gives a reading every step
@@ -282,6 +286,7 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
             else:
                 skipped.append(event)
                 continue
+            hold(estopped or tripped)
             applied.append(event)
             rerun_events[index] = event
         else:

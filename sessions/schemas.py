@@ -42,7 +42,7 @@ SCENE_TOPIC = "/scene"
 #   master        {theta1_rad_s, theta2_rad_s, insertion_mm_s}: the operator's command
 #                 from step k on (every sample also carries the command it was given)
 #   estop         {}: emergency stop latched: from step k the twin is held (zero command,
-#                 fixed strategy, no learning; server/loop.py ControlLoop._hold_step)
+#                 no learning; server/cycle.py ControlCycle)
 #   estop-reset   {}: the stop is released
 #   reset         {}: Simulation.reset() (step numbers and twin time restart at 0)
 #   reset-learning {}: Simulation.reset_learning()

@@ -7,6 +7,7 @@ exactly."""
 from __future__ import annotations
 
 import copy
+import math
 from pathlib import Path
 from typing import Any
 
@@ -16,14 +17,14 @@ import pytest
 from controller.master import MasterScript
 from controller.scenario import Scenario, build_scenario, load_scenario
 from controller.simulation import Sample, Simulation, run_scenario
-from controller.step import OperatorCommand
 from server.cycle import twin_cycle
 from server.loop import CommandRejectedError, ControlLoop, paper_presets
 from server.network_plant import NetworkPlant
 from server.safety import with_safety_overrides
+from sessions.live import LiveRecording
 from sessions.reader import load_session
 from sessions.recording import Recorder, start_recording
-from sessions.resim import hold_step, resimulate
+from sessions.resim import resimulate
 
 PERIOD_S = 0.01
 
@@ -80,18 +81,28 @@ def test_the_cycle_on_the_twin_gives_the_simulations_samples_bit_for_bit(strateg
     assert [s.to_dict() for s in got] == [s.to_dict() for s in expected]
 
 
-def test_a_held_step_is_the_resimulations_hold_step():
-    scenario = load_scenario("phantom-master-slave")
-    ours, theirs = Simulation.from_scenario(scenario), Simulation.from_scenario(scenario)
-    cycle = twin_cycle(ours)
-    command = OperatorCommand(np.array([0.05, 0.0]), 0.2)
-    for _ in range(30):
-        assert cycle.step(command).sample.to_dict() == theirs.step(command).to_dict()
-    cycle.supervisor.latch_estop()
-    ours.rotate_eye(0.1, (0.0, 1.0, 0.0), 0.5)
-    theirs.rotate_eye(0.1, (0.0, 1.0, 0.0), 0.5)
-    for _ in range(20):
-        assert cycle.step(command).sample.to_dict() == hold_step(theirs).to_dict()
+def test_held_steps_re_simulate_bit_for_bit_also_from_a_recording_started_held(
+        tmp_path: Path) -> None:
+    """A held step commands +0.0 (the fixed strategy's zero command gives -0.0), and a
+    recording that starts while the emergency stop holds the twin re-runs held: with
+    the eye turned, an adaptive twin let go would turn itself (human-caused module)."""
+    loop = ControlLoop(Simulation.from_scenario(live(load_scenario("phantom-master-slave"))))
+    loop.estop()
+    loop.rotate_eye(np.pi / 18, (1.0, 0.0, 0.0), 0.2)
+    run(loop, 40)
+    assert loop.latest.tau_norm_mN > 200.0  # above beta + c
+    recording = LiveRecording(loop, tmp_path)
+    state = recording.start("held")
+    run(loop, 20)
+    loop.estop_reset()
+    run(loop, 20)
+    recording.stop()
+    session = load_session(tmp_path / state["file"])
+    assert session.metadata["held"] == {"estop": True, "trips": []}
+    assert all(math.copysign(1.0, v) == 1.0 for v in session.samples[0]["qdot_cmd_mm_s"])
+    assert session.samples[-1]["module"] == "human-caused"
+    result = resimulate(session)
+    assert result.identical, result.first_difference
 
 
 def test_the_hard_force_limit_stops_motion_within_one_period_and_freezes_learning(

@@ -15,7 +15,7 @@ from controller.simulation import Simulation
 from controller.step import OperatorCommand
 from sessions.reader import load_session
 from sessions.recording import Recorder, session_metadata, start_recording
-from sessions.resim import ResimError, metrics, record_rerun, resimulate
+from sessions.resim import ResimError, first_difference, metrics, record_rerun, resimulate
 from sessions.snapshot import capture_state, restore_state
 
 
@@ -43,6 +43,13 @@ def test_resim_of_a_hand_driven_session_with_events_reproduces_every_sample(tmp_
     assert len(result.rerun) == len(samples)
     kinds = [e["kind"] for e in result.events_applied]
     assert kinds == ["params", "eye-rotation", "strategy", "estop", "estop-reset"]
+
+
+def test_samples_are_compared_bit_for_bit():
+    assert first_difference({"q": [1.0, 0.0]}, {"q": [1.0, -0.0]}) == "q"
+    assert first_difference({"q": [float("nan")]}, {"q": [float("nan")]}) is None
+    assert first_difference({"learning": True}, {"learning": 1}) == "learning"
+    assert first_difference({"t_s": 0.1}, {"t_s": 0.30000000000000004 - 0.2}) == "t_s"
 
 
 def test_snapshot_round_trip_continues_bit_for_bit():

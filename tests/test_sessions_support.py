@@ -9,6 +9,7 @@ import numpy as np
 from controller.scenario import Scenario, load_scenario
 from controller.simulation import Sample, Simulation, run_scenario
 from controller.step import OperatorCommand
+from server.cycle import twin_cycle
 from sessions.recording import Recorder, record_run, session_metadata
 
 
@@ -36,6 +37,8 @@ def hand_driven_session(path: Path, steps: int = 60) -> tuple[list[Sample], list
         recorder.event(kind, sim.step_index, sim.plant_state.t_s, data)
 
     stopped = False
+    held = twin_cycle(sim, trips=False)  # holds the twin as the console's loop does
+    held.supervisor.latch_estop()
     for k in range(steps):
         if k == 10:
             new = sim.set_params(beta_mN=60.0)
@@ -56,12 +59,7 @@ def hand_driven_session(path: Path, steps: int = 60) -> tuple[list[Sample], list
             event("estop-reset", {})
         command = OperatorCommand(np.array([0.04 if k < 30 else -0.03, 0.01]),
                                   0.1 if k % 20 < 10 else -0.1)
-        if stopped:
-            from sessions.resim import hold_step
-
-            sample = hold_step(sim)
-        else:
-            sample = sim.step(command)
+        sample = held.step(OperatorCommand.zero()).sample if stopped else sim.step(command)
         recorder.sample(sample)
         samples.append(sample)
     recorder.close()
