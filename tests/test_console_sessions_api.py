@@ -5,6 +5,8 @@ viser on its internal port, a sessions directory of the test's own)."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -150,6 +152,36 @@ def test_resimulating_a_console_session(server: Server, recorded: dict[str, Any]
         assert response.status_code == 422, (body, response.text)
         assert words in json.dumps(response.json()["detail"])
     assert server.get("/api/replay/resim") == other
+
+
+def test_the_whole_paper_signal_set_resimulates_exactly_in_the_api_and_the_cli(
+        server: Server) -> None:
+    """The panel's "Paper signal set" recorded from before it starts until after it has
+    played out (about 8 s at the console's 10 ms: the loop runs in real time)."""
+    started = server.ok("/api/recording/start", {"label": "signal set"})
+    wait_for(lambda: server.get("/api/recording")["samples"] > 3)
+    server.ok("/api/master/preset", {"name": "signal-set"})
+    wait_for(lambda: server.get("/api/master")["preset"] == "signal-set")
+    polling.wait_for(lambda: server.get("/api/master")["preset"] is None, timeout_s=60)
+    samples = server.get("/api/recording")["samples"]
+    wait_for(lambda: server.get("/api/recording")["samples"] > samples + 3)
+    stopped = server.ok("/api/recording/stop")["last"]
+    assert stopped["error"] is None and stopped["dropped"] == 0
+    session = load_session(stopped["path"])
+    assert [e["data"]["reason"] for e in session.events if "preset_ended" in e["data"]] \
+        == ["finished"]
+    assert len(session.samples) > 800  # the 80 steps of 0.1 s, at 10 ms
+
+    catalogue = server.ok(f"/api/sessions/{started['id']}/resim", {})
+    assert catalogue["identical"] is True, catalogue["first_difference"]
+    assert catalogue["original"]["steps"] == len(session.samples)
+    replayed = server.ok("/api/replay/resim", {"session": started["id"]})
+    assert replayed["status"] == "done" and replayed["identical"] is True
+    cli = subprocess.run([sys.executable, "-m", "server.cli", "resim", started["id"],
+                          "--dir", str(server.console.sessions_dir), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert cli.returncode == 0, cli.stderr
+    assert json.loads(cli.stdout)["identical"] is True
 
 
 def test_resim_of_a_chosen_session_starts_its_replay(server: Server,
