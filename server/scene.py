@@ -56,7 +56,7 @@ from server.loop import MASTER_MAX_INSERTION_MM_S, LoopStatus, command_dict
 from server.loop_process import LoopProcess
 from server.stream import SampleBuffer
 from sessions.live import LiveRecording
-from sessions.player import RESIM_KEYS, ConsolePlayer, PlayerFrame
+from sessions.player import ConsolePlayer, PlayerFrame
 from sessions.reader import sample_from_dict
 from sessions.replay import SPEEDS
 
@@ -496,9 +496,9 @@ class ConsoleScene:
             # Not "beta (mN)" again: labels name the panel's inputs (and tests find them).
             labels = {"beta_mN": "beta (re-run, mN)", "c_mN": "c (re-run, mN)",
                       "l_r": "l_r (re-run)"}
-            self.resim_inputs = {key: gui.add_number(labels[key], 0.0, min=0.0,
+            self.resim_inputs = {key: gui.add_number(label, 0.0, min=0.0,
                                                      step=0.1 if key == "l_r" else 5.0)
-                                 for key in RESIM_KEYS}
+                                 for key, label in labels.items()}
             self.resim_button = gui.add_button("Re-simulate")
             self.resim_button.on_click(lambda event: self._session_action(self._resimulate))
             self.resim_md = gui.add_markdown("")
@@ -595,8 +595,8 @@ class ConsoleScene:
         self.resim_button.disabled = True
         self.resim_md.content = "re-simulating…"
         try:
-            self.player.resimulate(None, None if strategy == AS_RECORDED else strategy,
-                                   changes)
+            self.player.resimulate(None if strategy == AS_RECORDED else strategy,
+                                   [f"{key}={value!r}" for key, value in changes.items()])
         finally:
             self._resim_busy = False
             self.resim_button.disabled = False

@@ -9,12 +9,15 @@
 - GET    /api/sessions/{id}/download   the MCAP file
 - DELETE /api/sessions/{id}            {"deleted": id}
 - POST   /api/sessions/{id}/resim      body {"strategy": "fixed" | null, "set":
-                                        ["beta_mN=50", ...]}: the `resim` metrics plus
-                                        {"overlay": {time_s, original_force_mN,
-                                        rerun_force_mN}} for the force-trace overlay
+                                        ["beta_mN=50", ...]} (`ResimRequest`, which
+                                        POST /api/replay/resim takes too): the `resim`
+                                        metrics plus {"overlay": {time_s,
+                                        original_force_mN, rerun_force_mN}} for the
+                                        force-trace overlay
 
 Errors: 400 for an id that is not a plain session name (ids cannot leave the
-directory) or a bad re-simulation request, 404 for no such session, 409 for deleting a
+directory) or a bad re-simulation override (the detail, one line, says which and why;
+a body of another shape gets 422), 404 for no such session, 409 for deleting a
 session being recorded, 422 for a file that is not a readable session (the detail says
 why, for example that it needs `rcm-console sessions recover`), 503 if the
 re-simulation process failed. Recording and replaying in the live console are
@@ -23,13 +26,14 @@ sessions/console_api.py's routes.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import FileResponse
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from controller.params import STRATEGIES
 from sessions.catalogue import (
@@ -38,18 +42,37 @@ from sessions.catalogue import (
     SessionNotFoundError,
 )
 from sessions.reader import SessionError
+from sessions.resim import ResimError, check_request
 from sessions.resim_worker import ResimWorker, ResimWorkerError, resim_summary
+
+# Keys of the console's earlier re-simulation body, which took these three as numbers.
+_FORMER_KEYS = ("beta_mN", "c_mN", "l_r")
 
 
 class ResimRequest(BaseModel):
-    """A re-simulation: another strategy and/or `key=value` overrides (as the CLI)."""
+    """A re-simulation, the one body of every re-simulation route: another strategy
+    and/or `key=value` overrides, as `rcm-console resim --strategy --set`. Given keys
+    hold for the whole re-run (recorded changes of them are skipped)."""
 
     model_config = ConfigDict(extra="forbid")
     strategy: Literal[STRATEGIES] | None = Field(  # type: ignore[valid-type]
         None, description="fixed, adaptive or airs; default: as recorded")
     set: list[Annotated[str, Field(max_length=200)]] = Field(
         default_factory=list, max_length=32,
-        description="key=value overrides, as `rcm-console resim --set` (beta_mN=50, ...)")
+        description="key=value overrides, as `rcm-console resim --set`: controller keys "
+                    "(beta_mN=50, c_mN=80, l_r=2) or scenario keys "
+                    "(eye.rotational_stiffness_mNmm_per_rad=1e5)")
+
+    @model_validator(mode="before")
+    @classmethod
+    def _not_the_former_shape(cls, body: Any) -> Any:
+        if isinstance(body, dict):
+            former = [key for key in _FORMER_KEYS if key in body]
+            if former:
+                raise ValueError(
+                    f"give {', '.join(former)} as overrides: "
+                    + json.dumps({"set": [f"{key}={body[key]}" for key in former]}))
+        return body
 
 
 def make_router(sessions_dir: Path,
@@ -115,10 +138,9 @@ def make_router(sessions_dir: Path,
 
     @router.post("/api/sessions/{session_id}/resim")
     def resim(session_id: str, request: ResimRequest) -> dict[str, Any]:
-        from sessions.resim import ResimError
-
         path = path_of(session_id)
         try:
+            check_request(path, request.strategy, request.set)  # at once, not in the worker
             if worker is None:
                 return resim_summary(str(path), request.strategy, request.set)
             return worker.run(str(path), request.strategy, request.set)

@@ -14,15 +14,18 @@ Replay (sessions/player.py), one state shared with the panel, the scene and the 
 - POST /api/replay/speed         body {"speed": 0.25..8}
 - POST /api/replay/seek          body {"time_s": session time in s}
 - GET  /api/replay/trace         ?until_index=i: the page's trace columns up to sample i
-- POST /api/replay/resim         body {"session"?, "strategy"?, "beta_mN"?, "c_mN"?,
-                                 "l_r"?, "set": ["key=value", ...]}: re-run the replayed
-                                 (or given) session; both runs' metrics
+- POST /api/replay/resim         body {"session"?, "strategy"?, "set": ["key=value",
+                                 ...]} (POST /api/sessions/{id}/resim's body, plus the
+                                 session): re-run the replayed (or given) session; both
+                                 runs' metrics
 - GET  /api/replay/resim         the latest re-simulation
 
-Errors: 400 for an invalid session id, 404 for no such session, 409 for a request that
-is not possible now (already recording, no replay on, a re-simulation running, the
-session still being recorded), 422 for a bad value or an unreadable session file, 500
-when the recording cannot be written, 503 if the re-simulation process failed.
+Errors: 400 for an invalid session id or a bad re-simulation override (one line
+naming it), 404 for no such session, 409 for a request that is not possible now
+(already recording, no replay on, a re-simulation running, the session still being
+recorded), 422 for a bad value or body or an unreadable session file, 500 when the
+recording cannot be written, 503 if the re-simulation process failed. A request
+refused changes nothing.
 """
 
 from __future__ import annotations
@@ -30,24 +33,24 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Annotated, Any, Literal
+from typing import Any
 
 from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller.params import STRATEGIES
+from sessions.api import ResimRequest
 from sessions.catalogue import InvalidSessionIdError, SessionNotFoundError
 from sessions.live import LiveRecording, RecordingStateError
 from sessions.player import ConsolePlayer, PlayerError
 from sessions.recording import RecordingError
 from sessions.replay import MAX_SPEED, MIN_SPEED
+from sessions.resim import ResimError
 from sessions.resim_worker import ResimWorkerError
 
 # Bodies refuse unknown keys and non-finite numbers, and state each value's range in the
 # OpenAPI schema (wide bounds of sense; the player's and the twin's checks still apply).
 BODY_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
 SESSION_ID = Field(max_length=200, description="a session id from GET /api/sessions")
-Override = Annotated[str, Field(max_length=200)]
 
 
 class RecordingStart(BaseModel):
@@ -73,24 +76,13 @@ class ReplaySeek(BaseModel):
                           "session's first record); clamped to the session")
 
 
-class ReplayResim(BaseModel):
-    """Re-run with another strategy and/or parameters; given keys hold for the whole
-    re-run (recorded changes of them are skipped), as `rcm-console resim`."""
+class ReplayResim(ResimRequest):
+    """`ResimRequest` (the body of POST /api/sessions/{id}/resim), of the replayed
+    session or of the one named."""
 
     model_config = BODY_CONFIG
     session: str | None = Field(None, max_length=200,
                                 description="a session id; default: the one replayed")
-    strategy: Literal[STRATEGIES] | None = Field(  # type: ignore[valid-type]
-        None, description="fixed, adaptive or airs; default: as recorded")
-    beta_mN: float | None = Field(None, ge=0.0, le=10_000.0,
-                                  description="robot-caused threshold on |tau| (mN)")
-    c_mN: float | None = Field(None, ge=0.0, le=10_000.0,
-                               description="human-caused margin above beta (mN)")
-    l_r: float | None = Field(None, ge=0.0, le=100.0,
-                              description="learning rate (the paper's units)")
-    set: list[Override] = Field(default_factory=list, max_length=32,
-                                description="further key=value overrides, as "
-                                            "`rcm-console resim --set`")
 
 
 def finite(value: Any) -> Any:
@@ -109,7 +101,7 @@ def http_errors() -> Iterator[None]:
     """Map the sessions errors to HTTP statuses (see the module docstring)."""
     try:
         yield
-    except InvalidSessionIdError as exc:
+    except (InvalidSessionIdError, ResimError) as exc:
         raise HTTPException(400, str(exc)) from exc
     except SessionNotFoundError as exc:
         raise HTTPException(404, str(exc)) from exc
@@ -188,12 +180,12 @@ def make_console_router(recording: LiveRecording, player: ConsolePlayer,
 
     @router.post("/replay/resim", summary="re-simulate the replayed (or given) session")
     def resim(body: ReplayResim) -> dict[str, Any]:
-        changes = {key: value for key in ("beta_mN", "c_mN", "l_r")
-                   if (value := getattr(body, key)) is not None}
         with http_errors():
             if body.session is not None and body.session != player.session_id:
+                # A bad request must not start a replay (which stops the live master).
+                player.check_resim(body.strategy, body.set, session_id=body.session)
                 started(player.start(body.session))
-            return finite(player.resimulate(None, body.strategy, changes, body.set))
+            return finite(player.resimulate(body.strategy, body.set))
 
     @router.get("/replay/resim", summary="the latest re-simulation")
     def get_resim() -> dict[str, Any]:

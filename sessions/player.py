@@ -29,19 +29,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from controller.params import STRATEGIES, ControllerParams
 from sessions.catalogue import Catalogue
 from sessions.reader import Session, SessionError, load_session
 from sessions.replay import MAX_SPEED, MIN_SPEED, SPEEDS, Replay, ReplayFrame
-from sessions.resim import ResimError, split_overrides
+from sessions.resim import check_request, prepare
 from sessions.resim_worker import ResimWorker
 
 # The page's traces show this much twin time (web_assets/console.js TRACE_WINDOW_S).
 TRACE_WINDOW_S = 20.0
 # A trace window of a fast loop is thinned to at most this many points.
 MAX_TRACE_POINTS = 4000
-# The panel's and the API's re-simulation inputs: controller keys a user may change.
-RESIM_KEYS = ("beta_mN", "c_mN", "l_r")
 
 
 class PlayerError(RuntimeError):
@@ -317,25 +314,38 @@ class ConsolePlayer:
         with self._lock:
             return dict(self._resim)
 
-    def resimulate(self, session_id: str | None = None, strategy: str | None = None,
-                   changes: dict[str, float] | None = None,
+    def check_resim(self, strategy: str | None = None, overrides: list[str] | None = None,
+                    session_id: str | None = None) -> dict[str, Any]:
+        """Check a re-simulation of the replayed session, or of `session_id`, against its
+        metadata (only that is read), changing nothing; the changes it asks for.
+        ResimError for a bad strategy or override, PlayerError if no session is given,
+        and what `start` raises for a bad `session_id`."""
+        if session_id is None or session_id == self.session_id:
+            with self._lock:
+                session = self._require().session
+            return prepare(session.metadata, session.path, strategy, overrides).changes
+        path = self.catalogue.path(session_id)
+        if self.is_recording(path):
+            raise PlayerError(f"session {session_id!r} is being recorded; stop the "
+                              "recording first")
+        return check_request(path, strategy, overrides).changes
+
+    def resimulate(self, strategy: str | None = None,
                    overrides: list[str] | None = None) -> dict[str, Any]:
-        """Re-run the replayed session (or `session_id`, which then starts replaying)
-        with `strategy` and controller `changes` (beta_mN, c_mN, l_r) and further
-        `key=value` overrides, and keep the re-run's |tau| for the overlay. Blocks until
-        done; returns resim_state(). ResimError for a bad value (nothing is run),
-        PlayerError if no session is given or a re-simulation is running already."""
-        if session_id is not None and session_id != self.session_id:
-            self.start(session_id)
+        """Re-run the replayed session with `strategy` and `key=value` overrides (as
+        `rcm-console resim --strategy --set`), and keep the re-run's |tau| for the
+        overlay. Blocks until done; returns resim_state(). ResimError for a bad value
+        (nothing is run, nothing changes), PlayerError if no replay is on or a
+        re-simulation is running already."""
+        overrides = list(overrides or [])
+        changes = self.check_resim(strategy, overrides)
         with self._lock:
             loaded = self._require()
-        overrides = self._resim_overrides(loaded.session, strategy, changes or {},
-                                          list(overrides or []))
         if not self._resim_running.acquire(blocking=False):
             raise PlayerError("a re-simulation is running; wait for it to finish")
         try:
             request = {"session": loaded.session_id, "strategy": strategy,
-                       "changes": {**(changes or {})}, "overrides": overrides}
+                       "changes": changes, "overrides": overrides}
             with self._lock:
                 self._resim = {"status": "running", **request}
             try:
@@ -354,32 +364,3 @@ class ConsolePlayer:
             return self.resim_state()
         finally:
             self._resim_running.release()
-
-    @staticmethod
-    def _resim_overrides(session: Session, strategy: str | None, changes: dict[str, Any],
-                         overrides: list[str]) -> list[str]:
-        """The `key=value` overrides for sessions.resim, checked here first so that a
-        bad value is refused at once (ResimError) instead of in the worker."""
-        if strategy is not None and strategy not in STRATEGIES:
-            raise ResimError(f"unknown strategy {strategy!r}; choose one of "
-                             f"{', '.join(STRATEGIES)}")
-        unknown = sorted(set(changes) - set(RESIM_KEYS))
-        if unknown:
-            raise ResimError(f"cannot change {', '.join(unknown)} here; use overrides "
-                             "(key=value)")
-        for key, value in changes.items():
-            if isinstance(value, bool) or not isinstance(value, int | float) \
-                    or not math.isfinite(value):
-                raise ResimError(f"{key} must be a finite number, got {value!r}")
-        texts = [f"{key}={float(value)!r}" for key, value in changes.items()] + overrides
-        controller, _ = split_overrides(texts)
-        try:
-            recorded = ControllerParams(**session.metadata["params"])
-            recorded.updated(**controller, **({} if strategy is None
-                                              else {"strategy": strategy}))
-        except (KeyError, TypeError) as exc:
-            raise SessionError(f"{session.path}: the recorded parameters do not build: "
-                               f"{exc}") from exc
-        except ValueError as exc:
-            raise ResimError(str(exc)) from exc
-        return texts

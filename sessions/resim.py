@@ -45,7 +45,14 @@ from controller.scenario import (
 from controller.simulation import Sample, Simulation
 from controller.step import OperatorCommand
 from server.cycle import twin_cycle
-from sessions.reader import Session, SessionError, load_session, master_command
+from server.safety import SafetyLimits
+from sessions.reader import (
+    Session,
+    SessionError,
+    SessionReader,
+    load_session,
+    master_command,
+)
 from sessions.recording import SessionWriter, session_metadata
 from sessions.snapshot import restore_state
 
@@ -53,7 +60,11 @@ _CONTROLLER_KEYS = {f.name for f in fields(ControllerParams)}
 
 
 class ResimError(ValueError):
-    """A re-simulation cannot be set up or run; the message names the problem."""
+    """A re-simulation cannot be set up or run; the message, one line, names the
+    problem."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(message.split()))
 
 
 @dataclass
@@ -151,6 +162,57 @@ def first_difference(recorded: dict[str, Any], rerun: dict[str, Any]) -> str | N
     return None
 
 
+@dataclass(frozen=True)
+class ResimSetup:
+    """What a re-run starts from: the scenario (with the request's scenario overrides),
+    the seed, the recorded parameters and the re-run's, and what the request changes
+    (controller keys, the strategy among them, held for the whole re-run, and scenario
+    keys)."""
+
+    scenario: Scenario
+    seed: int
+    original_params: ControllerParams
+    params: ControllerParams
+    controller_changes: dict[str, Any]
+    scenario_overrides: tuple[tuple[str, Any], ...]
+
+    @property
+    def changes(self) -> dict[str, Any]:
+        return self.controller_changes | dict(self.scenario_overrides)
+
+
+def prepare(metadata: dict[str, Any], where: str | Path, strategy: str | None = None,
+            overrides: list[str] | None = None) -> ResimSetup:
+    """Check a re-simulation request (a strategy and `key=value` overrides, as
+    `rcm-console resim --strategy --set`) against a session's metadata and build what
+    the re-run starts from; reads nothing but the metadata, so it is cheap. Raises
+    ResimError naming a bad strategy, key or value, SessionError for metadata that
+    lacks what a re-run needs (`where` names the file)."""
+    controller_changes, scenario_overrides = split_overrides(list(overrides or []))
+    if strategy is not None:
+        controller_changes["strategy"] = strategy
+    try:
+        raw = apply_overrides(metadata["scenario_raw"], scenario_overrides)
+        scenario = build_scenario(raw)
+        SafetyLimits.from_scenario_raw(raw)  # the re-run's cycle clamps with these
+        original_params = ControllerParams(**metadata["params"])
+        params = original_params.updated(**controller_changes)
+        seed = int(metadata["seed"])
+    except KeyError as exc:
+        raise SessionError(f"{where}: session metadata lacks {exc}") from exc
+    except (ScenarioError, ValueError, TypeError) as exc:
+        raise ResimError(str(exc)) from exc
+    return ResimSetup(scenario, seed, original_params, params, controller_changes,
+                      tuple(scenario_overrides))
+
+
+def check_request(path: str | Path, strategy: str | None = None,
+                  overrides: list[str] | None = None) -> ResimSetup:
+    """`prepare` for the session file at `path`, reading only its metadata."""
+    with SessionReader(path) as reader:
+        return prepare(reader.metadata, path, strategy, overrides)
+
+
 def resimulate(session: Session | str | Path, strategy: str | None = None,
                overrides: list[str] | None = None) -> ResimResult:
     """Re-run a session (a Session or a path) with an optional strategy and `key=value`
@@ -158,20 +220,8 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
     if not isinstance(session, Session):
         session = load_session(session)
     meta = session.metadata
-    controller_changes, scenario_overrides = split_overrides(list(overrides or []))
-    if strategy is not None:
-        controller_changes["strategy"] = strategy
-    try:
-        raw = apply_overrides(meta["scenario_raw"], scenario_overrides)
-        scenario = build_scenario(raw)
-        original_params = ControllerParams(**meta["params"])
-        params = original_params.updated(**controller_changes)
-        seed = int(meta["seed"])
-    except KeyError as exc:
-        raise SessionError(f"{session.path}: session metadata lacks {exc}") from exc
-    except (ScenarioError, ValueError, TypeError) as exc:
-        raise ResimError(str(exc)) from exc
-
+    setup = prepare(meta, session.path, strategy, overrides)
+    scenario, params, seed = setup.scenario, setup.params, setup.seed
     sim = Simulation(scenario, params, seed)
     notes: list[str] = []
     if "initial_state" in meta:
@@ -184,7 +234,7 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
                      "twin state snapshot: the re-run starts from the scenario's initial state")
         sim.step_index = session.samples[0]["step"]
 
-    pinned = set(controller_changes)
+    pinned = set(setup.controller_changes)
     rerun: list[Sample] = []
     rerun_for_original: list[int] = []
     applied: list[dict[str, Any]] = []
@@ -300,10 +350,9 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
             rerun_for_original.append(len(rerun))
             rerun.append(take_step(held_command))
 
-    result = ResimResult(scenario, seed, original_params, params, controller_changes
-                         | dict(scenario_overrides), session.samples, rerun,
-                         rerun_for_original, session.sample_times_s, filled, applied, skipped,
-                         rerun_events, notes=notes)
+    result = ResimResult(scenario, seed, setup.original_params, params, setup.changes,
+                         session.samples, rerun, rerun_for_original, session.sample_times_s,
+                         filled, applied, skipped, rerun_events, notes=notes)
     result.identical = True
     for i, j in enumerate(rerun_for_original):
         key = first_difference(session.samples[i], rerun[j].to_dict())

@@ -135,7 +135,7 @@ def test_resimulating_a_console_session(server: Server, recorded: dict[str, Any]
     catalogue = server.ok(f"/api/sessions/{recorded['id']}/resim", {})
     assert catalogue["identical"] is True
     assert len(catalogue["overlay"]["rerun_force_mN"]) == same["original"]["steps"]
-    other = server.ok("/api/replay/resim", {"beta_mN": 20.0})
+    other = server.ok("/api/replay/resim", {"set": ["beta_mN=20"]})
     assert other["status"] == "done" and other["identical"] is False
     assert other["changes"] == {"beta_mN": 20.0}
     for run in ("original", "rerun"):
@@ -145,12 +145,21 @@ def test_resimulating_a_console_session(server: Server, recorded: dict[str, Any]
     # The overlay: a re-run |tau| beside every recorded sample of the trace.
     trace = server.get("/api/replay/trace", until_index=150)["columns"]
     assert len(trace["rerun"]) == len(trace["norm"]) and None not in trace["rerun"]
-    # Bad values are refused at once and change nothing.
-    for body, words in (({"beta_mN": -5.0}, "beta"), ({"strategy": "magic"}, "strategy"),
-                        ({"set": ["nonsense"]}, "key=value"), ({"gain": 1}, "gain")):
+    # Bad overrides get 400 and one line naming them, other bodies 422 (the former
+    # shape with the one to use); all are refused at once and change nothing.
+    for body, words in (({"set": ["beta_mN=-5"]}, "beta_mN"),
+                        ({"set": ["nonsense"]}, "key=value"),
+                        ({"set": ["safety.force_limit_mN=-1"]}, "safety.force_limit_mN"),
+                        ({"set": ["eye.no_such_key=1"]}, "no_such_key")):
+        response = server.post("/api/replay/resim", body)
+        assert response.status_code == 400, (body, response.text)
+        detail = response.json()["detail"]
+        assert words in detail and "\n" not in detail, detail
+    for body, words in (({"beta_mN": -5.0}, '{"set": ["beta_mN=-5.0"]}'),
+                        ({"strategy": "magic"}, "strategy"), ({"gain": 1}, "gain")):
         response = server.post("/api/replay/resim", body)
         assert response.status_code == 422, (body, response.text)
-        assert words in json.dumps(response.json()["detail"])
+        assert words in json.dumps(response.json()["detail"]).replace('\\"', '"')
     assert server.get("/api/replay/resim") == other
 
 
@@ -186,6 +195,12 @@ def test_the_whole_paper_signal_set_resimulates_exactly_in_the_api_and_the_cli(
 
 def test_resim_of_a_chosen_session_starts_its_replay(server: Server,
                                                      recorded: dict[str, Any]) -> None:
+    server.ok("/api/master", {"theta1_rad_s": 0.02})
+    refused = server.post("/api/replay/resim", {"session": recorded["id"],
+                                                "set": ["safety.force_limit_mN=-1"]})
+    assert refused.status_code == 400, refused.text
+    assert server.get("/api/replay")["active"] is False  # no replay was started
+    assert server.get("/api/master")["theta1_rad_s"] == 0.02  # the master still drives
     result = server.ok("/api/replay/resim", {"session": recorded["id"], "strategy": "fixed"})
     assert result["status"] == "done" and result["strategy"] == "fixed"
     assert result["rerun"]["strategy"] == "fixed"

@@ -139,8 +139,14 @@ def test_resim_endpoint_overlays_force_traces(client):
     other = client.post("/api/sessions/20250101-110000-live/resim",
                         json={"strategy": "fixed", "set": ["beta_mN=10"]})
     assert other.status_code == 200 and other.json()["identical"] is False
-    bad = client.post("/api/sessions/20250101-110000-live/resim", json={"set": ["beta_mN"]})
-    assert bad.status_code == 400
+    for overrides, words in ((["beta_mN"], "key=value"),
+                             (["safety.force_limit_mN=-1"], "safety.force_limit_mN"),
+                             (["l_r=nan"], "l_r")):
+        bad = client.post("/api/sessions/20250101-110000-live/resim", json={"set": overrides})
+        assert bad.status_code == 400, bad.text
+        assert words in bad.json()["detail"] and "\n" not in bad.json()["detail"]
+    former = client.post("/api/sessions/20250101-110000-live/resim", json={"beta_mN": 50})
+    assert former.status_code == 422 and "beta_mN=50" in former.text
 
 
 def test_new_session_paths_are_fresh_and_tidy(tmp_path):

@@ -163,6 +163,9 @@ def test_resim_command_line(tmp_path):
 
     bad = _rcm("resim", str(path), "--set", "no_such_key=1")
     assert bad.returncode == 2 and "no_such_key" in bad.stderr
+    unsafe = _rcm("resim", str(path), "--set", "safety.force_limit_mN=-1")
+    assert unsafe.returncode == 2 and unsafe.stdout == ""
+    assert unsafe.stderr.count("\n") == 1 and "safety.force_limit_mN" in unsafe.stderr
     missing = _rcm("resim", str(tmp_path / "absent.mcap"))
     assert missing.returncode == 2 and "no such file" in missing.stderr
 
