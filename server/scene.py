@@ -168,12 +168,13 @@ def resim_text(resim: dict[str, Any]) -> str:
     if status != "done" or not resim.get("original") or not resim.get("rerun"):
         return ""
     original, rerun = resim["original"], resim["rerun"]
-    changes = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-                        for k, v in (resim.get("changes") or {}).items())
-    strategy = resim.get("strategy")
-    what = ", ".join(x for x in (f"strategy={strategy}" if strategy else "", changes) if x)
-    rows = [("strategy", "strategy", "{}"), ("mean |tau| (mN)", "mean_force_mN", "{:.0f}"),
-            ("peak |tau| (mN)", "peak_force_mN", "{:.0f}"),
+    # The changes hold the strategy too, when one was asked for.
+    what = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                     for k, v in (resim.get("changes") or {}).items())
+    # A bare | ends a table cell (GitHub-flavoured markdown, as viser renders): \| is one.
+    rows = [("strategy", "strategy", "{}"),
+            ("mean \\|tau\\| (mN)", "mean_force_mN", "{:.0f}"),
+            ("peak \\|tau\\| (mN)", "peak_force_mN", "{:.0f}"),
             ("theta1 range (rad)", "theta1_range_rad", "{:.3f}"),
             ("theta2 range (rad)", "theta2_range_rad", "{:.3f}"),
             ("mean RCM error (mm)", "mean_rcm_error_mm", "{:.3f}"),
