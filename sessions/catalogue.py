@@ -7,9 +7,11 @@ it). The directory is configurable: `--sessions-dir`, else $RCM_SESSIONS_DIR, el
 ~/.local/share/rcm-console/sessions (or $XDG_DATA_HOME/rcm-console/sessions).
 
 Listing reads each file's metadata and summary records through MCAP's index (no pass
-over the samples, except for a file that lacks the summary record), and remembers the
-result per (path, size, modification time). A file that is not a readable session is
-listed with status "damaged" and the reason, and never stops the listing.
+over the samples, except for a file that lacks the summary record), checks the file's
+checksums as inspecting it does (`SessionReader.verify`: a file listed "ok" is one that
+inspect reads), and remembers the result per (path, size, modification time). A file
+that is not a readable session is listed with status "damaged" and the reason, and
+never stops the listing; a symlink that leads out of the directory is not listed.
 """
 
 from __future__ import annotations
@@ -87,12 +89,16 @@ def session_path(sessions_dir: str | Path, session_id: str) -> Path:
         raise InvalidSessionIdError(f"invalid session id {session_id!r}")
     directory = Path(sessions_dir).resolve()
     path = directory / f"{session_id}{SUFFIX}"
-    resolved = path.resolve()
-    if resolved.parent != directory:  # a symlink pointing elsewhere
+    if not _inside(directory, path):  # a symlink pointing elsewhere
         raise InvalidSessionIdError(f"session {session_id!r} is outside the sessions directory")
-    if not resolved.is_file():
+    if not path.resolve().is_file():
         raise SessionNotFoundError(f"no session {session_id!r} in {directory}")
     return path
+
+
+def _inside(directory: Path, path: Path) -> bool:
+    """Whether `path` is in `directory` (resolved) once its symlinks are followed."""
+    return path.resolve().parent == directory
 
 
 def _iso_from_mtime(path: Path) -> str:
@@ -109,6 +115,7 @@ def _entry(path: Path) -> dict[str, Any]:
     }
     try:
         with SessionReader(path) as reader:
+            reader.verify()  # as inspect (load_session) does: listed ok, inspected ok
             meta = reader.metadata
             summary = reader.session_summary
             if summary is None:  # an older or foreign file: compute from the samples
@@ -146,8 +153,11 @@ class Catalogue:
             return []
         entries = []
         seen = set()
+        directory = self.dir.resolve()
         for path in sorted(self.dir.glob(f"*{SUFFIX}")):
-            if not path.is_file() or not is_valid_id(session_id(path)):
+            # As session_path: no symlink out of the directory, only files.
+            if not is_valid_id(session_id(path)) or not _inside(directory, path) \
+                    or not path.is_file():
                 continue
             try:
                 stat = path.stat()

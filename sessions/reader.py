@@ -15,16 +15,21 @@ from __future__ import annotations
 
 import bisect
 import json
+import os
 import struct
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
+import zstandard
 from mcap.exceptions import McapError
+from mcap.opcode import Opcode
 from mcap.reader import SeekingReader
 from mcap.records import Message
+from mcap.writer import MCAP0_MAGIC
 
 from controller.simulation import Sample
 from controller.step import OperatorCommand
@@ -35,9 +40,18 @@ from sessions.schemas import (
     SUMMARY_METADATA_NAME,
 )
 
-# What reading a damaged file can raise inside the mcap package.
+# What reading a damaged file can raise inside the mcap package (zstandard's error for
+# a chunk that does not decompress).
 _MCAP_FAILURES = (McapError, struct.error, EOFError, ValueError, KeyError, OSError,
-                  MemoryError)
+                  MemoryError, zstandard.ZstdError)
+
+# The end of an MCAP file: the footer record (opcode, length, summary_start,
+# summary_offset_start, summary_crc) and the closing magic; before the summary section
+# (or the footer, without one) the data end record (opcode, length, data_section_crc).
+_FOOTER = struct.Struct("<BQQQI")
+_DATA_END = struct.Struct("<BQI")
+_MAGIC_BYTES = len(MCAP0_MAGIC)
+_CRC_BLOCK_BYTES = 1 << 20
 
 
 class SessionError(ValueError):
@@ -147,6 +161,54 @@ class SessionReader:
         stats = summary.statistics
         self.start_ns: int = stats.message_start_time
         self.end_ns: int = stats.message_end_time
+
+    def verify(self) -> None:
+        """Check the file's checksums as written: the summary section's CRC, and the data
+        section's (one pass over the file, nothing decoded), or where the writer kept
+        none (sessions recorded before the data checksum was turned on), each chunk's (the
+        chunks decompressed, no message decoded). SessionError naming the damage."""
+        path, stream = self.path, self._file
+        size = os.fstat(stream.fileno()).st_size
+        footer_at = size - _MAGIC_BYTES - _FOOTER.size
+        stream.seek(footer_at)
+        end = stream.read(_FOOTER.size + _MAGIC_BYTES)
+        opcode, _, summary_start, _, summary_crc = _FOOTER.unpack(end[:_FOOTER.size])
+        if opcode != Opcode.FOOTER or end[_FOOTER.size:] != MCAP0_MAGIC:
+            raise SessionError(f"{path}: damaged (no MCAP footer where it belongs)")
+        if summary_crc and summary_crc != self._crc(summary_start or footer_at,
+                                                    size - _MAGIC_BYTES - 4):
+            raise SessionError(f"{path}: damaged (the index does not match its checksum). "
+                               f"Run `rcm-console sessions recover {path}`.")
+        data_end_at = (summary_start or footer_at) - _DATA_END.size
+        stream.seek(data_end_at)
+        opcode, length, data_crc = _DATA_END.unpack(stream.read(_DATA_END.size))
+        if opcode != Opcode.DATA_END or length != 4:
+            raise SessionError(f"{path}: damaged (no MCAP data end record)")
+        if data_crc:
+            if data_crc != self._crc(0, data_end_at):
+                raise SessionError(f"{path}: damaged (the data do not match their "
+                                   f"checksum). Run `rcm-console sessions recover {path}`.")
+            return
+        try:
+            stream.seek(0)
+            for _ in SeekingReader(stream, validate_crcs=True).iter_messages():
+                pass
+        except _MCAP_FAILURES as exc:
+            raise SessionError(f"{path}: damaged data ({exc}). Run `rcm-console sessions "
+                               f"recover {path}`.") from exc
+
+    def _crc(self, start: int, end: int) -> int:
+        """CRC-32 of the file's bytes [start, end)."""
+        stream, crc = self._file, 0
+        stream.seek(start)
+        remaining = end - start
+        while remaining > 0:
+            block = stream.read(min(remaining, _CRC_BLOCK_BYTES))
+            if not block:
+                break
+            crc = zlib.crc32(block, crc)
+            remaining -= len(block)
+        return crc
 
     def close(self) -> None:
         self._file.close()
@@ -264,8 +326,10 @@ class Session:
 
 
 def load_session(path: str | Path) -> Session:
-    """Read a whole session; raises SessionError on any problem with the file."""
+    """Read a whole session; raises SessionError on any problem with the file (a
+    checksum that does not match included: `SessionReader.verify`)."""
     with SessionReader(path) as reader:
+        reader.verify()
         session = Session(Path(path), reader.metadata, reader.session_summary,
                           reader.channels(), 0.0)
         for record in reader.records():

@@ -25,6 +25,7 @@ import contextlib
 import importlib.metadata
 import json
 import math
+import os
 import threading
 import time
 from collections import deque
@@ -311,8 +312,12 @@ class SessionWriter:
             self._file: BinaryIO = open(self.path, "wb")  # noqa: SIM115 (closed in finish)
         except OSError as exc:
             raise RecordingError(f"cannot record to {self.path}: {exc.strerror}") from exc
+        stat = os.fstat(self._file.fileno())
+        self._identity = (stat.st_dev, stat.st_ino)
+        # The data section's checksum too, so that a reader can verify the whole file
+        # in one pass (sessions.reader.SessionReader.verify).
         self._writer = Writer(self._file, chunk_size=chunk_size,
-                              compression=CompressionType.ZSTD)
+                              compression=CompressionType.ZSTD, enable_data_crcs=True)
         self._writer.start(profile="", library=f"rcm-console/{software_version()}")
         self._channels: dict[str, int] = {}
         for spec in CHANNELS:
@@ -356,15 +361,32 @@ class SessionWriter:
         return log_time_ns
 
     def flush(self) -> None:
+        """Close the open chunk and hand the file to the OS; RecordingError if the file
+        is no longer at its path (see `check_in_place`)."""
         self._writer.flush()
+        self.check_in_place()
+
+    def check_in_place(self) -> None:
+        """RecordingError if the file being written is no longer at its path: deleted,
+        moved or replaced, what is written goes nowhere a reader will look."""
+        try:
+            stat = os.stat(self.path)
+        except OSError:
+            stat = None
+        if stat is None or (stat.st_dev, stat.st_ino) != self._identity:
+            raise RecordingError("the file was deleted or replaced while it was being "
+                                 "recorded; the recording is lost")
 
     def finish(self, dropped: int = 0) -> None:
+        """Write the summary and the index and close the file; RecordingError if the file
+        is no longer at its path."""
         if self.finished:
             return
         self.finished = True
         try:
             self._writer.add_metadata(SUMMARY_METADATA_NAME, self.stats.as_metadata(dropped))
             self._writer.finish()
+            self.check_in_place()
         finally:
             self._file.close()
 

@@ -170,7 +170,8 @@ def _salvage_into(source: Path, temporary: Path) -> RecoveryReport:
     except OSError as exc:
         raise SessionError(f"cannot write {temporary.parent}: {exc.strerror}") from exc
     with open(source, "rb") as stream, out_file as out:
-        writer = Writer(out, chunk_size=DEFAULT_CHUNK_SIZE, compression=CompressionType.ZSTD)
+        writer = Writer(out, chunk_size=DEFAULT_CHUNK_SIZE, compression=CompressionType.ZSTD,
+                        enable_data_crcs=True)
         salvage = _Salvage(writer)
         good_offset = 0
         try:

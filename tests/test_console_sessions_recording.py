@@ -8,6 +8,7 @@ from concurrent.futures import Future
 from pathlib import Path
 
 import numpy as np
+import polling
 import pytest
 
 from controller.scenario import load_scenario
@@ -74,6 +75,20 @@ def test_a_file_that_cannot_be_written_leaves_nothing_behind(tmp_path: Path) -> 
     assert not recording.recording and recording.state()["file"] is None
     assert not blocked.read_text().startswith("\x89MCAP")
     assert all(getattr(sink, "name", "") != "recorder" for sink in loop._sinks)
+    run(loop, 3)  # the loop goes on
+
+
+def test_a_file_deleted_while_recording_is_reported_not_a_clean_stop(tmp_path: Path) -> None:
+    loop = make_loop()
+    recording = LiveRecording(loop, tmp_path)
+    state = recording.start("doomed")
+    run(loop, 20)
+    (tmp_path / state["file"]).unlink()  # by hand, from outside the console
+    polling.wait_for(lambda: recording.state()["error"], 5, "the recorder to notice")
+    assert "deleted" in recording.state()["error"]
+    stopped = recording.stop()["last"]
+    assert stopped["error"] is not None and "deleted" in stopped["error"]
+    assert not (tmp_path / state["file"]).exists()
     run(loop, 3)  # the loop goes on
 
 

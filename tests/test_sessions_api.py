@@ -14,6 +14,7 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 from test_sessions_support import hand_driven_session, scripted_session
 
+from sessions import recording
 from sessions.api import make_router
 from sessions.catalogue import (
     Catalogue,
@@ -22,6 +23,7 @@ from sessions.catalogue import (
     new_session_path,
     session_path,
 )
+from sessions.reader import SessionError
 
 
 @pytest.fixture()
@@ -107,14 +109,65 @@ def test_ids_that_leave_the_directory_are_refused(client, tmp_path, bad_id):
 
 def test_symlink_out_of_the_directory_is_refused(sessions_dir, tmp_path):
     outside = tmp_path / "elsewhere.mcap"
-    outside.write_bytes(b"secret")
+    scripted_session(outside)  # a readable session, only not in the directory
     os.symlink(outside, sessions_dir / "link.mcap")
+    os.symlink(sessions_dir / "20250101-100000-fixed.mcap", sessions_dir / "alias.mcap")
+    listed = {e["id"] for e in Catalogue(sessions_dir).list()}
+    assert "link" not in listed and "alias" in listed  # a link inside it may stay
     with pytest.raises(InvalidSessionIdError):
         session_path(sessions_dir, "link")
     with pytest.raises(InvalidSessionIdError):
         session_path(sessions_dir, "../elsewhere")
     with pytest.raises(SessionNotFoundError):
         session_path(sessions_dir, "nothing-here")
+
+
+def flipped_copies(source, directory, count=40):
+    """Copies of `source` in `directory`, each with one bit flipped, spread over the
+    file from its first byte to its last."""
+    data = source.read_bytes()
+    directory.mkdir()
+    for i in range(count):
+        offset = i * (len(data) - 1) // (count - 1)
+        flipped = bytearray(data)
+        flipped[offset] ^= 1 << (i % 8)
+        (directory / f"flip-{offset:07d}.mcap").write_bytes(bytes(flipped))
+    return directory
+
+
+def listed_and_inspected(directory):
+    """{id: (listing status, whether inspect reads it)}."""
+    catalogue = Catalogue(directory)
+    out = {}
+    for entry in catalogue.list():
+        try:
+            catalogue.inspect(entry["id"])
+            readable = True
+        except SessionError:
+            readable = False
+        out[entry["id"]] = (entry["status"], readable)
+    return out
+
+
+def test_a_bit_flipped_file_is_listed_damaged_as_inspect_refuses_it(sessions_dir, tmp_path):
+    found = listed_and_inspected(flipped_copies(sessions_dir / "20250101-110000-live.mcap",
+                                                tmp_path / "flipped"))
+    assert len(found) == 40
+    assert set(found.values()) == {("damaged", False)}, found  # every flip is caught
+
+
+def test_files_without_a_data_checksum_list_as_they_inspect(tmp_path, monkeypatch):
+    """Sessions recorded before the data section's checksum was kept: the listing checks
+    each chunk's instead, and says "ok" exactly for the files inspect reads."""
+    class WriterOfOld(recording.Writer):
+        def __init__(self, *args, **options):
+            super().__init__(*args, **{**options, "enable_data_crcs": False})
+
+    monkeypatch.setattr(recording, "Writer", WriterOfOld)
+    hand_driven_session(tmp_path / "old.mcap", steps=40)
+    found = listed_and_inspected(flipped_copies(tmp_path / "old.mcap", tmp_path / "flipped"))
+    assert all((status == "ok") == readable for status, readable in found.values()), found
+    assert sum(status == "damaged" for status, _ in found.values()) > 30
 
 
 def test_active_recordings_are_marked_and_protected(sessions_dir):

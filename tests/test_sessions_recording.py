@@ -19,6 +19,7 @@ from sessions.reader import SessionError, SessionReader, load_session, sample_fr
 from sessions.recording import (
     Recorder,
     RecordingError,
+    SessionWriter,
     make_event,
     session_metadata,
 )
@@ -180,6 +181,17 @@ def test_reader_errors_are_clear(tmp_path):
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     with pytest.raises(SessionError, match="sessions recover"):
         load_session(cut)
+
+
+def test_a_file_deleted_before_it_is_finished_is_an_error(tmp_path):
+    scenario = load_scenario("phantom-master-slave")
+    sim = Simulation.from_scenario(scenario)
+    path = tmp_path / "gone.mcap"
+    writer = SessionWriter(path, session_metadata(scenario, sim.params, sim.seed))
+    writer.write_sample(sim.step(OperatorCommand.zero()).to_dict(), 1)
+    path.unlink()
+    with pytest.raises(RecordingError, match="deleted"):
+        writer.finish()
 
 
 def test_run_record_from_the_command_line(tmp_path):
