@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.scenario import Scenario
 from controller.simulation import Sample
 
 
@@ -20,28 +21,47 @@ def run_metrics(samples: Sequence[Sample], after_s: float | None = None) -> dict
     that time (for example the end of an eye rotation)."""
     if not samples:
         raise ValueError("a run with no samples has no metrics")
-    force = np.array([s.tau_norm_mN for s in samples])
-    theta = np.array([s.theta_rad for s in samples])
     # The RCM error is known only to the twin; a robot's samples leave it None.
-    errors = [s.rcm_error_mm for s in samples if s.rcm_error_mm is not None]
+    return column_metrics(
+        np.array([s.tau_norm_mN for s in samples]), np.array([s.theta_rad for s in samples]),
+        np.array([s.t_s for s in samples]),
+        np.array([s.rcm_error_mm for s in samples if s.rcm_error_mm is not None]),
+        {"learning_steps": int(sum(s.learning for s in samples)),
+         "robot_caused_steps": int(sum(s.module == "robot-caused" for s in samples)),
+         "human_caused_steps": int(sum(s.module == "human-caused" for s in samples))},
+        after_s)
+
+
+def column_metrics(force_mN: np.ndarray, theta_rad: np.ndarray, t_s: np.ndarray,
+                   rcm_error_mm: np.ndarray, counts: dict[str, int],
+                   after_s: float | None = None) -> dict[str, Any]:
+    """`run_metrics` from a run's columns (a session's recorder keeps them, so that its
+    metrics need no pass over the samples): |tau| (mN), theta (n x 2, rad) and t (s)
+    of every sample, the known RCM errors (mm), and the counts of learning,
+    robot-caused and human-caused steps."""
     out: dict[str, Any] = {
-        "steps": len(samples),
-        "duration_s": samples[-1].t_s + (samples[1].t_s - samples[0].t_s
-                                          if len(samples) > 1 else 0.0),
-        "mean_force_mN": float(force.mean()),
-        "peak_force_mN": float(force.max()),
-        "theta1_range_rad": float(np.ptp(theta[:, 0])),
-        "theta2_range_rad": float(np.ptp(theta[:, 1])),
-        "mean_rcm_error_mm": float(np.mean(errors)) if errors else None,
-        "max_rcm_error_mm": float(np.max(errors)) if errors else None,
-        "learning_steps": int(sum(s.learning for s in samples)),
-        "robot_caused_steps": int(sum(s.module == "robot-caused" for s in samples)),
-        "human_caused_steps": int(sum(s.module == "human-caused" for s in samples)),
+        "steps": len(force_mN),
+        "duration_s": float(t_s[-1] + (t_s[1] - t_s[0] if len(t_s) > 1 else 0.0)),
+        "mean_force_mN": float(force_mN.mean()),
+        "peak_force_mN": float(force_mN.max()),
+        "theta1_range_rad": float(np.ptp(theta_rad[:, 0])),
+        "theta2_range_rad": float(np.ptp(theta_rad[:, 1])),
+        "mean_rcm_error_mm": float(np.mean(rcm_error_mm)) if len(rcm_error_mm) else None,
+        "max_rcm_error_mm": float(np.max(rcm_error_mm)) if len(rcm_error_mm) else None,
+        **counts,
     }
     if after_s is not None:
-        late = [s.tau_norm_mN for s in samples if s.t_s > after_s + 1e-9]
-        out["peak_force_after_mN"] = float(max(late)) if late else 0.0
+        late = force_mN[t_s > after_s + 1e-9]
+        out["peak_force_after_mN"] = float(late.max()) if len(late) else 0.0
     return out
+
+
+def first_event_end_s(scenario: Scenario) -> float | None:
+    """End of the scenario's first eye rotation (what `peak_force_after_mN` counts from,
+    as `rcm-console run` reports it)."""
+    if not scenario.events:
+        return None
+    return scenario.events[0].start_s + scenario.events[0].duration_s
 
 
 def relative_metrics(strategy_metrics: dict[str, Any],

@@ -24,6 +24,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from controller.metrics import first_event_end_s, run_metrics
+from controller.scenario import Scenario, ScenarioError, build_scenario
 from sessions.reader import SessionError, SessionReader, load_session
 from sessions.schemas import SAMPLE_TOPIC
 
@@ -190,22 +192,24 @@ class Catalogue:
 
 def inspect_session(path: str | Path) -> dict[str, Any]:
     """What a session holds: metadata, duration, channels {topic, schema, messages},
-    event counts and the `rcm-console run` metrics of its samples. SessionError on a
-    damaged file."""
-    from controller.scenario import ScenarioError, build_scenario
-    from sessions.resim import summary_metrics_of
-
+    event counts and the `rcm-console run` metrics of its samples. The recorder writes
+    the counts and the metrics in the summary record when it closes the file: they are
+    read from there, not from the samples (a file without them, older or recovered, is
+    read whole). SessionError on a damaged file."""
     path = Path(path)
-    session = load_session(path)
-    meta = session.metadata
-    metrics = None
-    if session.samples:
-        try:
-            scenario = build_scenario(meta["scenario_raw"])
-        except (KeyError, TypeError, ValueError, ScenarioError) as exc:
-            raise SessionError(f"{path}: the recorded scenario does not build: {exc}") from exc
-        metrics = summary_metrics_of(scenario, meta.get("strategy", ""), meta.get("seed", 0),
-                                     session.sample_objects())
+    with SessionReader(path) as reader:
+        reader.verify()
+        meta, summary = reader.metadata, reader.session_summary or {}
+        channels, duration_s = reader.channels(), reader.duration_s
+    if "metrics" in summary and "event_kinds" in summary:
+        samples, events, run = summary["samples"], dict(summary["event_kinds"]), \
+            summary["metrics"]
+    else:
+        session = load_session(path)
+        samples = len(session.samples)
+        events = dict(Counter(e.get("kind", "?") for e in session.events))
+        run = run_metrics(session.sample_objects(),
+                          first_event_end_s(_scenario_of(meta, path))) if samples else None
     described = {key: meta.get(key) for key in (
         "scenario", "seed", "strategy", "step_s", "software_version", "created", "source",
         "label", "parent")}
@@ -213,10 +217,20 @@ def inspect_session(path: str | Path) -> dict[str, Any]:
         "id": session_id(path), "file": str(path), **described,
         "params": meta.get("params"),
         "starts_mid_run": "initial_state" in meta,
-        "duration_s": session.duration_s,
-        "samples": len(session.samples),
-        "dropped": (session.summary or {}).get("dropped"),
-        "channels": session.channels,
-        "events": dict(Counter(e.get("kind", "?") for e in session.events)),
-        "metrics": metrics,
+        "duration_s": duration_s,
+        "samples": samples,
+        "dropped": summary.get("dropped"),
+        "channels": channels,
+        "events": events,
+        # As `rcm-console run` prints them (server/cli_run.py summary_metrics).
+        "metrics": None if run is None else {
+            "scenario": _scenario_of(meta, path).name, "strategy": meta.get("strategy", ""),
+            "seed": meta.get("seed", 0), **run},
     }
+
+
+def _scenario_of(meta: dict[str, Any], path: Path) -> Scenario:
+    try:
+        return build_scenario(meta["scenario_raw"])
+    except (KeyError, TypeError, ValueError, ScenarioError) as exc:
+        raise SessionError(f"{path}: the recorded scenario does not build: {exc}") from exc

@@ -28,6 +28,7 @@ import math
 import os
 import threading
 import time
+from array import array
 from collections import deque
 from collections.abc import Iterable
 from datetime import UTC, datetime
@@ -38,6 +39,7 @@ import numpy as np
 import pinocchio as pin
 from mcap.writer import CompressionType, Writer
 
+from controller.metrics import column_metrics, first_event_end_s
 from controller.params import ControllerParams
 from controller.scenario import Scenario, build_scenario
 from controller.simulation import Sample, Simulation
@@ -239,33 +241,58 @@ class SceneGeometry:
 
 
 class SummaryStats:
-    """Running totals for the `rcm.session.summary` record."""
+    """Running totals for the `rcm.session.summary` record, and the columns the run's
+    metrics (`controller.metrics.column_metrics`) are computed from at the close, so
+    that inspecting a session reads them instead of its samples (8 bytes a value: about
+    10 MB for 200,000 samples)."""
 
-    def __init__(self, step_s: float) -> None:
+    def __init__(self, step_s: float, after_s: float | None = None) -> None:
         self.step_s = step_s
+        self.after_s = after_s
         self.samples = 0
         self.events = 0
+        self.event_kinds: dict[str, int] = {}
         self.force_sum_mN = 0.0
         self.peak_force_mN = 0.0
         self.first_log_ns: int | None = None
         self.first_sample_ns: int | None = None
         self.last_sample_ns: int | None = None
         self.strategies: list[str] = []
+        self._force_mN = array("d")
+        self._theta_rad = array("d")  # theta1, theta2 of each sample
+        self._t_s = array("d")
+        self._rcm_error_mm = array("d")  # the known ones (a robot's samples have none)
+        self._counts = {"learning_steps": 0, "robot_caused_steps": 0,
+                        "human_caused_steps": 0}
 
     def add_sample(self, sample: dict[str, Any], log_time_ns: int) -> None:
+        """Count a sample dict (KeyError, TypeError or ValueError, and nothing counted,
+        for one that lacks a value)."""
         norm = float(sample["force_mN"]["norm"])
+        theta1, theta2 = (float(v) for v in sample["theta_rad"])
+        t_s, error, module = float(sample["t_s"]), sample["rcm_error_mm"], sample["module"]
+        learning, strategy = bool(sample["learning"]), sample["strategy"]
+        if error is not None:
+            self._rcm_error_mm.append(float(error))
         self.samples += 1
         self.force_sum_mN += norm
         self.peak_force_mN = max(self.peak_force_mN, norm)
-        if sample["strategy"] not in self.strategies:
-            self.strategies.append(sample["strategy"])
+        if strategy not in self.strategies:
+            self.strategies.append(strategy)
+        self._force_mN.append(norm)
+        self._theta_rad.extend((theta1, theta2))
+        self._t_s.append(t_s)
+        self._counts["learning_steps"] += learning
+        self._counts["robot_caused_steps"] += module == "robot-caused"
+        self._counts["human_caused_steps"] += module == "human-caused"
         self._seen(log_time_ns)
         if self.first_sample_ns is None:
             self.first_sample_ns = log_time_ns
         self.last_sample_ns = log_time_ns
 
-    def add_event(self, log_time_ns: int) -> None:
+    def add_event(self, kind: str, log_time_ns: int) -> None:
         self.events += 1
+        self.event_kinds[kind] = self.event_kinds.get(kind, 0) + 1
         self._seen(log_time_ns)
 
     def _seen(self, log_time_ns: int) -> None:
@@ -279,12 +306,22 @@ class SummaryStats:
             return 0.0
         return (self.last_sample_ns - self.first_log_ns) / 1e9 + self.step_s
 
+    def metrics(self) -> dict[str, Any] | None:
+        """The run's metrics (`controller.metrics.run_metrics` of the samples written),
+        None without samples."""
+        if not self.samples:
+            return None
+        return column_metrics(np.frombuffer(self._force_mN),
+                              np.frombuffer(self._theta_rad).reshape(-1, 2),
+                              np.frombuffer(self._t_s), np.frombuffer(self._rcm_error_mm),
+                              dict(self._counts), self.after_s)
+
     def as_metadata(self, dropped: int) -> dict[str, str]:
         values = {
             "duration_s": self.duration_s, "samples": self.samples, "events": self.events,
-            "peak_force_mN": self.peak_force_mN,
+            "event_kinds": self.event_kinds, "peak_force_mN": self.peak_force_mN,
             "mean_force_mN": self.force_sum_mN / self.samples if self.samples else 0.0,
-            "strategies": self.strategies, "dropped": dropped,
+            "strategies": self.strategies, "dropped": dropped, "metrics": self.metrics(),
         }
         return {key: json.dumps(value) for key, value in values.items()}
 
@@ -303,7 +340,8 @@ class SessionWriter:
         self.path = Path(path)
         encoded = _check_metadata(metadata)
         self.geometry = SceneGeometry(metadata["scenario_raw"])
-        self.stats = SummaryStats(float(metadata["step_s"]))
+        self.stats = SummaryStats(float(metadata["step_s"]),
+                                  first_event_end_s(build_scenario(metadata["scenario_raw"])))
         self.scene_period_ns = int(scene_period_s * 1e9)
         self._last_scene_ns: int | None = None
         self._last_log_ns = 0
@@ -357,7 +395,7 @@ class SessionWriter:
         """Write an event dict {kind, step, t_s, data}; returns the log time used."""
         log_time_ns = self._next_time(log_time_ns)
         self._add(EVENT_TOPIC, event, log_time_ns)
-        self.stats.add_event(log_time_ns)
+        self.stats.add_event(str(event["kind"]), log_time_ns)
         return log_time_ns
 
     def flush(self) -> None:

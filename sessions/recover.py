@@ -24,6 +24,8 @@ from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from controller.metrics import first_event_end_s
+from controller.scenario import build_scenario
 from sessions.reader import SessionError
 from sessions.recording import DEFAULT_CHUNK_SIZE, SummaryStats
 from sessions.schemas import (
@@ -110,7 +112,10 @@ class _Salvage:
             self.writer.add_metadata(record.name, dict(record.metadata))
             if record.name == SESSION_METADATA_NAME:
                 with contextlib.suppress(KeyError, ValueError, TypeError):
-                    self.stats = SummaryStats(float(json.loads(record.metadata["step_s"])))
+                    meta = {key: json.loads(record.metadata[key])
+                            for key in ("step_s", "scenario_raw")}
+                    self.stats = SummaryStats(float(meta["step_s"]), first_event_end_s(
+                        build_scenario(meta["scenario_raw"])))
         elif isinstance(record, Attachment):
             self.writer.add_attachment(record.create_time, record.log_time, record.name,
                                        record.media_type, record.data)
@@ -123,7 +128,10 @@ class _Salvage:
                 self.stats.add_sample(json.loads(message.data), message.log_time)
                 self.last_sample_ns = message.log_time
         elif topic == EVENT_TOPIC:
-            self.stats.add_event(message.log_time)
+            kind = "?"  # as inspect counts an event without a kind
+            with contextlib.suppress(ValueError, AttributeError):
+                kind = str(json.loads(message.data).get("kind", "?"))
+            self.stats.add_event(kind, message.log_time)
 
 
 def recover_session(source: str | Path, output: str | Path | None = None, *,

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from controller.metrics import run_metrics
+from controller.metrics import first_event_end_s, run_metrics
 from controller.params import ControllerParams
 from controller.scenario import (
     Scenario,
@@ -109,13 +109,6 @@ def _param_changes(data: dict[str, Any]) -> dict[str, Any]:
     if isinstance(data.get("changes"), dict):
         return dict(data["changes"])
     return {k: v for k, v in data.items() if k not in ("source", "params")}
-
-
-def after_event_s(scenario: Scenario) -> float | None:
-    """End of the scenario's first eye rotation (as `rcm-console run` reports)."""
-    if not scenario.events:
-        return None
-    return scenario.events[0].start_s + scenario.events[0].duration_s
 
 
 def split_overrides(overrides: list[str]) -> tuple[dict[str, Any], list[tuple[str, Any]]]:
@@ -372,7 +365,7 @@ def summary_metrics_of(scenario: Scenario, strategy: str, seed: int,
     from server.cli_run import summary_metrics
 
     return summary_metrics(scenario, strategy, seed,
-                           run_metrics(samples, after_event_s(scenario)))
+                           run_metrics(samples, first_event_end_s(scenario)))
 
 
 def metrics(result: ResimResult) -> dict[str, Any]:

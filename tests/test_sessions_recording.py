@@ -5,16 +5,18 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from collections import Counter
 
 import jsonschema
 import pytest
 from mcap.reader import make_reader
 from test_sessions_support import hand_driven_session, scripted_session
 
-from controller.scenario import load_scenario
+from controller.scenario import build_scenario, load_scenario
 from controller.simulation import Simulation
 from controller.step import OperatorCommand
 from server.stream import SampleBuffer
+from sessions.catalogue import inspect_session
 from sessions.reader import SessionError, SessionReader, load_session, sample_from_dict
 from sessions.recording import (
     Recorder,
@@ -23,6 +25,7 @@ from sessions.recording import (
     make_event,
     session_metadata,
 )
+from sessions.resim import summary_metrics_of
 from sessions.schemas import SAMPLE_TOPIC
 
 
@@ -181,6 +184,24 @@ def test_reader_errors_are_clear(tmp_path):
     cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
     with pytest.raises(SessionError, match="sessions recover"):
         load_session(cut)
+
+
+def test_inspect_reads_the_metrics_the_recorder_wrote_equal_to_the_samples_own(tmp_path):
+    """The summary record's metrics and event counts are what the samples give (bit
+    for bit), so inspect need not read the samples."""
+    scripted_session(tmp_path / "run.mcap")  # with a scripted eye rotation: peak after
+    hand_driven_session(tmp_path / "live.mcap")
+    for name in ("run.mcap", "live.mcap"):
+        session = load_session(tmp_path / name)
+        meta = session.metadata
+        assert "metrics" in session.summary and "event_kinds" in session.summary
+        inspected = inspect_session(tmp_path / name)
+        assert inspected["metrics"] == summary_metrics_of(
+            build_scenario(meta["scenario_raw"]), meta["strategy"], meta["seed"],
+            session.sample_objects())
+        assert inspected["events"] == dict(Counter(e["kind"] for e in session.events))
+        assert inspected["samples"] == len(session.samples)
+    assert "peak_force_after_mN" in inspect_session(tmp_path / "run.mcap")["metrics"]
 
 
 def test_a_file_deleted_before_it_is_finished_is_an_error(tmp_path):
