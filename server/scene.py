@@ -56,7 +56,7 @@ from server.loop import MASTER_MAX_INSERTION_MM_S, LoopStatus, command_dict
 from server.loop_process import LoopProcess
 from server.stream import SampleBuffer
 from sessions.live import LiveRecording
-from sessions.player import RESIM_KEYS, ConsolePlayer, PlayerFrame
+from sessions.player import ConsolePlayer, PlayerFrame
 from sessions.reader import sample_from_dict
 from sessions.replay import SPEEDS
 
@@ -168,12 +168,13 @@ def resim_text(resim: dict[str, Any]) -> str:
     if status != "done" or not resim.get("original") or not resim.get("rerun"):
         return ""
     original, rerun = resim["original"], resim["rerun"]
-    changes = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
-                        for k, v in (resim.get("changes") or {}).items())
-    strategy = resim.get("strategy")
-    what = ", ".join(x for x in (f"strategy={strategy}" if strategy else "", changes) if x)
-    rows = [("strategy", "strategy", "{}"), ("mean |tau| (mN)", "mean_force_mN", "{:.0f}"),
-            ("peak |tau| (mN)", "peak_force_mN", "{:.0f}"),
+    # The changes hold the strategy too, when one was asked for.
+    what = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                     for k, v in (resim.get("changes") or {}).items())
+    # A bare | ends a table cell (GitHub-flavoured markdown, as viser renders): \| is one.
+    rows = [("strategy", "strategy", "{}"),
+            ("mean \\|tau\\| (mN)", "mean_force_mN", "{:.0f}"),
+            ("peak \\|tau\\| (mN)", "peak_force_mN", "{:.0f}"),
             ("theta1 range (rad)", "theta1_range_rad", "{:.3f}"),
             ("theta2 range (rad)", "theta2_range_rad", "{:.3f}"),
             ("mean RCM error (mm)", "mean_rcm_error_mm", "{:.3f}"),
@@ -496,9 +497,9 @@ class ConsoleScene:
             # Not "beta (mN)" again: labels name the panel's inputs (and tests find them).
             labels = {"beta_mN": "beta (re-run, mN)", "c_mN": "c (re-run, mN)",
                       "l_r": "l_r (re-run)"}
-            self.resim_inputs = {key: gui.add_number(labels[key], 0.0, min=0.0,
+            self.resim_inputs = {key: gui.add_number(label, 0.0, min=0.0,
                                                      step=0.1 if key == "l_r" else 5.0)
-                                 for key in RESIM_KEYS}
+                                 for key, label in labels.items()}
             self.resim_button = gui.add_button("Re-simulate")
             self.resim_button.on_click(lambda event: self._session_action(self._resimulate))
             self.resim_md = gui.add_markdown("")
@@ -595,8 +596,8 @@ class ConsoleScene:
         self.resim_button.disabled = True
         self.resim_md.content = "re-simulating…"
         try:
-            self.player.resimulate(None, None if strategy == AS_RECORDED else strategy,
-                                   changes)
+            self.player.resimulate(None if strategy == AS_RECORDED else strategy,
+                                   [f"{key}={value!r}" for key, value in changes.items()])
         finally:
             self._resim_busy = False
             self.resim_button.disabled = False

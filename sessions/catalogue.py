@@ -7,9 +7,11 @@ it). The directory is configurable: `--sessions-dir`, else $RCM_SESSIONS_DIR, el
 ~/.local/share/rcm-console/sessions (or $XDG_DATA_HOME/rcm-console/sessions).
 
 Listing reads each file's metadata and summary records through MCAP's index (no pass
-over the samples, except for a file that lacks the summary record), and remembers the
-result per (path, size, modification time). A file that is not a readable session is
-listed with status "damaged" and the reason, and never stops the listing.
+over the samples, except for a file that lacks the summary record), checks the file's
+checksums as inspecting it does (`SessionReader.verify`: a file listed "ok" is one that
+inspect reads), and remembers the result per (path, size, modification time). A file
+that is not a readable session is listed with status "damaged" and the reason, and
+never stops the listing; a symlink that leads out of the directory is not listed.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from controller.metrics import first_event_end_s, run_metrics
+from controller.scenario import Scenario, ScenarioError, build_scenario
 from sessions.reader import SessionError, SessionReader, load_session
 from sessions.schemas import SAMPLE_TOPIC
 
@@ -87,12 +91,16 @@ def session_path(sessions_dir: str | Path, session_id: str) -> Path:
         raise InvalidSessionIdError(f"invalid session id {session_id!r}")
     directory = Path(sessions_dir).resolve()
     path = directory / f"{session_id}{SUFFIX}"
-    resolved = path.resolve()
-    if resolved.parent != directory:  # a symlink pointing elsewhere
+    if not _inside(directory, path):  # a symlink pointing elsewhere
         raise InvalidSessionIdError(f"session {session_id!r} is outside the sessions directory")
-    if not resolved.is_file():
+    if not path.resolve().is_file():
         raise SessionNotFoundError(f"no session {session_id!r} in {directory}")
     return path
+
+
+def _inside(directory: Path, path: Path) -> bool:
+    """Whether `path` is in `directory` (resolved) once its symlinks are followed."""
+    return path.resolve().parent == directory
 
 
 def _iso_from_mtime(path: Path) -> str:
@@ -109,6 +117,7 @@ def _entry(path: Path) -> dict[str, Any]:
     }
     try:
         with SessionReader(path) as reader:
+            reader.verify()  # as inspect (load_session) does: listed ok, inspected ok
             meta = reader.metadata
             summary = reader.session_summary
             if summary is None:  # an older or foreign file: compute from the samples
@@ -146,8 +155,11 @@ class Catalogue:
             return []
         entries = []
         seen = set()
+        directory = self.dir.resolve()
         for path in sorted(self.dir.glob(f"*{SUFFIX}")):
-            if not path.is_file() or not is_valid_id(session_id(path)):
+            # As session_path: no symlink out of the directory, only files.
+            if not is_valid_id(session_id(path)) or not _inside(directory, path) \
+                    or not path.is_file():
                 continue
             try:
                 stat = path.stat()
@@ -180,22 +192,24 @@ class Catalogue:
 
 def inspect_session(path: str | Path) -> dict[str, Any]:
     """What a session holds: metadata, duration, channels {topic, schema, messages},
-    event counts and the `rcm-console run` metrics of its samples. SessionError on a
-    damaged file."""
-    from controller.scenario import ScenarioError, build_scenario
-    from sessions.resim import summary_metrics_of
-
+    event counts and the `rcm-console run` metrics of its samples. The recorder writes
+    the counts and the metrics in the summary record when it closes the file: they are
+    read from there, not from the samples (a file without them, older or recovered, is
+    read whole). SessionError on a damaged file."""
     path = Path(path)
-    session = load_session(path)
-    meta = session.metadata
-    metrics = None
-    if session.samples:
-        try:
-            scenario = build_scenario(meta["scenario_raw"])
-        except (KeyError, TypeError, ValueError, ScenarioError) as exc:
-            raise SessionError(f"{path}: the recorded scenario does not build: {exc}") from exc
-        metrics = summary_metrics_of(scenario, meta.get("strategy", ""), meta.get("seed", 0),
-                                     session.sample_objects())
+    with SessionReader(path) as reader:
+        reader.verify()
+        meta, summary = reader.metadata, reader.session_summary or {}
+        channels, duration_s = reader.channels(), reader.duration_s
+    if "metrics" in summary and "event_kinds" in summary:
+        samples, events, run = summary["samples"], dict(summary["event_kinds"]), \
+            summary["metrics"]
+    else:
+        session = load_session(path)
+        samples = len(session.samples)
+        events = dict(Counter(e.get("kind", "?") for e in session.events))
+        run = run_metrics(session.sample_objects(),
+                          first_event_end_s(_scenario_of(meta, path))) if samples else None
     described = {key: meta.get(key) for key in (
         "scenario", "seed", "strategy", "step_s", "software_version", "created", "source",
         "label", "parent")}
@@ -203,10 +217,20 @@ def inspect_session(path: str | Path) -> dict[str, Any]:
         "id": session_id(path), "file": str(path), **described,
         "params": meta.get("params"),
         "starts_mid_run": "initial_state" in meta,
-        "duration_s": session.duration_s,
-        "samples": len(session.samples),
-        "dropped": (session.summary or {}).get("dropped"),
-        "channels": session.channels,
-        "events": dict(Counter(e.get("kind", "?") for e in session.events)),
-        "metrics": metrics,
+        "duration_s": duration_s,
+        "samples": samples,
+        "dropped": summary.get("dropped"),
+        "channels": channels,
+        "events": events,
+        # As `rcm-console run` prints them (server/cli_run.py summary_metrics).
+        "metrics": None if run is None else {
+            "scenario": _scenario_of(meta, path).name, "strategy": meta.get("strategy", ""),
+            "seed": meta.get("seed", 0), **run},
     }
+
+
+def _scenario_of(meta: dict[str, Any], path: Path) -> Scenario:
+    try:
+        return build_scenario(meta["scenario_raw"])
+    except (KeyError, TypeError, ValueError, ScenarioError) as exc:
+        raise SessionError(f"{path}: the recorded scenario does not build: {exc}") from exc

@@ -7,12 +7,12 @@ The twin is rebuilt from the recording's metadata: the scenario from its raw TOM
 the twin state snapshot when the recording started mid-run. Then the records are
 replayed in order: an event with step k is applied when the twin is about to take
 step k (params -> `set_params`, eye-rotation -> `rotate_eye`, which starts at the
-twin's current time, reset, reset-learning, strategy; from estop, or a safety trip,
-to the operator's reset the twin is held as the console's loop holds it: zero command,
-fixed strategy, no learning), and each recorded sample's master command drives the step
-of the same number. A console session's other steps run through the console's own
-control cycle (server/cycle.py `twin_cycle`, its supervisor clamping only: the trips come
-from the recording), so the supervisor's speed and joint-limit clamps re-run exactly.
+twin's current time, reset, reset-learning, strategy), and each recorded sample's
+master command drives the step of the same number. A console session's steps run
+through the console's own control cycle (server/cycle.py `twin_cycle`), whose supervisor
+only clamps (the trips come from the recording) and holds the twin from an estop, or a
+safety trip, to the operator's reset, as the console's did (zero command, no learning):
+the supervisor's speed and joint-limit clamps and its held steps re-run exactly.
 Steps whose samples the recorder dropped are driven by the last master command known
 (from "master" events or the sample before).
 
@@ -29,11 +29,11 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from controller.metrics import run_metrics
+from controller.metrics import first_event_end_s, run_metrics
 from controller.params import ControllerParams
 from controller.scenario import (
     Scenario,
@@ -45,7 +45,14 @@ from controller.scenario import (
 from controller.simulation import Sample, Simulation
 from controller.step import OperatorCommand
 from server.cycle import twin_cycle
-from sessions.reader import Session, SessionError, load_session, master_command
+from server.safety import SafetyLimits
+from sessions.reader import (
+    Session,
+    SessionError,
+    SessionReader,
+    load_session,
+    master_command,
+)
 from sessions.recording import SessionWriter, session_metadata
 from sessions.snapshot import restore_state
 
@@ -53,7 +60,11 @@ _CONTROLLER_KEYS = {f.name for f in fields(ControllerParams)}
 
 
 class ResimError(ValueError):
-    """A re-simulation cannot be set up or run; the message names the problem."""
+    """A re-simulation cannot be set up or run; the message, one line, names the
+    problem."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(message.split()))
 
 
 @dataclass
@@ -93,32 +104,11 @@ class ResimResult:
         }
 
 
-def hold_step(sim: Simulation) -> Sample:
-    """One step held by the emergency stop or a safety trip, exactly as the console's
-    control loop takes it (server/cycle.py, controller/runtime.py `held_output`): zero
-    command under the fixed strategy (qdot = 0, no learning), the sample labelled with
-    the strategy in force."""
-    params = sim.params
-    sim.params = params.updated(strategy="fixed")
-    try:
-        sample = sim.step(OperatorCommand.zero())
-    finally:
-        sim.params = params
-    return replace(sample, strategy=params.strategy)
-
-
 def _param_changes(data: dict[str, Any]) -> dict[str, Any]:
     """The changes of a "params" event: {"changes": {...}} (the console's loop) or bare."""
     if isinstance(data.get("changes"), dict):
         return dict(data["changes"])
     return {k: v for k, v in data.items() if k not in ("source", "params")}
-
-
-def after_event_s(scenario: Scenario) -> float | None:
-    """End of the scenario's first eye rotation (as `rcm-console run` reports)."""
-    if not scenario.events:
-        return None
-    return scenario.events[0].start_s + scenario.events[0].duration_s
 
 
 def split_overrides(overrides: list[str]) -> tuple[dict[str, Any], list[tuple[str, Any]]]:
@@ -143,13 +133,16 @@ def split_overrides(overrides: list[str]) -> tuple[dict[str, Any], list[tuple[st
 
 
 def _values_equal(a: Any, b: Any) -> bool:
-    """Exact equality of JSON-like values, with NaN equal to NaN and True unequal to 1."""
+    """Bit-for-bit equality of JSON-like values: 0.0 unequal to -0.0, NaN equal to NaN
+    (JSON keeps no NaN payload), True unequal to 1."""
     if isinstance(a, dict) and isinstance(b, dict):
         return a.keys() == b.keys() and all(_values_equal(a[k], b[k]) for k in a)
     if isinstance(a, list) and isinstance(b, list):
         return len(a) == len(b) and all(_values_equal(x, y) for x, y in zip(a, b, strict=True))
-    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
-        return True
+    if isinstance(a, float) and isinstance(b, float):
+        if math.isnan(a) or math.isnan(b):
+            return math.isnan(a) and math.isnan(b)
+        return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
     return isinstance(a, bool) == isinstance(b, bool) and bool(a == b)
 
 
@@ -162,6 +155,57 @@ def first_difference(recorded: dict[str, Any], rerun: dict[str, Any]) -> str | N
     return None
 
 
+@dataclass(frozen=True)
+class ResimSetup:
+    """What a re-run starts from: the scenario (with the request's scenario overrides),
+    the seed, the recorded parameters and the re-run's, and what the request changes
+    (controller keys, the strategy among them, held for the whole re-run, and scenario
+    keys)."""
+
+    scenario: Scenario
+    seed: int
+    original_params: ControllerParams
+    params: ControllerParams
+    controller_changes: dict[str, Any]
+    scenario_overrides: tuple[tuple[str, Any], ...]
+
+    @property
+    def changes(self) -> dict[str, Any]:
+        return self.controller_changes | dict(self.scenario_overrides)
+
+
+def prepare(metadata: dict[str, Any], where: str | Path, strategy: str | None = None,
+            overrides: list[str] | None = None) -> ResimSetup:
+    """Check a re-simulation request (a strategy and `key=value` overrides, as
+    `rcm-console resim --strategy --set`) against a session's metadata and build what
+    the re-run starts from; reads nothing but the metadata, so it is cheap. Raises
+    ResimError naming a bad strategy, key or value, SessionError for metadata that
+    lacks what a re-run needs (`where` names the file)."""
+    controller_changes, scenario_overrides = split_overrides(list(overrides or []))
+    if strategy is not None:
+        controller_changes["strategy"] = strategy
+    try:
+        raw = apply_overrides(metadata["scenario_raw"], scenario_overrides)
+        scenario = build_scenario(raw)
+        SafetyLimits.from_scenario_raw(raw)  # the re-run's cycle clamps with these
+        original_params = ControllerParams(**metadata["params"])
+        params = original_params.updated(**controller_changes)
+        seed = int(metadata["seed"])
+    except KeyError as exc:
+        raise SessionError(f"{where}: session metadata lacks {exc}") from exc
+    except (ScenarioError, ValueError, TypeError) as exc:
+        raise ResimError(str(exc)) from exc
+    return ResimSetup(scenario, seed, original_params, params, controller_changes,
+                      tuple(scenario_overrides))
+
+
+def check_request(path: str | Path, strategy: str | None = None,
+                  overrides: list[str] | None = None) -> ResimSetup:
+    """`prepare` for the session file at `path`, reading only its metadata."""
+    with SessionReader(path) as reader:
+        return prepare(reader.metadata, path, strategy, overrides)
+
+
 def resimulate(session: Session | str | Path, strategy: str | None = None,
                overrides: list[str] | None = None) -> ResimResult:
     """Re-run a session (a Session or a path) with an optional strategy and `key=value`
@@ -169,20 +213,8 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
     if not isinstance(session, Session):
         session = load_session(session)
     meta = session.metadata
-    controller_changes, scenario_overrides = split_overrides(list(overrides or []))
-    if strategy is not None:
-        controller_changes["strategy"] = strategy
-    try:
-        raw = apply_overrides(meta["scenario_raw"], scenario_overrides)
-        scenario = build_scenario(raw)
-        original_params = ControllerParams(**meta["params"])
-        params = original_params.updated(**controller_changes)
-        seed = int(meta["seed"])
-    except KeyError as exc:
-        raise SessionError(f"{session.path}: session metadata lacks {exc}") from exc
-    except (ScenarioError, ValueError, TypeError) as exc:
-        raise ResimError(str(exc)) from exc
-
+    setup = prepare(meta, session.path, strategy, overrides)
+    scenario, params, seed = setup.scenario, setup.params, setup.seed
     sim = Simulation(scenario, params, seed)
     notes: list[str] = []
     if "initial_state" in meta:
@@ -195,7 +227,7 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
                      "twin state snapshot: the re-run starts from the scenario's initial state")
         sim.step_index = session.samples[0]["step"]
 
-    pinned = set(controller_changes)
+    pinned = set(setup.controller_changes)
     rerun: list[Sample] = []
     rerun_for_original: list[int] = []
     applied: list[dict[str, Any]] = []
@@ -204,17 +236,32 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
     # recording of the re-run holds): scripted ones kept, pinned changes left out.
     rerun_events: dict[int, dict[str, Any]] = {}
     held_command = OperatorCommand.zero()
-    estopped = False
-    tripped = False  # the console's safety supervisor held the plant
+    # A console recording says whether the emergency stop or the supervisor's trips held
+    # the plant when it started (its "held" metadata).
+    held_at_start = meta.get("held") or {}
+    if not isinstance(held_at_start, dict):
+        raise SessionError(f"{session.path}: session metadata 'held' is not an object")
+    estopped = bool(held_at_start.get("estop"))
+    tripped = bool(held_at_start.get("trips"))  # the console's supervisor held the plant
     filled = 0
 
-    # A headless run ("run") had no supervisor; the console's loop clamped every command.
-    cycle = None if meta.get("source") == "run" else twin_cycle(sim, trips=False)
+    # The console's control cycle on the re-run's twin. Its supervisor only clamps (the
+    # trips come from the recording) and holds the twin, as the console's did, while the
+    # recording says it was held. A headless run ("run") had no supervisor: its steps
+    # are the Simulation's own.
+    cycle = twin_cycle(sim, trips=False)
+    clamped = meta.get("source") != "run"
+
+    def hold(held: bool) -> None:
+        if held:
+            cycle.supervisor.latch_estop()
+        else:
+            cycle.supervisor.release_estop()
+
+    hold(estopped or tripped)
 
     def take_step(command: OperatorCommand) -> Sample:
-        if estopped or tripped:
-            return hold_step(sim)
-        if cycle is None:
+        if not clamped and cycle.supervisor.motion_allowed:
             return sim.step(command)
         sample = cycle.step(command).sample
         assert sample is not None  # the twin gives a reading every step
@@ -282,6 +329,7 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
             else:
                 skipped.append(event)
                 continue
+            hold(estopped or tripped)
             applied.append(event)
             rerun_events[index] = event
         else:
@@ -295,10 +343,9 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
             rerun_for_original.append(len(rerun))
             rerun.append(take_step(held_command))
 
-    result = ResimResult(scenario, seed, original_params, params, controller_changes
-                         | dict(scenario_overrides), session.samples, rerun,
-                         rerun_for_original, session.sample_times_s, filled, applied, skipped,
-                         rerun_events, notes=notes)
+    result = ResimResult(scenario, seed, setup.original_params, params, setup.changes,
+                         session.samples, rerun, rerun_for_original, session.sample_times_s,
+                         filled, applied, skipped, rerun_events, notes=notes)
     result.identical = True
     for i, j in enumerate(rerun_for_original):
         key = first_difference(session.samples[i], rerun[j].to_dict())
@@ -318,7 +365,7 @@ def summary_metrics_of(scenario: Scenario, strategy: str, seed: int,
     from server.cli_run import summary_metrics
 
     return summary_metrics(scenario, strategy, seed,
-                           run_metrics(samples, after_event_s(scenario)))
+                           run_metrics(samples, first_event_end_s(scenario)))
 
 
 def metrics(result: ResimResult) -> dict[str, Any]:

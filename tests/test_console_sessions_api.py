@@ -5,6 +5,8 @@ viser on its internal port, a sessions directory of the test's own)."""
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -133,7 +135,7 @@ def test_resimulating_a_console_session(server: Server, recorded: dict[str, Any]
     catalogue = server.ok(f"/api/sessions/{recorded['id']}/resim", {})
     assert catalogue["identical"] is True
     assert len(catalogue["overlay"]["rerun_force_mN"]) == same["original"]["steps"]
-    other = server.ok("/api/replay/resim", {"beta_mN": 20.0})
+    other = server.ok("/api/replay/resim", {"set": ["beta_mN=20"]})
     assert other["status"] == "done" and other["identical"] is False
     assert other["changes"] == {"beta_mN": 20.0}
     for run in ("original", "rerun"):
@@ -143,17 +145,62 @@ def test_resimulating_a_console_session(server: Server, recorded: dict[str, Any]
     # The overlay: a re-run |tau| beside every recorded sample of the trace.
     trace = server.get("/api/replay/trace", until_index=150)["columns"]
     assert len(trace["rerun"]) == len(trace["norm"]) and None not in trace["rerun"]
-    # Bad values are refused at once and change nothing.
-    for body, words in (({"beta_mN": -5.0}, "beta"), ({"strategy": "magic"}, "strategy"),
-                        ({"set": ["nonsense"]}, "key=value"), ({"gain": 1}, "gain")):
+    # Bad overrides get 400 and one line naming them, other bodies 422 (the former
+    # shape with the one to use); all are refused at once and change nothing.
+    for body, words in (({"set": ["beta_mN=-5"]}, "beta_mN"),
+                        ({"set": ["nonsense"]}, "key=value"),
+                        ({"set": ["safety.force_limit_mN=-1"]}, "safety.force_limit_mN"),
+                        ({"set": ["eye.no_such_key=1"]}, "no_such_key")):
+        response = server.post("/api/replay/resim", body)
+        assert response.status_code == 400, (body, response.text)
+        detail = response.json()["detail"]
+        assert words in detail and "\n" not in detail, detail
+    for body, words in (({"beta_mN": -5.0}, '{"set": ["beta_mN=-5.0"]}'),
+                        ({"strategy": "magic"}, "strategy"), ({"gain": 1}, "gain")):
         response = server.post("/api/replay/resim", body)
         assert response.status_code == 422, (body, response.text)
-        assert words in json.dumps(response.json()["detail"])
+        assert words in json.dumps(response.json()["detail"]).replace('\\"', '"')
     assert server.get("/api/replay/resim") == other
+
+
+def test_the_whole_paper_signal_set_resimulates_exactly_in_the_api_and_the_cli(
+        server: Server) -> None:
+    """The panel's "Paper signal set" recorded from before it starts until after it has
+    played out (about 8 s at the console's 10 ms: the loop runs in real time)."""
+    started = server.ok("/api/recording/start", {"label": "signal set"})
+    wait_for(lambda: server.get("/api/recording")["samples"] > 3)
+    server.ok("/api/master/preset", {"name": "signal-set"})
+    wait_for(lambda: server.get("/api/master")["preset"] == "signal-set")
+    polling.wait_for(lambda: server.get("/api/master")["preset"] is None, timeout_s=60)
+    samples = server.get("/api/recording")["samples"]
+    wait_for(lambda: server.get("/api/recording")["samples"] > samples + 3)
+    stopped = server.ok("/api/recording/stop")["last"]
+    assert stopped["error"] is None and stopped["dropped"] == 0
+    session = load_session(stopped["path"])
+    assert [e["data"]["reason"] for e in session.events if "preset_ended" in e["data"]] \
+        == ["finished"]
+    assert len(session.samples) > 800  # the 80 steps of 0.1 s, at 10 ms
+
+    catalogue = server.ok(f"/api/sessions/{started['id']}/resim", {})
+    assert catalogue["identical"] is True, catalogue["first_difference"]
+    assert catalogue["original"]["steps"] == len(session.samples)
+    replayed = server.ok("/api/replay/resim", {"session": started["id"]})
+    assert replayed["status"] == "done" and replayed["identical"] is True
+    cli = subprocess.run([sys.executable, "-m", "server.cli", "resim", started["id"],
+                          "--dir", str(server.console.sessions_dir), "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert cli.returncode == 0, cli.stderr
+    assert json.loads(cli.stdout)["identical"] is True
 
 
 def test_resim_of_a_chosen_session_starts_its_replay(server: Server,
                                                      recorded: dict[str, Any]) -> None:
+    server.ok("/api/master", {"theta1_rad_s": 0.02})
+    refused = server.post("/api/replay/resim", {"session": recorded["id"],
+                                                "set": ["safety.force_limit_mN=-1"]})
+    assert refused.status_code == 400, refused.text
+    assert server.get("/api/replay")["active"] is False  # no replay was started
+    assert server.get("/api/master")["theta1_rad_s"] == 0.02  # the master still drives
     result = server.ok("/api/replay/resim", {"session": recorded["id"], "strategy": "fixed"})
     assert result["status"] == "done" and result["strategy"] == "fixed"
     assert result["rerun"]["strategy"] == "fixed"
