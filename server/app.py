@@ -64,7 +64,6 @@ from fastapi import (
     WebSocket,
     WebSocketDisconnect,
 )
-from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
@@ -96,6 +95,7 @@ from server.loop import (
 from server.loop_process import LoopProcess, allowed_cpus, pin_process
 from server.scene import ConsoleScene, hold_still_for_replay
 from server.stream import SampleBuffer, StreamHub, cancel_task
+from server.web_guard import GuardPolicy, RequestGuard, allowed_host_names
 from sessions.api import make_router as make_sessions_router
 from sessions.catalogue import default_sessions_dir
 from sessions.console_api import make_console_router
@@ -392,6 +392,20 @@ class EyeRotationBody(BaseModel):
 
 # ---- the app ----------------------------------------------------------------------
 
+# A 422 names at most this many problems, each location part cut to this length: the
+# answer never echoes the input (pydantic's errors carry it, and a key's name is input).
+MAX_VALIDATION_ERRORS = 20
+MAX_LOCATION_CHARS = 64
+
+
+def validation_detail(exc: RequestValidationError) -> list[dict[str, Any]]:
+    """What was wrong with a request, without the input: location, message, type."""
+    return [{"loc": [part if isinstance(part, int) else str(part)[:MAX_LOCATION_CHARS]
+                     for part in error.get("loc", ())],
+             "msg": str(error.get("msg", ""))[:200], "type": str(error.get("type", ""))}
+            for error in exc.errors()[:MAX_VALIDATION_ERRORS]]
+
+
 async def applied(future: Future[Any]) -> dict[str, Any]:
     """Wait for the loop to apply a request; map its refusal to an HTTP error."""
     try:
@@ -621,8 +635,13 @@ async def _proxy_viser_socket(websocket: WebSocket, port: int) -> None:
         await websocket.close(code=code, reason=reason)
 
 
-def create_app(console: Console, extra_routers: Sequence[APIRouter] = ()) -> FastAPI:
-    """The FastAPI app serving `console` (which the caller starts and stops)."""
+def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),
+               guard: GuardPolicy | None = None) -> FastAPI:
+    """The FastAPI app serving `console` (which the caller starts and stops).
+
+    guard: the host names it answers to and the body limit (server/web_guard.py);
+    default: the loopback names and MAX_BODY_BYTES.
+    """
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -645,14 +664,14 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = ()) -> Fas
         dependencies=[Depends(require_operator_for_changes)])
     app.state.console = console
     app.state.operator_access = console.access
+    # Before any route: the Host, the change header and Origin, the body's size.
+    app.add_middleware(RequestGuard,
+                       policy=guard or GuardPolicy(allowed_host_names()))
     document_operator_security(app)
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
-        # The 422 detail echoes the input, which may hold NaN or Infinity (Python's JSON
-        # parser takes them): the answer must still be valid JSON, not a 500.
-        return JSONResponse(status_code=422,
-                            content={"detail": json_safe(jsonable_encoder(exc.errors()))})
+        return JSONResponse(status_code=422, content={"detail": validation_detail(exc)})
     app.include_router(api_router(console))
     app.include_router(operator_router())
     app.include_router(make_sessions_router(console.sessions_dir,

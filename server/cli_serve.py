@@ -41,6 +41,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     serve.add_argument("--host", default="127.0.0.1",
                        help="address to listen on (default 127.0.0.1, this machine only; "
                             "any other address needs an operator token)")
+    serve.add_argument("--allowed-host", dest="allowed_hosts", action="append", default=[],
+                       metavar="NAME",
+                       help="a host name (or address) browsers reach the console by, "
+                            "besides 127.0.0.1, localhost, ::1 and --host; repeatable. A "
+                            "request with any other Host gets 400 (against DNS rebinding)")
     serve.add_argument("--token", default=None, metavar="TOKEN",
                        help="operator token: with one, every change (parameters, master, "
                             "reset, recording, ...) needs it, as 'Authorization: Bearer "
@@ -175,6 +180,11 @@ def _serve(args: argparse.Namespace) -> int:
         return fail(f"refusing to listen on {args.host} without an operator token: anyone "
                     f"who can reach it could move the robot; set {TOKEN_ENV} (or pass "
                     f"--token), or listen on 127.0.0.1")
+    from server.web_guard import GuardPolicy, HostNameError, allowed_host_names
+    try:
+        guard = GuardPolicy(allowed_host_names(args.host, args.allowed_hosts))
+    except HostNameError as exc:
+        return fail(str(exc))
     try:
         sock = bind_listening_socket(args.host, args.port)
     except OSError as exc:
@@ -216,7 +226,7 @@ def _serve(args: argparse.Namespace) -> int:
                   f"until it answers and an operator resets", flush=True)
         # Browsers send small messages only (server/auth.py): a larger one is refused by
         # the protocol layer before it is buffered.
-        config = uvicorn.Config(create_app(console), log_level="warning",
+        config = uvicorn.Config(create_app(console, guard=guard), log_level="warning",
                                 timeout_graceful_shutdown=3,
                                 ws_max_size=MAX_VISER_CLIENT_MESSAGE_BYTES)
         uvicorn.Server(config).run(sockets=[sock])

@@ -14,7 +14,7 @@ import numpy as np
 import polling
 import pytest
 import websockets.sync.client as ws_client
-from test_security_support import served_console
+from test_security_support import console_http, served_console
 
 from controller.step import MODULES
 from server.app import Console
@@ -29,7 +29,7 @@ class Server:
     def __init__(self, console: Console, url: str) -> None:
         self.console = console
         self.url = url
-        self.http = httpx.Client(base_url=url, timeout=10, trust_env=False)
+        self.http = console_http(url, timeout_s=10)
 
     @property
     def ws_url(self) -> str:

@@ -17,6 +17,8 @@ import polling
 import pytest
 from test_console_cli import RunningConsole
 
+from server.web_guard import CHANGE_HEADERS
+
 playwright_sync = pytest.importorskip("playwright.sync_api")
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -33,7 +35,7 @@ def api(url: str, path: str, body: dict[str, Any] | None = None,
     data = None if body is None else json.dumps(body).encode()
     request = urllib.request.Request(
         url + path.lstrip("/"), data=data, method=method or ("POST" if data else "GET"),
-        headers={"Content-Type": "application/json"})
+        headers={"Content-Type": "application/json", **CHANGE_HEADERS})
     opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
     with opener.open(request, timeout=10) as response:
         return json.load(response)

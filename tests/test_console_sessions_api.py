@@ -14,7 +14,7 @@ import httpx
 import polling
 import pytest
 import websockets.sync.client as ws_client
-from test_security_support import served_console
+from test_security_support import console_http, served_console
 
 from server.app import Console
 from sessions.reader import load_session
@@ -24,7 +24,7 @@ class Server:
     def __init__(self, console: Console, url: str) -> None:
         self.console = console
         self.url = url
-        self.http = httpx.Client(base_url=url, timeout=30, trust_env=False)
+        self.http = console_http(url)
 
     def get(self, path: str, **params: Any) -> dict[str, Any]:
         response = self.http.get(path, params=params)

@@ -12,6 +12,8 @@ from typing import Any
 
 from test_console_cli import CONSOLE, RunningConsole
 
+from server.web_guard import CHANGE_HEADERS
+
 # The loop period of the console under test (s): samples per second = 1 / PERIOD_S.
 PERIOD_S = 0.01
 
@@ -20,7 +22,7 @@ def request(url: str, path: str, body: dict[str, Any] | None = None) -> dict[str
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(url + path.lstrip("/"), data=data,
                                  method="GET" if body is None else "POST",
-                                 headers={"Content-Type": "application/json"})
+                                 headers={"Content-Type": "application/json", **CHANGE_HEADERS})
     opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
     with opener.open(req, timeout=20) as response:
         return json.load(response)

@@ -19,6 +19,7 @@ from typing import Any
 import httpx
 import pytest
 import websockets.sync.client as ws_client
+from test_security_support import console_http
 
 PERIOD_S = 0.02  # both sides; a little slack for a loaded test machine
 
@@ -80,8 +81,7 @@ def setup(request: pytest.FixtureRequest) -> Iterator[tuple[str, int, httpx.Clie
     web_port = free_port(socket.SOCK_STREAM)
     server = rcm("serve", "--robot", f"{transport}://127.0.0.1:{robot_port}", "--port",
                  str(web_port), "--period", str(PERIOD_S))
-    http = httpx.Client(base_url=f"http://127.0.0.1:{web_port}", timeout=10,
-                        trust_env=False)
+    http = console_http(f"http://127.0.0.1:{web_port}", timeout_s=10)
     try:
         wait_for(lambda: http.get("/api/health").status_code == 200, "the server")
         yield transport, robot_port, http

@@ -25,6 +25,7 @@ from test_console_cli import RunningConsole
 from test_security_support import TOKEN
 
 from server.auth import OPERATOR_TEXT
+from server.web_guard import CHANGE_HEADERS
 
 playwright_sync = pytest.importorskip("playwright.sync_api")
 
@@ -39,7 +40,8 @@ def get_json(url: str, path: str) -> dict[str, Any]:
 
 
 def post_status(url: str, path: str, token: str | None = None) -> int:
-    headers = {} if token is None else {"Authorization": f"Bearer {token}"}
+    headers = dict(CHANGE_HEADERS) if token is None else {
+        **CHANGE_HEADERS, "Authorization": f"Bearer {token}"}
     request = urllib.request.Request(url + path.lstrip("/"), data=b"", method="POST",
                                      headers=headers)
     opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))

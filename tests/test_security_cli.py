@@ -22,6 +22,7 @@ from test_console_cli import CONSOLE, RunningConsole, run_console
 from test_security_support import TOKEN
 
 from server.auth import CLOSE_MESSAGE_TOO_BIG, MAX_VISER_CLIENT_MESSAGE_BYTES
+from server.web_guard import CHANGE_HEADERS
 
 
 def without_token() -> dict[str, str]:
@@ -65,7 +66,7 @@ def test_help_explains_the_token() -> None:
 
 
 def put_params(url: str, token: str | None) -> int:
-    headers = {"Content-Type": "application/json"}
+    headers = {"Content-Type": "application/json", **CHANGE_HEADERS}
     if token is not None:
         headers["Authorization"] = f"Bearer {token}"
     request = urllib.request.Request(url + "api/params", data=b'{"beta_mN": 55}',
@@ -135,7 +136,7 @@ NAMESPACE_SCRIPT = textwrap.dedent("""
         time.sleep(0.1)
     opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
     def put(authorization):
-        headers = {"Content-Type": "application/json"}
+        headers = {"Content-Type": "application/json", "X-RCM-Request": "1"}
         if authorization:
             headers["Authorization"] = authorization
         request = urllib.request.Request(url + "api/params", data=b'{"beta_mN": 66}',

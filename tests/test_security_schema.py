@@ -14,7 +14,14 @@ from typing import Any
 
 import pytest
 from test_console_cli import RunningConsole
-from test_security_support import BEARER, TOKEN, Served, served_console, wait_for
+from test_security_support import (
+    BEARER,
+    TOKEN,
+    Served,
+    console_http,
+    served_console,
+    wait_for,
+)
 
 from controller.scenario import load_scenario
 from server.app import Console, create_app
@@ -200,7 +207,8 @@ def test_schemathesis_finds_no_server_error(tmp_path: Path,
         session = record_a_session(opener)
         config = tmp_path / "schemathesis.toml"
         config.write_text(
-            'headers = { Authorization = "Bearer ${RCM_CONSOLE_TOKEN}" }\n'
+            'headers = { Authorization = "Bearer ${RCM_CONSOLE_TOKEN}", '
+            'X-RCM-Request = "1" }\n'
             f'[parameters]\nsession_id = "{session}"\n')
         run = subprocess.run(
             [SCHEMATHESIS, "--no-color", "--config-file", str(config), "run",
@@ -222,9 +230,7 @@ def test_schemathesis_finds_no_server_error(tmp_path: Path,
 
 
 def record_a_session(url: str) -> str:
-    import httpx
-
-    with httpx.Client(base_url=url, timeout=30, trust_env=False, headers=BEARER) as http:
+    with console_http(url, headers=BEARER) as http:
         assert http.post("/api/recording/start", json={"label": "fuzz"}).status_code == 200
         time.sleep(0.5)
         assert http.post("/api/recording/stop").status_code == 200

@@ -21,9 +21,18 @@ from server.app import Console, create_app
 from server.auth import OperatorAccess, OperatorToken
 from server.cli_serve import bind_listening_socket, serving_in_thread
 from server.viser_wire import CAMERA, SUBPROTOCOL, decode_frame, encode
+from server.web_guard import CHANGE_HEADERS, GuardPolicy
 
 TOKEN = "test-operator-token-7f3a"
 BEARER = {"Authorization": f"Bearer {TOKEN}"}
+
+
+def console_http(url: str, timeout_s: float = 30.0,
+                 headers: dict[str, str] | None = None) -> httpx.Client:
+    """An HTTP client of the console at url that sends what every script must: the
+    change header (server/web_guard.py CHANGE_HEADERS), plus `headers`."""
+    return httpx.Client(base_url=url, timeout=timeout_s, trust_env=False,
+                        headers={**CHANGE_HEADERS, **(headers or {})})
 
 
 class Served:
@@ -33,14 +42,17 @@ class Served:
         self.console = console
         self.url = url
         self.ws_url = url.replace("http://", "ws://")
-        self.http = httpx.Client(base_url=url, timeout=30, trust_env=False)
+        self.http = console_http(url)
 
 
 @contextlib.contextmanager
 def served_console(sessions_dir: Path, token: str | None = TOKEN,
                    period_s: float = 0.01,
-                   send_buffer_bytes: int | None = None) -> Iterator[Served]:
-    """send_buffer_bytes: a fixed kernel send buffer for every connection (they inherit
+                   send_buffer_bytes: int | None = None,
+                   guard: GuardPolicy | None = None) -> Iterator[Served]:
+    """guard: the app's request guard (default: create_app's).
+
+    send_buffer_bytes: a fixed kernel send buffer for every connection (they inherit
     the listening socket's), instead of Linux's autotuned one of up to megabytes, so
     that a client that stops reading backs the server up within seconds."""
     access = OperatorAccess(None if token is None else OperatorToken(token))
@@ -51,7 +63,7 @@ def served_console(sessions_dir: Path, token: str | None = TOKEN,
     if send_buffer_bytes is not None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer_bytes)
     try:
-        with serving_in_thread(create_app(console), sock) as url:
+        with serving_in_thread(create_app(console, guard=guard), sock) as url:
             served = Served(console, url)
             yield served
             served.http.close()
