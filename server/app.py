@@ -68,7 +68,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 from starlette.concurrency import run_in_threadpool
 
 from controller.kinematics import HpsmKinematics
@@ -83,6 +83,7 @@ from server.auth import (
     stream_message_refusal,
     viser_message_refusal,
 )
+from server.bodies import Number, RequestBody
 from server.loop import (
     MASTER_MAX_INSERTION_MM_S,
     MASTER_MAX_THETA_RAD_S,
@@ -307,81 +308,76 @@ class Console:
 
 # ---- request bodies ---------------------------------------------------------------
 
-# Every body forbids unknown keys and non-finite numbers and states each value's unit and
-# range in the OpenAPI schema; a body outside them gets 422 and changes nothing. The
-# ranges are wide bounds of sense: the twin's own checks (controller/params.py, the
-# loop) still apply within them.
-BODY_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
+# Every body (server/bodies.py) forbids unknown keys, non-finite numbers and booleans
+# for numbers, and states each value's unit and range in the OpenAPI schema; a body
+# outside them gets 422 and changes nothing. The ranges are wide bounds of sense: the
+# twin's own checks (controller/params.py, the loop) still apply within them.
 
 
-class ParamsUpdate(BaseModel):
+class ParamsUpdate(RequestBody):
     """A partial change of controller parameters (units in the names); keys left out or
     null keep their value."""
 
-    model_config = BODY_CONFIG
     strategy: Literal[STRATEGIES] | None = Field(  # type: ignore[valid-type]
         None, description="fixed (kappa = 0), adaptive (the paper's), airs (Eq. 26-27)")
-    beta_mN: float | None = Field(None, ge=0.0, le=10_000.0,
-                                  description="robot-caused threshold on |tau| (mN)")
-    c_mN: float | None = Field(None, ge=0.0, le=10_000.0,
-                               description="human-caused margin above beta (mN)")
-    l_r: float | None = Field(None, ge=0.0, le=100.0,
-                              description="learning rate (the paper's units, dimensionless)")
-    airs_C: float | None = Field(None, ge=0.0, le=10.0,
-                                 description="AIRS deceleration proportion (1 = 100 %)")
-    thetadot_max_rad_s: float | None = Field(
+    beta_mN: Number | None = Field(None, ge=0.0, le=10_000.0,
+                                   description="robot-caused threshold on |tau| (mN)")
+    c_mN: Number | None = Field(None, ge=0.0, le=10_000.0,
+                                description="human-caused margin above beta (mN)")
+    l_r: Number | None = Field(None, ge=0.0, le=100.0,
+                               description="learning rate (the paper's units, dimensionless)")
+    airs_C: Number | None = Field(None, ge=0.0, le=10.0,
+                                  description="AIRS deceleration proportion (1 = 100 %)")
+    thetadot_max_rad_s: Number | None = Field(
         None, ge=0.0, le=1.0,
         description="human-caused module's maximum rate per axis (rad/s)")
-    rcm_depth_mm: float | None = Field(
+    rcm_depth_mm: Number | None = Field(
         None, gt=0.0, lt=100.0,
         description="RCM in use, this far below gimbal A on the tool axis (mm)")
     airs_variant: Literal[AIRS_VARIANTS] | None = Field(  # type: ignore[valid-type]
         None, description="stall (motion into force stops) or literal (Eq. 27 as printed)")
-    lr_unit_mm_per_mN_rad2: float | None = Field(
+    lr_unit_mm_per_mN_rad2: Number | None = Field(
         None, ge=0.0, le=1.0, description="the twin's value of one unit of l_r "
                                           "(mm / (mN rad^2))")
-    rotation_deadband_rad_s: float | None = Field(
+    rotation_deadband_rad_s: Number | None = Field(
         None, ge=0.0, le=0.1,
         description="|thetadot_hat| above this counts as a rotation command (rad/s)")
-    max_kappa_step_mm_per_rad: float | None = Field(
+    max_kappa_step_mm_per_rad: Number | None = Field(
         None, ge=0.0, le=1000.0,
         description="bound on the change of |kappa| per step (mm/rad); 0 = no bound")
 
 
-class MasterCommandBody(BaseModel):
+class MasterCommandBody(RequestBody):
     """The virtual master's command, held until changed; keys left out are 0."""
 
-    model_config = BODY_CONFIG
-    theta1_rad_s: float = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
-                                description="rotation rate about the RCM, theta1 (rad/s)")
-    theta2_rad_s: float = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
-                                description="rotation rate about the RCM, theta2 (rad/s)")
-    insertion_mm_s: float = Field(0.0, ge=-MASTER_MAX_INSERTION_MM_S,
-                                  le=MASTER_MAX_INSERTION_MM_S,
-                                  description="insertion speed along the tool (mm/s), "
-                                              "positive inwards")
+    theta1_rad_s: Number = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
+                                 description="rotation rate about the RCM, theta1 (rad/s)")
+    theta2_rad_s: Number = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
+                                 description="rotation rate about the RCM, theta2 (rad/s)")
+    insertion_mm_s: Number = Field(0.0, ge=-MASTER_MAX_INSERTION_MM_S,
+                                   le=MASTER_MAX_INSERTION_MM_S,
+                                   description="insertion speed along the tool (mm/s), "
+                                               "positive inwards")
 
 
-class PresetBody(BaseModel):
-    model_config = BODY_CONFIG
+class PresetBody(RequestBody):
     name: str = Field(min_length=1, max_length=64,
                       description="a preset name from GET /api/master")
 
 
-AxisComponent = Annotated[float, Field(ge=-1000.0, le=1000.0)]
+AxisComponent = Annotated[Number, Field(ge=-1000.0, le=1000.0)]
 
 
-class EyeRotationBody(BaseModel):
+class EyeRotationBody(RequestBody):
     """Turn the eye about its centre, from now (base frame, z up)."""
 
-    model_config = BODY_CONFIG
-    angle_rad: float = Field(ge=-math.pi / 2, le=math.pi / 2,
-                             description="rotation angle (rad), within +-pi/2")
+    angle_rad: Number = Field(ge=-math.pi / 2, le=math.pi / 2,
+                              description="rotation angle (rad), within +-pi/2")
     axis: tuple[AxisComponent, AxisComponent, AxisComponent] = Field(
         (0.0, 1.0, 0.0), description="rotation axis through the eye centre (base frame; "
                                      "any non-zero length, components within +-1000)")
-    duration_s: float = Field(0.5, ge=0.0, le=60.0,
-                              description="ramp duration (s), 0 for a step")
+    duration_s: Number = Field(0.5, ge=0.0, le=60.0,
+                               description="ramp duration (s), 0 for a step")
 
     @model_validator(mode="after")
     def _axis_not_zero(self) -> EyeRotationBody:

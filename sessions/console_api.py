@@ -36,6 +36,7 @@ from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, ConfigDict, Field
 
 from controller.params import STRATEGIES
+from server.bodies import Number, RequestBody
 from sessions.catalogue import InvalidSessionIdError, SessionNotFoundError
 from sessions.live import LiveRecording, RecordingStateError
 from sessions.player import ConsolePlayer, PlayerError
@@ -43,34 +44,31 @@ from sessions.recording import RecordingError
 from sessions.replay import MAX_SPEED, MIN_SPEED
 from sessions.resim_worker import ResimWorkerError
 
-# Bodies refuse unknown keys and non-finite numbers, and state each value's range in the
-# OpenAPI schema (wide bounds of sense; the player's and the twin's checks still apply).
+# Bodies (server/bodies.py) refuse unknown keys, non-finite numbers and booleans for
+# numbers, and state each value's range in the OpenAPI schema (wide bounds of sense; the
+# player's and the twin's checks still apply). ReplayResim keeps its own config.
 BODY_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
 SESSION_ID = Field(max_length=200, description="a session id from GET /api/sessions")
 Override = Annotated[str, Field(max_length=200)]
 
 
-class RecordingStart(BaseModel):
-    model_config = BODY_CONFIG
+class RecordingStart(RequestBody):
     label: str = Field("", max_length=200,
                        description="added to the file name (letters, digits, - and _ kept)")
 
 
-class ReplayStart(BaseModel):
-    model_config = BODY_CONFIG
+class ReplayStart(RequestBody):
     session: str = SESSION_ID
 
 
-class ReplaySpeed(BaseModel):
-    model_config = BODY_CONFIG
-    speed: float = Field(ge=MIN_SPEED, le=MAX_SPEED,
-                         description=f"times real time, {MIN_SPEED:g} to {MAX_SPEED:g}")
+class ReplaySpeed(RequestBody):
+    speed: Number = Field(ge=MIN_SPEED, le=MAX_SPEED,
+                          description=f"times real time, {MIN_SPEED:g} to {MAX_SPEED:g}")
 
 
-class ReplaySeek(BaseModel):
-    model_config = BODY_CONFIG
-    time_s: float = Field(ge=-1e7, le=1e7, description="session time (s since the "
-                          "session's first record); clamped to the session")
+class ReplaySeek(RequestBody):
+    time_s: Number = Field(ge=-1e7, le=1e7, description="session time (s since the "
+                           "session's first record); clamped to the session")
 
 
 class ReplayResim(BaseModel):

@@ -138,6 +138,23 @@ NON_FINITE = {
 }
 
 
+# Booleans are not numbers (nor strings that look like one), in every body the console
+# and the recording and replay take: each of these once got through as 0, 1 or 0.1.
+NOT_NUMBERS: dict[str, list[Any]] = {
+    "PUT /api/params": [{"beta_mN": True}, {"c_mN": False}, {"l_r": "1"},
+                        {"thetadot_max_rad_s": True}],
+    "POST /api/master": [{"theta1_rad_s": True}, {"insertion_mm_s": False},
+                         {"theta2_rad_s": "0.1"}],
+    "POST /api/eye-rotation": [{"angle_rad": False}, {"angle_rad": True},
+                               {"angle_rad": 0.1, "axis": [True, 0, 0]},
+                               {"angle_rad": 0.1, "duration_s": True}],
+    "POST /api/replay/speed": [{"speed": True}],
+    "POST /api/replay/seek": [{"time_s": False}],
+}
+# More keys than any body has: refused before the keys are looked at one by one.
+MANY_KEYS = {f"k{i}": i for i in range(5000)}
+
+
 @pytest.fixture(scope="module")
 def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
     with served_console(tmp_path_factory.mktemp("sessions")) as served:
@@ -164,6 +181,15 @@ def test_rejected_input_changes_nothing(served: Served) -> None:
             for body in bodies:
                 response = served.http.request(method, path, json=body, headers=BEARER)
                 assert response.status_code == 422, (route, body, response.text)
+        for route, bodies in NOT_NUMBERS.items():
+            method, path = route.split()
+            for body in bodies:
+                response = served.http.request(method, path, json=body, headers=BEARER)
+                assert response.status_code == 422, (route, body, response.text)
+        for route in INVALID_BODIES:
+            method, path = route.split()
+            response = served.http.request(method, path, json=MANY_KEYS, headers=BEARER)
+            assert response.status_code == 422, (route, response.text)
         for route, texts in NON_FINITE.items():
             method, path = route.split()
             for text in texts:

@@ -6,6 +6,7 @@ applies. Against consoles served in this process, with and without a token."""
 
 from __future__ import annotations
 
+import json
 import socket
 import threading
 import time
@@ -14,12 +15,14 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import pydantic
 import pytest
 import websockets
 import websockets.sync.client as ws_client
 from test_console_cli import run_console
 from test_security_support import BEARER, Served, served_console
 
+from server.app import ParamsUpdate
 from server.viser_wire import SUBPROTOCOL
 from server.web_guard import (
     CHANGE_HEADER,
@@ -308,3 +311,23 @@ def test_a_422_does_not_echo_the_input(served: Served) -> None:
         assert secret not in response.text and "do-not-echo-" + "x" * 100 not in response.text
         assert len(response.text) < 4000
         assert all(set(error) == {"loc", "msg", "type"} for error in response.json()["detail"])
+
+
+def test_validating_the_largest_body_is_quick(served: Served) -> None:
+    """Many unknown keys up to the limit, the costliest body to validate (in the event
+    loop): refused in about a millisecond, not after one error record per key."""
+    keys = {f"k{i}": i for i in range(5000)}
+    body = httpx.Request("PUT", "/", json=keys).content
+    assert len(body) <= MAX_BODY_BYTES
+    parsed = json.loads(body)
+    validated_s = []
+    for _ in range(5):
+        started = time.perf_counter()
+        with pytest.raises(pydantic.ValidationError) as refused:
+            ParamsUpdate.model_validate(parsed)
+        validated_s.append(time.perf_counter() - started)
+    assert "at most" in str(refused.value)
+    assert min(validated_s) < 0.005, validated_s
+    response = served.http.put("/api/params", content=body, headers={
+        "Content-Type": "application/json", **operator(served)})
+    assert response.status_code == 422 and len(response.text) < 1000
