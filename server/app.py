@@ -76,6 +76,8 @@ from controller.params import AIRS_VARIANTS, STRATEGIES
 from controller.scenario import Scenario, build_scenario
 from server.auth import (
     OPEN_ACCESS,
+    VISER_CLIENT_BYTES_PER_S,
+    ByteBudget,
     OperatorAccess,
     document_operator_security,
     operator_router,
@@ -603,6 +605,7 @@ async def _proxy_viser_socket(websocket: WebSocket, port: int) -> None:
                 await websocket.send_text(message)
 
     refused = []
+    budget = ByteBudget(VISER_CLIENT_BYTES_PER_S)
 
     async def upstream_pump() -> None:
         # Each browser message is checked before viser sees it (server/auth.py): a
@@ -611,7 +614,7 @@ async def _proxy_viser_socket(websocket: WebSocket, port: int) -> None:
             message = await websocket.receive()
             if message["type"] == "websocket.disconnect":
                 return
-            refusal = viser_message_refusal(message)
+            refusal = viser_message_refusal(message, budget)
             if refusal is not None:
                 log.warning("3D scene client refused: %s", refusal.reason)
                 refused.append(refusal)

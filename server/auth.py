@@ -17,8 +17,9 @@ e-stop reset, reset, pause, recording, sessions, replay. Without an operator tok
   enables the controls for that browser only. Server side, a locked browser's input
   never reaches the panel's callbacks, whatever it sends.
 - Websocket messages from browsers (the stream, the viser proxy) are checked by
-  `stream_message_refusal` and `viser_message_refusal`: a message that is too large or
-  malformed closes that one connection and nobody else's.
+  `stream_message_refusal` and `viser_message_refusal`: a message that is too large,
+  malformed, of a kind the console does not use or over the connection's byte budget
+  closes that one connection and nobody else's.
 
 Tokens are compared with `hmac.compare_digest` (constant time) and never logged or
 shown: `OperatorToken` hides its value in repr and str.
@@ -38,7 +39,7 @@ from typing import Any
 import viser
 from fastapi import APIRouter, FastAPI, HTTPException
 from starlette.requests import HTTPConnection
-from viser._messages import GuiUpdateMessage, Message
+from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
 
 log = logging.getLogger(__name__)
 
@@ -55,10 +56,17 @@ OPEN_TO_EVERYONE = frozenset({("POST", "/api/estop")})
 SECURITY_SCHEME = "operatorToken"
 
 # Largest websocket message a browser may send. The stream expects none (a small one is
-# ignored); viser's client sends camera, GUI and (unused here) upload messages, all far
-# below this.
+# ignored); viser's client sends its camera and panel values, a few hundred bytes.
 MAX_STREAM_CLIENT_MESSAGE_BYTES = 4 * 1024
-MAX_VISER_CLIENT_MESSAGE_BYTES = 1024 * 1024
+MAX_VISER_CLIENT_MESSAGE_BYTES = 64 * 1024
+# What one browser may send the 3D scene per second (a camera being dragged sends
+# about 20 KB/s).
+VISER_CLIENT_BYTES_PER_S = 256 * 1024
+# The only messages of viser's client the console uses (viser/_messages.py): the camera
+# (viser counts a client, and takes its input, once it has sent one) and panel values.
+# Everything else (file uploads, share-URL requests, scene clicks, drags, renders, ...)
+# is refused.
+VISER_CLIENT_MESSAGES = (ViewerCameraMessage, GuiUpdateMessage)
 
 # Websocket close codes (RFC 6455).
 CLOSE_UNSUPPORTED_DATA = 1003
@@ -246,16 +254,39 @@ def stream_message_refusal(message: Mapping[str, Any]) -> Refusal | None:
     return None
 
 
-def viser_message_refusal(message: Mapping[str, Any]) -> Refusal | None:
+class ByteBudget:
+    """At most bytes_per_s bytes in each second (fixed one-second windows)."""
+
+    def __init__(self, bytes_per_s: int, clock: Callable[[], float] = time.monotonic) -> None:
+        self.bytes_per_s = bytes_per_s
+        self._clock = clock
+        self._window_start_s = clock()
+        self._spent = 0
+
+    def spend(self, size: int) -> bool:
+        """Count size bytes; False once this second's budget is exceeded."""
+        now = self._clock()
+        if now - self._window_start_s >= 1.0:
+            self._window_start_s, self._spent = now, 0
+        self._spent += size
+        return self._spent <= self.bytes_per_s
+
+
+def viser_message_refusal(message: Mapping[str, Any],
+                          budget: ByteBudget | None = None) -> Refusal | None:
     """A received ASGI websocket message on the viser proxy, before it goes to viser.
 
     viser's client sends binary msgpack messages; refused are text, anything larger
-    than MAX_VISER_CLIENT_MESSAGE_BYTES, anything viser cannot decode, and GUI updates
-    of anything but a control's value (viser would apply them to the shared panel).
+    than MAX_VISER_CLIENT_MESSAGE_BYTES or beyond the connection's `budget`, anything
+    viser cannot decode, any message but VISER_CLIENT_MESSAGES, and GUI updates of
+    anything but a control's value (viser would apply them to the shared panel).
     """
     data, text, size = _size(message)
     if size > MAX_VISER_CLIENT_MESSAGE_BYTES:
         return Refusal(CLOSE_MESSAGE_TOO_BIG, f"message of {size} bytes refused")
+    if budget is not None and not budget.spend(size):
+        return Refusal(CLOSE_POLICY_VIOLATION, f"more than {budget.bytes_per_s} bytes "
+                                               f"in one second refused")
     if data is None:
         return Refusal(CLOSE_UNSUPPORTED_DATA, "the 3D scene takes binary messages only"
                        if text is not None else "empty message")
@@ -263,6 +294,9 @@ def viser_message_refusal(message: Mapping[str, Any]) -> Refusal | None:
         decoded = Message.deserialize(data)
     except Exception as exc:  # untrusted bytes: whatever viser's decoder raises on them
         return Refusal(CLOSE_UNSUPPORTED_DATA, f"malformed message ({type(exc).__name__})")
+    if not isinstance(decoded, VISER_CLIENT_MESSAGES):
+        return Refusal(CLOSE_POLICY_VIOLATION,
+                       f"the 3D scene takes no {type(decoded).__name__}")
     if isinstance(decoded, GuiUpdateMessage) and (
             not isinstance(decoded.updates, dict) or set(decoded.updates) != {"value"}):
         return Refusal(CLOSE_POLICY_VIOLATION, "a panel update may change a value only")

@@ -5,10 +5,13 @@ Against a console served in this process (with an operator token)."""
 from __future__ import annotations
 
 import base64
+import contextlib
+import gc
 import json
 import os
 import socket
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import msgspec
@@ -16,7 +19,12 @@ import pytest
 import websockets
 import websockets.sync.client as ws_client
 from test_security_support import Served, ViserTestClient, served_console, wait_for
-from viser._messages import GuiUpdateMessage
+from viser._messages import (
+    FileTransferPart,
+    FileTransferStartUpload,
+    GuiUpdateMessage,
+    ShareUrlRequest,
+)
 
 from server.auth import (
     CLOSE_MESSAGE_TOO_BIG,
@@ -24,7 +32,10 @@ from server.auth import (
     CLOSE_UNSUPPORTED_DATA,
     MAX_STREAM_CLIENT_MESSAGE_BYTES,
     MAX_VISER_CLIENT_MESSAGE_BYTES,
+    VISER_CLIENT_BYTES_PER_S,
+    ByteBudget,
 )
+from server.viser_wire import encode
 
 
 @pytest.fixture(scope="module")
@@ -172,6 +183,10 @@ def test_viser_proxy_refuses_what_viser_should_never_see(served: Served) -> None
                 .as_serializable_dict()), CLOSE_POLICY_VIOLATION),
             "oversized": (b"\x00" * (MAX_VISER_CLIENT_MESSAGE_BYTES + 1),
                           CLOSE_MESSAGE_TOO_BIG),
+            # Valid viser messages the console does not use.
+            "a file upload": (encode(upload_start()), CLOSE_POLICY_VIOLATION),
+            "a file part": (encode(upload_part(0, 1024)), CLOSE_POLICY_VIOLATION),
+            "a share-URL request": (encode(ShareUrlRequest()), CLOSE_POLICY_VIOLATION),
         }
         for what, (data, code) in cases.items():
             frames_before = bystander.frames
@@ -184,3 +199,80 @@ def test_viser_proxy_refuses_what_viser_should_never_see(served: Served) -> None
         assert served.http.get("/api/health").json()["viser_clients"] >= 1
     finally:
         bystander.close()
+
+
+def upload_start() -> FileTransferStartUpload:
+    return FileTransferStartUpload("any-input", "transfer-1", "big.bin",
+                                   "application/octet-stream", 800, 800 * 1024 * 1024)
+
+
+def upload_part(index: int, size: int) -> FileTransferPart:
+    return FileTransferPart("any-input", "transfer-1", index, b"\x00" * size)
+
+
+def rss_bytes() -> int:
+    """This process's resident memory (the console is served in it)."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError("no VmRSS in /proc/self/status")
+
+
+def test_file_uploads_through_the_proxy_close_the_connection_and_hold_no_memory(
+        served: Served) -> None:
+    """The attack: a viewer's upload of 800 parts of 1 MiB took the server from 212 MB
+    to 1 GB. Now each upload ends its connection at its first message."""
+    gc.collect()
+    before = rss_bytes()
+    part_bytes = MAX_VISER_CLIENT_MESSAGE_BYTES - 1024  # under the size limit
+    sent = 0
+    for _ in range(5):
+        client = ViserTestClient(served.ws_url)
+        try:
+            wait_for(lambda c=client: c.frames > 0, 15, "the viser client's first frames")
+            with contextlib.suppress(websockets.exceptions.ConnectionClosed):
+                client.send(upload_start())
+                for index in range(200):
+                    client.send(upload_part(index, part_bytes))
+                    sent += part_bytes
+            wait_for(lambda c=client: c.closed is not None, 10, "the refusal")
+            assert getattr(client.closed, "rcvd", None) is not None
+            assert client.closed.rcvd.code == CLOSE_POLICY_VIOLATION  # type: ignore[union-attr]
+        finally:
+            client.close()
+    gc.collect()
+    grown = rss_bytes() - before
+    assert grown < 32 * 1024 * 1024, f"RSS grew {grown / 1e6:.0f} MB ({sent / 1e6:.0f} MB sent)"
+    assert served.http.get("/api/health").json()["loop_running"]
+
+
+def test_a_client_over_its_byte_budget_is_closed(served: Served) -> None:
+    scene = served.console.scene
+    assert scene is not None
+    bystander = ViserTestClient(served.ws_url)
+    client = ViserTestClient(served.ws_url)
+    try:
+        wait_for(lambda: client.frames > 0 and bystander.frames > 0, 15, "first frames")
+        # Panel values of 60 KiB (under the size limit, for no element of the panel:
+        # viser drops them): five are over a second's budget.
+        large = GuiUpdateMessage("no-such-element", {"value": "x" * 60 * 1024})
+        with contextlib.suppress(websockets.exceptions.ConnectionClosed):
+            for _ in range(VISER_CLIENT_BYTES_PER_S // (60 * 1024) + 2):
+                client.send(large)
+        wait_for(lambda: client.closed is not None, 10, "the refusal")
+        assert client.closed.rcvd.code == CLOSE_POLICY_VIOLATION  # type: ignore[union-attr]
+        assert "bytes in one second" in client.closed.rcvd.reason  # type: ignore[union-attr]
+        frames = bystander.frames
+        wait_for(lambda: bystander.frames > frames, 10, "the bystander's frames")
+        assert bystander.closed is None
+    finally:
+        client.close()
+        bystander.close()
+
+
+def test_byte_budget_counts_per_second() -> None:
+    now = [0.0]
+    budget = ByteBudget(1000, clock=lambda: now[0])
+    assert budget.spend(600) and budget.spend(400) and not budget.spend(1)
+    now[0] = 1.0
+    assert budget.spend(1000) and not budget.spend(1)
