@@ -11,6 +11,8 @@ e-stop reset, reset, pause, recording, sessions, replay. Without an operator tok
   Every request that is not a read (GET, HEAD, OPTIONS) and not in OPEN_TO_EVERYONE
   needs `Authorization: Bearer TOKEN`, else it gets 401 before its body is even
   validated. Being app-wide, it covers routers mounted later (sessions, replay) too.
+  `TokenAttempts` counts wrong tokens per client address: after MAX_WRONG_TOKENS in
+  WRONG_TOKEN_WINDOW_S, that address gets 429 with Retry-After instead of an answer.
   `document_operator_security` marks the same operations in the OpenAPI schema.
 - The viser panel: `PanelAccess` shows each browser (viser client) its controls
   disabled, with a token field and an "Unlock controls" button; the right token
@@ -30,8 +32,10 @@ from __future__ import annotations
 import hmac
 import ipaddress
 import logging
+import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -72,6 +76,14 @@ VISER_CLIENT_MESSAGES = (ViewerCameraMessage, GuiUpdateMessage)
 CLOSE_UNSUPPORTED_DATA = 1003
 CLOSE_POLICY_VIOLATION = 1008
 CLOSE_MESSAGE_TOO_BIG = 1009
+
+# Wrong tokens sent over HTTP from one client address: after MAX_WRONG_TOKENS within
+# WRONG_TOKEN_WINDOW_S, every request of that address that needs the token gets 429
+# (with Retry-After) until the oldest of them leaves the window.
+MAX_WRONG_TOKENS = 10
+WRONG_TOKEN_WINDOW_S = 60.0
+# Addresses remembered at most (the oldest are forgotten first).
+MAX_TRACKED_CLIENTS = 4096
 
 # A wrong token typed into the panel: further attempts from that browser are ignored
 # for this long, so the panel is no faster a way to guess than the API.
@@ -131,12 +143,49 @@ def is_loopback_host(host: str) -> bool:
         return False
 
 
+class TokenAttempts:
+    """Wrong tokens per client address in a sliding window, to slow guessing down."""
+
+    def __init__(self, limit: int = MAX_WRONG_TOKENS, window_s: float = WRONG_TOKEN_WINDOW_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.limit = limit
+        self.window_s = window_s
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._failures: dict[str, deque[float]] = {}
+
+    def retry_after_s(self, client: str) -> float | None:
+        """None if this client may try a token now, else how long it must wait (s)."""
+        now = self._clock()
+        with self._lock:
+            failures = self._failures.get(client)
+            if failures is None:
+                return None
+            while failures and now - failures[0] >= self.window_s:
+                failures.popleft()
+            if not failures:
+                del self._failures[client]
+                return None
+            if len(failures) < self.limit:
+                return None
+            return self.window_s - (now - failures[0])
+
+    def failed(self, client: str) -> None:
+        with self._lock:
+            failures = self._failures.pop(client, None) or deque(maxlen=self.limit)
+            failures.append(self._clock())
+            self._failures[client] = failures  # the most recent last
+            while len(self._failures) > MAX_TRACKED_CLIENTS:
+                del self._failures[next(iter(self._failures))]
+
+
 class OperatorAccess:
     """The console's access policy: with no token, anyone may change anything; with a
-    token, changes need it."""
+    token, changes need it, and wrong tokens are counted per client (`attempts`)."""
 
     def __init__(self, token: OperatorToken | None = None) -> None:
         self._token = token
+        self.attempts = TokenAttempts()
 
     @property
     def required(self) -> bool:
@@ -180,11 +229,36 @@ async def require_operator_for_changes(connection: HTTPConnection) -> None:
     path = getattr(route, "path", connection.url.path)
     if not needs_token(connection.scope["method"], path):
         return
-    if app_access(connection.app).allows_header(connection.headers.get("authorization")):
+    if checked_header(connection):
         return
     raise HTTPException(401, "this change needs the operator token: send the header "
                              "'Authorization: Bearer TOKEN'",
                         headers={"WWW-Authenticate": "Bearer"})
+
+
+def client_address(connection: HTTPConnection) -> str:
+    return connection.client.host if connection.client is not None else "unknown"
+
+
+def checked_header(connection: HTTPConnection) -> bool:
+    """Whether the request's Authorization header carries the token; 429 (HTTPException)
+    while its address has sent too many wrong ones, which a wrong one here counts."""
+    access = app_access(connection.app)
+    if not access.required:
+        return True
+    client = client_address(connection)
+    wait_s = access.attempts.retry_after_s(client)
+    if wait_s is not None:
+        raise HTTPException(429, f"too many wrong operator tokens from this address; try "
+                                 f"again in {math.ceil(wait_s)} s",
+                            headers={"Retry-After": str(math.ceil(wait_s))})
+    header = connection.headers.get("authorization")
+    if access.allows_header(header):
+        return True
+    if header is not None:
+        access.attempts.failed(client)
+        log.warning("wrong operator token from %s", client)
+    return False
 
 
 def document_operator_security(app: FastAPI) -> None:
@@ -206,8 +280,11 @@ def document_operator_security(app: FastAPI) -> None:
             for method, operation in operations.items():
                 if needs_token(method, path):
                     operation["security"] = [{SECURITY_SCHEME: []}]
-                    operation.setdefault("responses", {})["401"] = {
-                        "description": "the operator token is missing or wrong"}
+                    responses = operation.setdefault("responses", {})
+                    responses["401"] = {"description": "the operator token is missing or "
+                                                       "wrong"}
+                    responses["429"] = {"description": "too many wrong tokens from this "
+                                                       "address; see Retry-After"}
         app.openapi_schema = schema
         return schema
 
@@ -221,9 +298,8 @@ def operator_router() -> APIRouter:
 
     @router.get("/operator", summary="is a token required, and does this request carry it")
     def operator(connection: HTTPConnection) -> dict[str, bool]:
-        access = app_access(connection.app)
-        return {"token_required": access.required,
-                "operator": access.allows_header(connection.headers.get("authorization"))}
+        return {"token_required": app_access(connection.app).required,
+                "operator": checked_header(connection)}
 
     return router
 

@@ -14,10 +14,13 @@ import pytest
 from test_security_support import BEARER, TOKEN, Served, served_console
 
 from server.auth import (
+    MAX_WRONG_TOKENS,
     OPEN_TO_EVERYONE,
     SAFE_METHODS,
+    WRONG_TOKEN_WINDOW_S,
     OperatorAccess,
     OperatorToken,
+    TokenAttempts,
     TokenError,
     is_loopback_host,
     needs_token,
@@ -201,3 +204,40 @@ def test_without_a_token_everything_is_open(tmp_path: Any) -> None:
         assert served.http.put("/api/params", json={"beta_mN": 60.0}).status_code == 200
         assert served.http.get("/api/operator").json() == {"token_required": False,
                                                            "operator": True}
+
+
+# ---- token guessing ----------------------------------------------------------------
+
+def test_token_attempts_are_counted_per_client_in_a_window() -> None:
+    now = [0.0]
+    attempts = TokenAttempts(limit=3, window_s=60.0, clock=lambda: now[0])
+    for second in (0.0, 10.0, 20.0):
+        now[0] = second
+        assert attempts.retry_after_s("10.0.0.1") is None
+        attempts.failed("10.0.0.1")
+    assert attempts.retry_after_s("10.0.0.1") == pytest.approx(40.0)
+    assert attempts.retry_after_s("10.0.0.2") is None  # another client
+    now[0] = 60.0  # the first failure left the window
+    assert attempts.retry_after_s("10.0.0.1") is None
+    attempts.failed("10.0.0.1")
+    assert attempts.retry_after_s("10.0.0.1") == pytest.approx(10.0)
+
+
+def test_guessing_the_token_gets_429_with_retry_after(tmp_path: Any) -> None:
+    with served_console(tmp_path) as served:
+        for guess in range(MAX_WRONG_TOKENS):
+            response = served.http.put("/api/params", json={"beta_mN": 70.0},
+                                       headers={"Authorization": f"Bearer guess-{guess:04}"})
+            assert response.status_code == 401, guess
+        for method, path, headers in (("PUT", "/api/params", {"Authorization": "Bearer x"}),
+                                      ("PUT", "/api/params", BEARER),  # even the right one
+                                      ("PUT", "/api/params", {}),
+                                      ("GET", "/api/operator", BEARER)):
+            response = served.http.request(method, path, json={"beta_mN": 70.0},
+                                           headers=headers)
+            assert response.status_code == 429, (method, path)
+            assert 0 < int(response.headers["retry-after"]) <= WRONG_TOKEN_WINDOW_S
+            assert "too many wrong" in response.json()["detail"]
+        # The e-stop needs no token: it stays open to that address too.
+        assert served.http.post("/api/estop").status_code == 200
+        assert served.http.get("/api/params").json()["beta_mN"] != 70.0
