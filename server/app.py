@@ -428,14 +428,21 @@ def api_router(console: Console) -> APIRouter:
             raise HTTPException(409, f"the console is showing a replay of {session!r}; "
                                 "leave it (POST /api/replay/stop) before moving the live twin")
 
-    @router.get("/health", summary="liveness and a few counters")
-    def health() -> dict[str, Any]:
+    @router.get("/health", summary="liveness and a few counters (503: the loop is down)",
+                responses={503: {"description": "the control loop is not running"}})
+    def health() -> JSONResponse:
         latest = loop.latest
-        return {"status": "ok", "loop_running": loop.running,
+        body = {"status": "ok", "loop_running": loop.running,
                 "step": None if latest is None else latest.step,
                 "t_s": None if latest is None else latest.t_s,
                 "stream_clients": console.hub.clients,
                 "viser_clients": console.viser_clients()}
+        if loop.running:
+            return JSONResponse(body)
+        reason = ("the control loop's process has exited: motion is stopped and every "
+                  "change is refused; restart the console") if loop.died else \
+            "the control loop is not running"
+        return JSONResponse({**body, "status": "down", "detail": reason}, status_code=503)
 
     @router.get("/info", summary="scenario, loop period, strategies and presets")
     def info() -> dict[str, Any]:

@@ -230,6 +230,8 @@ def test_a_console_whose_loop_died_says_so_and_refuses_motion(tmp_path: Any) -> 
 
         wait_for(told)
         assert served.http.get("/api/state").json()["loop"]["process"]["alive"] is False
+        health = served.http.get("/api/health")
+        assert health.status_code == 503 and "exited" in health.json()["detail"]
         refused = served.http.post("/api/master", json={"theta1_rad_s": 0.1})
         assert refused.status_code == 409 and "exited" in refused.text
 
