@@ -25,10 +25,12 @@ message. Motion requests (master, presets, eye rotation, reset) are refused with
 during a replay, and starting one stops the virtual master, so that the live twin
 holds still while nobody watches it.
 
-Access: one app-wide dependency (server/auth.py) gives 401 to any change without the
-operator token when the console has one; reads, the stream and the emergency stop stay
-open; the panel locks its controls per browser and the websocket routes check what
-browsers send.
+Access: in front of every route, `RequestGuard` (server/web_guard.py) takes changes
+and websockets from the console's own page only (the header X-RCM-Request: 1, Origin,
+Host) and bounds bodies; one app-wide dependency (server/auth.py) gives 401 to any
+change without the operator token when the console has one; reads, the stream and the
+emergency stop stay open; the panel locks its controls per browser and the websocket
+routes check what browsers send.
 
 Seams for later work: `create_app(extra_routers=...)` mounts further routers beside the
 console's (the access dependency covers them too); the loop's sinks and event listeners
