@@ -25,10 +25,12 @@ message. Motion requests (master, presets, eye rotation, reset) are refused with
 during a replay, and starting one stops the virtual master, so that the live twin
 holds still while nobody watches it.
 
-Access: one app-wide dependency (server/auth.py) gives 401 to any change without the
-operator token when the console has one; reads, the stream and the emergency stop stay
-open; the panel locks its controls per browser and the websocket routes check what
-browsers send.
+Access: in front of every route, `RequestGuard` (server/web_guard.py) takes changes
+and websockets from the console's own page only (the header X-RCM-Request: 1, Origin,
+Host) and bounds bodies; one app-wide dependency (server/auth.py) gives 401 to any
+change without the operator token when the console has one; reads, the stream and the
+emergency stop stay open; the panel locks its controls per browser and the websocket
+routes check what browsers send.
 
 Seams for later work: `create_app(extra_routers=...)` mounts further routers beside the
 console's (the access dependency covers them too); the loop's sinks and event listeners
@@ -64,12 +66,11 @@ from fastapi import (
     WebSocket,
     WebSocketDisconnect,
 )
-from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, RedirectResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import Field, model_validator
 from starlette.concurrency import run_in_threadpool
 
 from controller.kinematics import HpsmKinematics
@@ -77,6 +78,8 @@ from controller.params import AIRS_VARIANTS, STRATEGIES
 from controller.scenario import Scenario, build_scenario
 from server.auth import (
     OPEN_ACCESS,
+    VISER_CLIENT_BYTES_PER_S,
+    ByteBudget,
     OperatorAccess,
     document_operator_security,
     operator_router,
@@ -84,6 +87,7 @@ from server.auth import (
     stream_message_refusal,
     viser_message_refusal,
 )
+from server.bodies import Number, RequestBody
 from server.loop import (
     MASTER_MAX_INSERTION_MM_S,
     MASTER_MAX_THETA_RAD_S,
@@ -96,6 +100,7 @@ from server.loop import (
 from server.loop_process import LoopProcess, allowed_cpus, pin_process
 from server.scene import ConsoleScene, hold_still_for_replay
 from server.stream import SampleBuffer, StreamHub, cancel_task
+from server.web_guard import GuardPolicy, RequestGuard, allowed_host_names
 from sessions.api import make_router as make_sessions_router
 from sessions.catalogue import default_sessions_dir
 from sessions.console_api import make_console_router
@@ -309,81 +314,76 @@ class Console:
 
 # ---- request bodies ---------------------------------------------------------------
 
-# Every body forbids unknown keys and non-finite numbers and states each value's unit and
-# range in the OpenAPI schema; a body outside them gets 422 and changes nothing. The
-# ranges are wide bounds of sense: the twin's own checks (controller/params.py, the
-# loop) still apply within them.
-BODY_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
+# Every body (server/bodies.py) forbids unknown keys, non-finite numbers and booleans
+# for numbers, and states each value's unit and range in the OpenAPI schema; a body
+# outside them gets 422 and changes nothing. The ranges are wide bounds of sense: the
+# twin's own checks (controller/params.py, the loop) still apply within them.
 
 
-class ParamsUpdate(BaseModel):
+class ParamsUpdate(RequestBody):
     """A partial change of controller parameters (units in the names); keys left out or
     null keep their value."""
 
-    model_config = BODY_CONFIG
     strategy: Literal[STRATEGIES] | None = Field(  # type: ignore[valid-type]
         None, description="fixed (kappa = 0), adaptive (the paper's), airs (Eq. 26-27)")
-    beta_mN: float | None = Field(None, ge=0.0, le=10_000.0,
-                                  description="robot-caused threshold on |tau| (mN)")
-    c_mN: float | None = Field(None, ge=0.0, le=10_000.0,
-                               description="human-caused margin above beta (mN)")
-    l_r: float | None = Field(None, ge=0.0, le=100.0,
-                              description="learning rate (the paper's units, dimensionless)")
-    airs_C: float | None = Field(None, ge=0.0, le=10.0,
-                                 description="AIRS deceleration proportion (1 = 100 %)")
-    thetadot_max_rad_s: float | None = Field(
+    beta_mN: Number | None = Field(None, ge=0.0, le=10_000.0,
+                                   description="robot-caused threshold on |tau| (mN)")
+    c_mN: Number | None = Field(None, ge=0.0, le=10_000.0,
+                                description="human-caused margin above beta (mN)")
+    l_r: Number | None = Field(None, ge=0.0, le=100.0,
+                               description="learning rate (the paper's units, dimensionless)")
+    airs_C: Number | None = Field(None, ge=0.0, le=10.0,
+                                  description="AIRS deceleration proportion (1 = 100 %)")
+    thetadot_max_rad_s: Number | None = Field(
         None, ge=0.0, le=1.0,
         description="human-caused module's maximum rate per axis (rad/s)")
-    rcm_depth_mm: float | None = Field(
+    rcm_depth_mm: Number | None = Field(
         None, gt=0.0, lt=100.0,
         description="RCM in use, this far below gimbal A on the tool axis (mm)")
     airs_variant: Literal[AIRS_VARIANTS] | None = Field(  # type: ignore[valid-type]
         None, description="stall (motion into force stops) or literal (Eq. 27 as printed)")
-    lr_unit_mm_per_mN_rad2: float | None = Field(
+    lr_unit_mm_per_mN_rad2: Number | None = Field(
         None, ge=0.0, le=1.0, description="the twin's value of one unit of l_r "
                                           "(mm / (mN rad^2))")
-    rotation_deadband_rad_s: float | None = Field(
+    rotation_deadband_rad_s: Number | None = Field(
         None, ge=0.0, le=0.1,
         description="|thetadot_hat| above this counts as a rotation command (rad/s)")
-    max_kappa_step_mm_per_rad: float | None = Field(
+    max_kappa_step_mm_per_rad: Number | None = Field(
         None, ge=0.0, le=1000.0,
         description="bound on the change of |kappa| per step (mm/rad); 0 = no bound")
 
 
-class MasterCommandBody(BaseModel):
+class MasterCommandBody(RequestBody):
     """The virtual master's command, held until changed; keys left out are 0."""
 
-    model_config = BODY_CONFIG
-    theta1_rad_s: float = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
-                                description="rotation rate about the RCM, theta1 (rad/s)")
-    theta2_rad_s: float = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
-                                description="rotation rate about the RCM, theta2 (rad/s)")
-    insertion_mm_s: float = Field(0.0, ge=-MASTER_MAX_INSERTION_MM_S,
-                                  le=MASTER_MAX_INSERTION_MM_S,
-                                  description="insertion speed along the tool (mm/s), "
-                                              "positive inwards")
+    theta1_rad_s: Number = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
+                                 description="rotation rate about the RCM, theta1 (rad/s)")
+    theta2_rad_s: Number = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
+                                 description="rotation rate about the RCM, theta2 (rad/s)")
+    insertion_mm_s: Number = Field(0.0, ge=-MASTER_MAX_INSERTION_MM_S,
+                                   le=MASTER_MAX_INSERTION_MM_S,
+                                   description="insertion speed along the tool (mm/s), "
+                                               "positive inwards")
 
 
-class PresetBody(BaseModel):
-    model_config = BODY_CONFIG
+class PresetBody(RequestBody):
     name: str = Field(min_length=1, max_length=64,
                       description="a preset name from GET /api/master")
 
 
-AxisComponent = Annotated[float, Field(ge=-1000.0, le=1000.0)]
+AxisComponent = Annotated[Number, Field(ge=-1000.0, le=1000.0)]
 
 
-class EyeRotationBody(BaseModel):
+class EyeRotationBody(RequestBody):
     """Turn the eye about its centre, from now (base frame, z up)."""
 
-    model_config = BODY_CONFIG
-    angle_rad: float = Field(ge=-math.pi / 2, le=math.pi / 2,
-                             description="rotation angle (rad), within +-pi/2")
+    angle_rad: Number = Field(ge=-math.pi / 2, le=math.pi / 2,
+                              description="rotation angle (rad), within +-pi/2")
     axis: tuple[AxisComponent, AxisComponent, AxisComponent] = Field(
         (0.0, 1.0, 0.0), description="rotation axis through the eye centre (base frame; "
                                      "any non-zero length, components within +-1000)")
-    duration_s: float = Field(0.5, ge=0.0, le=60.0,
-                              description="ramp duration (s), 0 for a step")
+    duration_s: Number = Field(0.5, ge=0.0, le=60.0,
+                               description="ramp duration (s), 0 for a step")
 
     @model_validator(mode="after")
     def _axis_not_zero(self) -> EyeRotationBody:
@@ -393,6 +393,20 @@ class EyeRotationBody(BaseModel):
 
 
 # ---- the app ----------------------------------------------------------------------
+
+# A 422 names at most this many problems, each location part cut to this length: the
+# answer never echoes the input (pydantic's errors carry it, and a key's name is input).
+MAX_VALIDATION_ERRORS = 20
+MAX_LOCATION_CHARS = 64
+
+
+def validation_detail(exc: RequestValidationError) -> list[dict[str, Any]]:
+    """What was wrong with a request, without the input: location, message, type."""
+    return [{"loc": [part if isinstance(part, int) else str(part)[:MAX_LOCATION_CHARS]
+                     for part in error.get("loc", ())],
+             "msg": str(error.get("msg", ""))[:200], "type": str(error.get("type", ""))}
+            for error in exc.errors()[:MAX_VALIDATION_ERRORS]]
+
 
 async def applied(future: Future[Any]) -> dict[str, Any]:
     """Wait for the loop to apply a request; map its refusal to an HTTP error."""
@@ -418,14 +432,21 @@ def api_router(console: Console) -> APIRouter:
             raise HTTPException(409, f"the console is showing a replay of {session!r}; "
                                 "leave it (POST /api/replay/stop) before moving the live twin")
 
-    @router.get("/health", summary="liveness and a few counters")
-    def health() -> dict[str, Any]:
+    @router.get("/health", summary="liveness and a few counters (503: the loop is down)",
+                responses={503: {"description": "the control loop is not running"}})
+    def health() -> JSONResponse:
         latest = loop.latest
-        return {"status": "ok", "loop_running": loop.running,
+        body = {"status": "ok", "loop_running": loop.running,
                 "step": None if latest is None else latest.step,
                 "t_s": None if latest is None else latest.t_s,
                 "stream_clients": console.hub.clients,
                 "viser_clients": console.viser_clients()}
+        if loop.running:
+            return JSONResponse(body)
+        reason = ("the control loop's process has exited: motion is stopped and every "
+                  "change is refused; restart the console") if loop.died else \
+            "the control loop is not running"
+        return JSONResponse({**body, "status": "down", "detail": reason}, status_code=503)
 
     @router.get("/info", summary="scenario, loop period, strategies and presets")
     def info() -> dict[str, Any]:
@@ -595,6 +616,7 @@ async def _proxy_viser_socket(websocket: WebSocket, port: int) -> None:
                 await websocket.send_text(message)
 
     refused = []
+    budget = ByteBudget(VISER_CLIENT_BYTES_PER_S)
 
     async def upstream_pump() -> None:
         # Each browser message is checked before viser sees it (server/auth.py): a
@@ -603,7 +625,7 @@ async def _proxy_viser_socket(websocket: WebSocket, port: int) -> None:
             message = await websocket.receive()
             if message["type"] == "websocket.disconnect":
                 return
-            refusal = viser_message_refusal(message)
+            refusal = viser_message_refusal(message, budget)
             if refusal is not None:
                 log.warning("3D scene client refused: %s", refusal.reason)
                 refused.append(refusal)
@@ -623,8 +645,13 @@ async def _proxy_viser_socket(websocket: WebSocket, port: int) -> None:
         await websocket.close(code=code, reason=reason)
 
 
-def create_app(console: Console, extra_routers: Sequence[APIRouter] = ()) -> FastAPI:
-    """The FastAPI app serving `console` (which the caller starts and stops)."""
+def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),
+               guard: GuardPolicy | None = None) -> FastAPI:
+    """The FastAPI app serving `console` (which the caller starts and stops).
+
+    guard: the host names it answers to and the body limit (server/web_guard.py);
+    default: the loopback names and MAX_BODY_BYTES.
+    """
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -647,14 +674,14 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = ()) -> Fas
         dependencies=[Depends(require_operator_for_changes)])
     app.state.console = console
     app.state.operator_access = console.access
+    # Before any route: the Host, the change header and Origin, the body's size.
+    app.add_middleware(RequestGuard,
+                       policy=guard or GuardPolicy(allowed_host_names()))
     document_operator_security(app)
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
-        # The 422 detail echoes the input, which may hold NaN or Infinity (Python's JSON
-        # parser takes them): the answer must still be valid JSON, not a 500.
-        return JSONResponse(status_code=422,
-                            content={"detail": json_safe(jsonable_encoder(exc.errors()))})
+        return JSONResponse(status_code=422, content={"detail": validation_detail(exc)})
     app.include_router(api_router(console))
     app.include_router(operator_router())
     app.include_router(make_sessions_router(console.sessions_dir,

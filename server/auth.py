@@ -11,14 +11,17 @@ e-stop reset, reset, pause, recording, sessions, replay. Without an operator tok
   Every request that is not a read (GET, HEAD, OPTIONS) and not in OPEN_TO_EVERYONE
   needs `Authorization: Bearer TOKEN`, else it gets 401 before its body is even
   validated. Being app-wide, it covers routers mounted later (sessions, replay) too.
+  `TokenAttempts` counts wrong tokens per client address: after MAX_WRONG_TOKENS in
+  WRONG_TOKEN_WINDOW_S, that address gets 429 with Retry-After instead of an answer.
   `document_operator_security` marks the same operations in the OpenAPI schema.
 - The viser panel: `PanelAccess` shows each browser (viser client) its controls
   disabled, with a token field and an "Unlock controls" button; the right token
   enables the controls for that browser only. Server side, a locked browser's input
   never reaches the panel's callbacks, whatever it sends.
 - Websocket messages from browsers (the stream, the viser proxy) are checked by
-  `stream_message_refusal` and `viser_message_refusal`: a message that is too large or
-  malformed closes that one connection and nobody else's.
+  `stream_message_refusal` and `viser_message_refusal`: a message that is too large,
+  malformed, of a kind the console does not use or over the connection's byte budget
+  closes that one connection and nobody else's.
 
 Tokens are compared with `hmac.compare_digest` (constant time) and never logged or
 shown: `OperatorToken` hides its value in repr and str.
@@ -29,8 +32,10 @@ from __future__ import annotations
 import hmac
 import ipaddress
 import logging
+import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -38,7 +43,7 @@ from typing import Any
 import viser
 from fastapi import APIRouter, FastAPI, HTTPException
 from starlette.requests import HTTPConnection
-from viser._messages import GuiUpdateMessage, Message
+from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
 
 log = logging.getLogger(__name__)
 
@@ -55,15 +60,30 @@ OPEN_TO_EVERYONE = frozenset({("POST", "/api/estop")})
 SECURITY_SCHEME = "operatorToken"
 
 # Largest websocket message a browser may send. The stream expects none (a small one is
-# ignored); viser's client sends camera, GUI and (unused here) upload messages, all far
-# below this.
+# ignored); viser's client sends its camera and panel values, a few hundred bytes.
 MAX_STREAM_CLIENT_MESSAGE_BYTES = 4 * 1024
-MAX_VISER_CLIENT_MESSAGE_BYTES = 1024 * 1024
+MAX_VISER_CLIENT_MESSAGE_BYTES = 64 * 1024
+# What one browser may send the 3D scene per second (a camera being dragged sends
+# about 20 KB/s).
+VISER_CLIENT_BYTES_PER_S = 256 * 1024
+# The only messages of viser's client the console uses (viser/_messages.py): the camera
+# (viser counts a client, and takes its input, once it has sent one) and panel values.
+# Everything else (file uploads, share-URL requests, scene clicks, drags, renders, ...)
+# is refused.
+VISER_CLIENT_MESSAGES = (ViewerCameraMessage, GuiUpdateMessage)
 
 # Websocket close codes (RFC 6455).
 CLOSE_UNSUPPORTED_DATA = 1003
 CLOSE_POLICY_VIOLATION = 1008
 CLOSE_MESSAGE_TOO_BIG = 1009
+
+# Wrong tokens sent over HTTP from one client address: after MAX_WRONG_TOKENS within
+# WRONG_TOKEN_WINDOW_S, every request of that address that needs the token gets 429
+# (with Retry-After) until the oldest of them leaves the window.
+MAX_WRONG_TOKENS = 10
+WRONG_TOKEN_WINDOW_S = 60.0
+# Addresses remembered at most (the oldest are forgotten first).
+MAX_TRACKED_CLIENTS = 4096
 
 # A wrong token typed into the panel: further attempts from that browser are ignored
 # for this long, so the panel is no faster a way to guess than the API.
@@ -123,12 +143,49 @@ def is_loopback_host(host: str) -> bool:
         return False
 
 
+class TokenAttempts:
+    """Wrong tokens per client address in a sliding window, to slow guessing down."""
+
+    def __init__(self, limit: int = MAX_WRONG_TOKENS, window_s: float = WRONG_TOKEN_WINDOW_S,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.limit = limit
+        self.window_s = window_s
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._failures: dict[str, deque[float]] = {}
+
+    def retry_after_s(self, client: str) -> float | None:
+        """None if this client may try a token now, else how long it must wait (s)."""
+        now = self._clock()
+        with self._lock:
+            failures = self._failures.get(client)
+            if failures is None:
+                return None
+            while failures and now - failures[0] >= self.window_s:
+                failures.popleft()
+            if not failures:
+                del self._failures[client]
+                return None
+            if len(failures) < self.limit:
+                return None
+            return self.window_s - (now - failures[0])
+
+    def failed(self, client: str) -> None:
+        with self._lock:
+            failures = self._failures.pop(client, None) or deque(maxlen=self.limit)
+            failures.append(self._clock())
+            self._failures[client] = failures  # the most recent last
+            while len(self._failures) > MAX_TRACKED_CLIENTS:
+                del self._failures[next(iter(self._failures))]
+
+
 class OperatorAccess:
     """The console's access policy: with no token, anyone may change anything; with a
-    token, changes need it."""
+    token, changes need it, and wrong tokens are counted per client (`attempts`)."""
 
     def __init__(self, token: OperatorToken | None = None) -> None:
         self._token = token
+        self.attempts = TokenAttempts()
 
     @property
     def required(self) -> bool:
@@ -172,11 +229,36 @@ async def require_operator_for_changes(connection: HTTPConnection) -> None:
     path = getattr(route, "path", connection.url.path)
     if not needs_token(connection.scope["method"], path):
         return
-    if app_access(connection.app).allows_header(connection.headers.get("authorization")):
+    if checked_header(connection):
         return
     raise HTTPException(401, "this change needs the operator token: send the header "
                              "'Authorization: Bearer TOKEN'",
                         headers={"WWW-Authenticate": "Bearer"})
+
+
+def client_address(connection: HTTPConnection) -> str:
+    return connection.client.host if connection.client is not None else "unknown"
+
+
+def checked_header(connection: HTTPConnection) -> bool:
+    """Whether the request's Authorization header carries the token; 429 (HTTPException)
+    while its address has sent too many wrong ones, which a wrong one here counts."""
+    access = app_access(connection.app)
+    if not access.required:
+        return True
+    client = client_address(connection)
+    wait_s = access.attempts.retry_after_s(client)
+    if wait_s is not None:
+        raise HTTPException(429, f"too many wrong operator tokens from this address; try "
+                                 f"again in {math.ceil(wait_s)} s",
+                            headers={"Retry-After": str(math.ceil(wait_s))})
+    header = connection.headers.get("authorization")
+    if access.allows_header(header):
+        return True
+    if header is not None:
+        access.attempts.failed(client)
+        log.warning("wrong operator token from %s", client)
+    return False
 
 
 def document_operator_security(app: FastAPI) -> None:
@@ -198,8 +280,11 @@ def document_operator_security(app: FastAPI) -> None:
             for method, operation in operations.items():
                 if needs_token(method, path):
                     operation["security"] = [{SECURITY_SCHEME: []}]
-                    operation.setdefault("responses", {})["401"] = {
-                        "description": "the operator token is missing or wrong"}
+                    responses = operation.setdefault("responses", {})
+                    responses["401"] = {"description": "the operator token is missing or "
+                                                       "wrong"}
+                    responses["429"] = {"description": "too many wrong tokens from this "
+                                                       "address; see Retry-After"}
         app.openapi_schema = schema
         return schema
 
@@ -213,9 +298,8 @@ def operator_router() -> APIRouter:
 
     @router.get("/operator", summary="is a token required, and does this request carry it")
     def operator(connection: HTTPConnection) -> dict[str, bool]:
-        access = app_access(connection.app)
-        return {"token_required": access.required,
-                "operator": access.allows_header(connection.headers.get("authorization"))}
+        return {"token_required": app_access(connection.app).required,
+                "operator": checked_header(connection)}
 
     return router
 
@@ -246,16 +330,39 @@ def stream_message_refusal(message: Mapping[str, Any]) -> Refusal | None:
     return None
 
 
-def viser_message_refusal(message: Mapping[str, Any]) -> Refusal | None:
+class ByteBudget:
+    """At most bytes_per_s bytes in each second (fixed one-second windows)."""
+
+    def __init__(self, bytes_per_s: int, clock: Callable[[], float] = time.monotonic) -> None:
+        self.bytes_per_s = bytes_per_s
+        self._clock = clock
+        self._window_start_s = clock()
+        self._spent = 0
+
+    def spend(self, size: int) -> bool:
+        """Count size bytes; False once this second's budget is exceeded."""
+        now = self._clock()
+        if now - self._window_start_s >= 1.0:
+            self._window_start_s, self._spent = now, 0
+        self._spent += size
+        return self._spent <= self.bytes_per_s
+
+
+def viser_message_refusal(message: Mapping[str, Any],
+                          budget: ByteBudget | None = None) -> Refusal | None:
     """A received ASGI websocket message on the viser proxy, before it goes to viser.
 
     viser's client sends binary msgpack messages; refused are text, anything larger
-    than MAX_VISER_CLIENT_MESSAGE_BYTES, anything viser cannot decode, and GUI updates
-    of anything but a control's value (viser would apply them to the shared panel).
+    than MAX_VISER_CLIENT_MESSAGE_BYTES or beyond the connection's `budget`, anything
+    viser cannot decode, any message but VISER_CLIENT_MESSAGES, and GUI updates of
+    anything but a control's value (viser would apply them to the shared panel).
     """
     data, text, size = _size(message)
     if size > MAX_VISER_CLIENT_MESSAGE_BYTES:
         return Refusal(CLOSE_MESSAGE_TOO_BIG, f"message of {size} bytes refused")
+    if budget is not None and not budget.spend(size):
+        return Refusal(CLOSE_POLICY_VIOLATION, f"more than {budget.bytes_per_s} bytes "
+                                               f"in one second refused")
     if data is None:
         return Refusal(CLOSE_UNSUPPORTED_DATA, "the 3D scene takes binary messages only"
                        if text is not None else "empty message")
@@ -263,6 +370,9 @@ def viser_message_refusal(message: Mapping[str, Any]) -> Refusal | None:
         decoded = Message.deserialize(data)
     except Exception as exc:  # untrusted bytes: whatever viser's decoder raises on them
         return Refusal(CLOSE_UNSUPPORTED_DATA, f"malformed message ({type(exc).__name__})")
+    if not isinstance(decoded, VISER_CLIENT_MESSAGES):
+        return Refusal(CLOSE_POLICY_VIOLATION,
+                       f"the 3D scene takes no {type(decoded).__name__}")
     if isinstance(decoded, GuiUpdateMessage) and (
             not isinstance(decoded.updates, dict) or set(decoded.updates) != {"value"}):
         return Refusal(CLOSE_POLICY_VIOLATION, "a panel update may change a value only")
