@@ -11,7 +11,9 @@ hub (server/stream.py).
   `WS /viser`, its websocket, proxied the same way. viser's client opens its socket
   at its page's own URL with `http` replaced by `ws` and the trailing slash dropped
   (viser/client/src/App.tsx, `getDefaultServerFromUrl`), so the page at `/viser/`
-  connects to `ws://HOST:PORT/viser`, whether it is opened directly or in an iframe;
+  connects to `ws://HOST:PORT/viser`, whether it is opened directly or in an iframe.
+  viser's internal port answers this proxy only (server/viser_gate.py: a header with a
+  secret of this console's), and the proxy asks it for plain paths only;
 - `/api/...` the operator API (OpenAPI at `/docs`), and `WS /api/stream`;
 - `/api/sessions...` the sessions catalogue (sessions/api.py) and `/api/recording...`,
   `/api/replay...` recording and replay in the console (sessions/console_api.py).
@@ -46,6 +48,7 @@ import io
 import json
 import logging
 import math
+import secrets
 import urllib.error
 import urllib.request
 from collections.abc import AsyncIterator, Sequence
@@ -100,6 +103,7 @@ from server.loop import (
 from server.loop_process import LoopProcess, allowed_cpus, pin_process
 from server.scene import ConsoleScene, hold_still_for_replay
 from server.stream import SampleBuffer, StreamHub, cancel_task
+from server.viser_gate import PROXY_HEADER, answering_only, asset_path
 from server.web_guard import GuardPolicy, RequestGuard, allowed_host_names
 from sessions.api import make_router as make_sessions_router
 from sessions.catalogue import default_sessions_dir
@@ -237,6 +241,9 @@ class Console:
                              self.encode_message, stream_rate_hz)
         self.scene_rate_hz = scene_rate_hz
         self.viser_server: viser.ViserServer | None = None
+        # What the proxy shows viser's internal port; nothing else gets in
+        # (server/viser_gate.py).
+        self.viser_secret = secrets.token_urlsafe(32)
         self.scene: ConsoleScene | None = None
 
     @property
@@ -288,7 +295,7 @@ class Console:
             pin_process(others)
         self.loop.start()  # first: the scene's panel shows the loop's status
         # viser prints its own (internal) URL; the user must see only the console's.
-        with contextlib.redirect_stdout(io.StringIO()):
+        with contextlib.redirect_stdout(io.StringIO()), answering_only(self.viser_secret):
             self.viser_server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
         self.scene = ConsoleScene(self.viser_server, self.loop, self.robot,
                                   self.live_scenario.plant.eye, self.scene_rate_hz,
@@ -567,9 +574,15 @@ async def _until_disconnect(websocket: WebSocket) -> None:
                 return
 
 
+# viser's client is one file (index.html); a few more entries leave room for others.
+MAX_CACHED_VISER_ASSETS = 32
+
+
 class _ViserHttpProxy:
     """Fetches viser's page and assets from its internal port (cached: they are static
-    files of the installed viser)."""
+    files of the installed viser). Only plain paths are asked for (`asset_path`): a
+    percent-encoded '?' or an empty segment would name the same file under another
+    key, and each copy of its 800 KB would stay in the cache."""
 
     def __init__(self, console: Console) -> None:
         self.console = console
@@ -578,12 +591,16 @@ class _ViserHttpProxy:
         self.opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
 
     def fetch(self, path: str, gzip_ok: bool) -> tuple[int, bytes, dict[str, str]]:
-        key = (path, gzip_ok)
+        plain = asset_path(path)
+        if plain is None:
+            return 404, b"not found", {"Content-Type": "text/plain"}
+        key = (plain, gzip_ok)
         if key in self.cache:
             return self.cache[key]
         request = urllib.request.Request(
-            f"http://127.0.0.1:{self.console.viser_port}/{path}",
-            headers={"Accept-Encoding": "gzip" if gzip_ok else "identity"})
+            f"http://127.0.0.1:{self.console.viser_port}/{plain}",
+            headers={"Accept-Encoding": "gzip" if gzip_ok else "identity",
+                     PROXY_HEADER: self.console.viser_secret})
         try:
             with self.opener.open(request, timeout=10) as response:
                 status, body = response.status, response.read()
@@ -591,17 +608,19 @@ class _ViserHttpProxy:
                            if k.lower() in ("content-type", "content-encoding")}
         except urllib.error.HTTPError as exc:
             return exc.code, exc.read(), {"Content-Type": "text/plain"}
-        if status == 200:
+        if status == 200 and len(self.cache) < MAX_CACHED_VISER_ASSETS:
             self.cache[key] = (status, body, headers)
         return status, body, headers
 
 
-async def _proxy_viser_socket(websocket: WebSocket, port: int) -> None:
-    """Relay one browser websocket to viser's internal port, both ways, as it is."""
+async def _proxy_viser_socket(websocket: WebSocket, port: int, secret: str) -> None:
+    """Relay one browser websocket to viser's internal port, both ways, as it is (with
+    the header that port takes from the proxy only, server/viser_gate.py)."""
     offered = list(websocket.scope.get("subprotocols", []))
     try:
         upstream = await websockets.asyncio.client.connect(
             f"ws://127.0.0.1:{port}", subprotocols=offered or None,  # type: ignore[arg-type]
+            additional_headers={PROXY_HEADER: secret},
             max_size=None, compression=None, proxy=None, open_timeout=10)
     except (OSError, websockets.exceptions.WebSocketException, TimeoutError):
         await websocket.close(code=1011, reason="the 3D scene server is not reachable")
@@ -713,6 +732,6 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),
 
     @app.websocket("/viser")
     async def viser_socket(websocket: WebSocket) -> None:
-        await _proxy_viser_socket(websocket, console.viser_port)
+        await _proxy_viser_socket(websocket, console.viser_port, console.viser_secret)
 
     return app
