@@ -205,6 +205,17 @@ def build_scenario(raw: dict[str, Any]) -> Scenario:
                  "rotational_damping_mNmms_per_rad"):
         if getattr(eye, name) < 0:
             raise ScenarioError(f"eye.{name} must be >= 0, got {getattr(eye, name)}")
+    # Every step divides by radius^2 (EyeParams.eye_stiffness_mN_per_mm): a radius that
+    # is positive but tiny (1e-320) or huge (1e200) made each step raise, and a
+    # re-simulation with it answer 500.
+    try:
+        stiffness_finite = bool(np.isfinite(eye.eye_stiffness_mN_per_mm))
+    except ArithmeticError:
+        stiffness_finite = False
+    if not stiffness_finite:
+        raise ScenarioError(f"eye.rotational_stiffness_mNmm_per_rad / eye.radius_mm^2 must "
+                            f"be a finite number; eye.radius_mm {eye.radius_mm!r} is not "
+                            f"a radius the twin can use")
     sensor = _construct(SensorParams, _section(raw, "sensor"), "sensor")
     if sensor.noise_mN < 0 or sensor.resolution_mN < 0:
         raise ScenarioError("sensor.noise_mN and sensor.resolution_mN must be >= 0")

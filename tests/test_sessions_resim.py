@@ -133,6 +133,11 @@ def test_bad_overrides_are_refused(tmp_path):
         resimulate(path, overrides=["eye.no_such_key=1"])
     with pytest.raises(ResimError, match="strategy"):
         resimulate(path, strategy="telepathy")
+    # Positive, but its square is 0 or beyond a float: every step of the re-run raised
+    # (a 500 from the API).
+    for radius in ("1e-320", "1e200"):
+        with pytest.raises(ResimError, match="radius_mm"):
+            resimulate(path, overrides=[f"eye.radius_mm={radius}"])
 
 
 def test_resim_command_line(tmp_path):
