@@ -32,7 +32,7 @@ import select
 import socket
 import threading
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
@@ -47,6 +47,10 @@ from server.plant import TwinPlant
 # default clamp (safety.max_joint_speed_mm_s, 20 mm/s), so that only a command the
 # console would never send reaches it.
 DEFAULT_MAX_JOINT_SPEED_MM_S = 25.0
+# Console nonces of the pairings a console confirmed (it used their link key), newest
+# last: a HELLO with one of them again is a replay, never a console's (a console draws
+# a new nonce for every pairing once welcomed).
+USED_NONCE_MEMORY = 4096
 
 FAULT_KINDS = ("loss", "delay", "garbage", "nan-force", "spike", "silent", "robot-fault",
                "eye-rotation")
@@ -162,6 +166,7 @@ class FakeRobot:
         self._hello_nonce: bytes | None = None  # the console nonce of the pairing
         self._welcome: bytes = b""  # its WELCOME, sent again to a repeated HELLO
         self._confirmed = False  # the console of the pairing has used its link key
+        self._used_nonces: OrderedDict[bytes, None] = OrderedDict()
         self.pairings = 0
         self.max_joint_speed_mm_s = float(max_joint_speed_mm_s)
         self.stop_latched = False
@@ -341,6 +346,10 @@ class FakeRobot:
             if self._keys is not None and not self._confirmed:
                 self._confirmed = True  # the console has the pairing's link key
                 self.pairings += 1
+                if self._hello_nonce is not None:
+                    self._used_nonces[self._hello_nonce] = None
+                    if len(self._used_nonces) > USED_NONCE_MEMORY:
+                        self._used_nonces.popitem(last=False)
             self._peer, self._peer_heard_s = peer, now
             if isinstance(packet, rp.Command):
                 self._take_command(packet)
@@ -361,6 +370,11 @@ class FakeRobot:
             return
         if self._hello_nonce is not None and hello.console_nonce == self._hello_nonce:
             self._send_to(self._welcome, peer)
+            return
+        if hello.console_nonce in self._used_nonces:
+            # A HELLO of an earlier pairing, replayed: answered, it would unpair the
+            # console pairing now, again at every replay, by anyone without the key.
+            self.rejected["out-of-order"] += 1
             return
         robot_nonce = secrets.token_bytes(rp.NONCE_BYTES)
         self._keys = rp.LinkKeys(self._keys.pairing,

@@ -261,6 +261,42 @@ def test_replayed_packets_and_handshakes_are_refused(udp_rig: Rig) -> None:
         console.close()
 
 
+def test_a_replayed_hello_of_an_earlier_pairing_does_not_keep_a_console_out(
+        udp_rig: Rig) -> None:
+    """The attack: once the robot was idle, a process without the key replayed a HELLO
+    it had recorded, once per period; the driver paired with each replay, so that the
+    new console's link key never held: it never connected (3 s, 300 periods)."""
+    rig = udp_rig
+    _, sent = capture(rig)
+    rig.start_moving()
+    hello = kinds(sent, rp.HELLO)[-1]
+    for _ in range(int(0.6 / PERIOD_S)):  # the first console goes silent: the driver
+        # holds, then forgets it
+        rig.robot.tick()
+        rig.clock.now += PERIOD_S
+    console = NetworkPlant(rig.robot.url, PERIOD_S, rig.loop.robot.joint_lower_mm,
+                           rig.loop.robot.joint_upper_mm, key=KEY, clock=rig.clock)
+    replayed = 0
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as replayer:
+            for _ in range(100):
+                console.read()
+                console.command(np.zeros(5))
+                replayer.sendto(hello, ("127.0.0.1", rig.robot.port))
+                replayed += 1
+                rig.robot.wait_for_data(0.05)
+                rig.robot.tick()
+                rig.clock.now += PERIOD_S
+                if console.connected:
+                    break
+        assert console.connected and rig.robot.pairings == 2
+        # Refused as a replay while the new pairing was pending, as busy once it held.
+        assert rig.robot.rejected["out-of-order"] >= 1
+        assert rig.robot.rejected["out-of-order"] + rig.robot.rejected["busy"] == replayed
+    finally:
+        console.close()
+
+
 def test_a_wrong_key_never_connects_and_never_moves(tmp_path: Path) -> None:
     rig = Rig(tmp_path / "wrong.mcap", "udp", robot_key=b"another key, 16+ bytes long")
     q = robot_q(rig)
