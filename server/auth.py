@@ -237,7 +237,21 @@ async def require_operator_for_changes(connection: HTTPConnection) -> None:
 
 
 def client_address(connection: HTTPConnection) -> str:
-    return connection.client.host if connection.client is not None else "unknown"
+    """What wrong tokens are counted under: the client's address, with every loopback
+    address as one (any local user can send from any of 127.0.0.0/8) and an IPv6
+    address by its /64 (what one host is given to choose from)."""
+    host = connection.client.host if connection.client is not None else "unknown"
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        return host
+    if address.is_loopback or (isinstance(address, ipaddress.IPv6Address) and
+                               address.ipv4_mapped is not None and
+                               address.ipv4_mapped.is_loopback):
+        return "loopback"
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is None:
+        return str(ipaddress.ip_network(f"{address}/64", strict=False))
+    return host
 
 
 def checked_header(connection: HTTPConnection) -> bool:

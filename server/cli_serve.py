@@ -104,6 +104,13 @@ def bind_listening_socket(host: str, port: int) -> socket.socket:
     return sock
 
 
+# uvicorn takes X-Forwarded-For from 127.0.0.1 by default, so that any local process
+# could name itself a new client at every request and guess the operator token past
+# its per-address limit (server/auth.py TokenAttempts): the console takes the address
+# of the connection as it is.
+PROXY_HEADERS = False
+
+
 @contextlib.contextmanager
 def serving_in_thread(app: Any, sock: socket.socket,
                       start_timeout_s: float = 20.0) -> Iterator[str]:
@@ -115,7 +122,8 @@ def serving_in_thread(app: Any, sock: socket.socket,
     """
     import uvicorn
 
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning"))
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning",
+                                           proxy_headers=PROXY_HEADERS))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     try:
@@ -237,7 +245,7 @@ def _serve(args: argparse.Namespace) -> int:
         # Browsers send small messages only (server/auth.py): a larger one is refused by
         # the protocol layer before it is buffered.
         config = uvicorn.Config(create_app(console, guard=guard), log_level="warning",
-                                timeout_graceful_shutdown=3,
+                                timeout_graceful_shutdown=3, proxy_headers=PROXY_HEADERS,
                                 ws_max_size=MAX_VISER_CLIENT_MESSAGE_BYTES)
         uvicorn.Server(config).run(sockets=[sock])
     except (KeyboardInterrupt, _StopRequestedError):

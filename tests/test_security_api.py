@@ -7,10 +7,12 @@ from __future__ import annotations
 
 import logging
 import re
+import socket
 from collections.abc import Iterator
 from typing import Any
 
 import pytest
+from starlette.requests import HTTPConnection
 from test_security_support import BEARER, TOKEN, Served, served_console
 
 from server.auth import (
@@ -22,6 +24,7 @@ from server.auth import (
     OperatorToken,
     TokenAttempts,
     TokenError,
+    client_address,
     is_loopback_host,
     needs_token,
     token_from_options,
@@ -241,3 +244,37 @@ def test_guessing_the_token_gets_429_with_retry_after(tmp_path: Any) -> None:
         # The e-stop needs no token: it stays open to that address too.
         assert served.http.post("/api/estop").status_code == 200
         assert served.http.get("/api/params").json()["beta_mN"] != 70.0
+
+
+def test_a_local_guesser_cannot_pose_as_many_clients(tmp_path: Any) -> None:
+    """The attack: from this machine, a new X-Forwarded-For or a new source address in
+    127.0.0.0/8 at every guess counted each guess under a client of its own (12 guesses,
+    12 x 401)."""
+    with served_console(tmp_path) as served:
+        host, port = served.url.removeprefix("http://").split(":")
+        answers = []
+        for guess in range(MAX_WRONG_TOKENS + 2):
+            with socket.socket() as sock:
+                sock.bind((f"127.0.{guess // 200}.{2 + guess % 200}", 0))
+                sock.settimeout(10)
+                sock.connect((host, int(port)))
+                sock.sendall(f"POST /api/pause HTTP/1.1\r\nHost: {host}:{port}\r\n"
+                             f"X-RCM-Request: 1\r\nX-Forwarded-For: 10.9.{guess}.1\r\n"
+                             f"Authorization: Bearer guess-{guess:04}\r\n"
+                             "Connection: close\r\n\r\n".encode())
+                answer = b""
+                while chunk := sock.recv(65536):
+                    answer += chunk
+            answers.append(int(answer.split(b" ")[1]))
+        assert answers == [401] * MAX_WRONG_TOKENS + [429, 429], answers
+
+
+@pytest.mark.parametrize(("host", "counted_as"), [
+    ("127.0.0.1", "loopback"), ("127.8.9.10", "loopback"), ("::1", "loopback"),
+    ("::ffff:127.0.0.2", "loopback"), ("10.0.0.5", "10.0.0.5"),
+    ("2001:db8:1:2:aaaa::1", "2001:db8:1:2::/64"), ("2001:db8:1:2:bbbb::9", "2001:db8:1:2::/64"),
+    ("testclient", "testclient")])
+def test_wrong_tokens_are_counted_by_loopback_host_and_ipv6_64(host: str,
+                                                               counted_as: str) -> None:
+    connection = HTTPConnection({"type": "http", "client": (host, 1234), "headers": []})
+    assert client_address(connection) == counted_as
