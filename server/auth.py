@@ -17,7 +17,8 @@ e-stop reset, reset, pause, recording, sessions, replay. Without an operator tok
 - The viser panel: `PanelAccess` shows each browser (viser client) its controls
   disabled, with a token field and an "Unlock controls" button; the right token
   enables the controls for that browser only. Server side, a locked browser's input
-  never reaches the panel's callbacks, whatever it sends.
+  never reaches the panel's callbacks, whatever it sends. The panel's wrong tokens,
+  from all browsers together, count in the same `TokenAttempts` (as PANEL_CLIENT).
 - Websocket messages from browsers (the stream, the viser proxy) are checked by
   `stream_message_refusal` and `viser_message_refusal`: a message that is too large,
   malformed, of a kind the console does not use or over the connection's byte budget
@@ -399,6 +400,12 @@ VIEWER_TEXT = ("**Viewing.** The controls are locked; the emergency stop works. 
                "Enter the operator token to unlock them in this browser.")
 OPERATOR_TEXT = "**Operator.** The controls are unlocked in this browser."
 WRONG_TOKEN_TEXT = "**Wrong token.** The controls stay locked."
+TOO_MANY_TOKENS_TEXT = ("**Too many wrong tokens** in the panel; try again in {seconds} s. "
+                        "The controls stay locked.")
+# The panel's wrong tokens are counted together (TokenAttempts) under this name: every
+# browser reaches viser through the console's proxy, and each new connection was a new
+# browser with its own retry delay, so that guessing over many of them was unlimited.
+PANEL_CLIENT = "viser panel"
 
 
 class _ClientWidgets:
@@ -570,6 +577,10 @@ class PanelAccess:
                 return
             entered = widgets.field.value
             widgets.field.value = ""  # the panel keeps no copy of the token
+            wait_s = self.access.attempts.retry_after_s(PANEL_CLIENT)
+            if wait_s is not None:
+                widgets.note.content = TOO_MANY_TOKENS_TEXT.format(seconds=math.ceil(wait_s))
+                return
             if self.access.allows_token(entered):
                 self._set_operator(widgets, True)
                 widgets.note.content = OPERATOR_TEXT
@@ -577,6 +588,7 @@ class PanelAccess:
                          widgets.client.client_id)
             else:
                 widgets.next_attempt_s = now + PANEL_RETRY_DELAY_S
+                self.access.attempts.failed(PANEL_CLIENT)
                 widgets.note.content = WRONG_TOKEN_TEXT
                 log.warning("wrong operator token entered in the panel (viser client %d)",
                             widgets.client.client_id)

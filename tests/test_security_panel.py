@@ -21,7 +21,13 @@ from test_security_support import (
     wait_for,
 )
 
-from server.auth import OPERATOR_TEXT, PANEL_RETRY_DELAY_S, VIEWER_TEXT, WRONG_TOKEN_TEXT
+from server.auth import (
+    MAX_WRONG_TOKENS,
+    OPERATOR_TEXT,
+    PANEL_RETRY_DELAY_S,
+    VIEWER_TEXT,
+    WRONG_TOKEN_TEXT,
+)
 
 
 @pytest.fixture(scope="module")
@@ -218,5 +224,29 @@ def test_without_a_token_nothing_is_locked(tmp_path: Any) -> None:
                                        and m["updates"]["disabled"] is True
                                        and m["uuid"] == scene.param_controls["beta_mN"]
                                        ._impl.uuid)
+        finally:
+            client.close()
+
+
+def test_guessing_over_many_panel_connections_is_limited_as_over_http(tmp_path: Any) -> None:
+    """The attack: a new viser connection per guess had a retry delay of its own, and
+    the panel's wrong tokens counted nowhere else: guessing was as fast as connecting."""
+    with served_console(tmp_path) as served:
+        for guess in range(MAX_WRONG_TOKENS):
+            client, widgets = connect(served)
+            try:
+                client.set_value(widgets.field, f"guess-{guess:04}")
+                client.set_value(widgets.button, True)
+                wait_for(lambda w=widgets: w.note.content == WRONG_TOKEN_TEXT, 5,
+                         "the wrong-token note")
+            finally:
+                client.close()
+        client, widgets = connect(served)
+        try:
+            client.set_value(widgets.field, TOKEN)  # even the right one, for a while
+            client.set_value(widgets.button, True)
+            wait_for(lambda: "Too many wrong tokens" in widgets.note.content, 5,
+                     "the too-many note")
+            assert not widgets.operator and widgets.field.value == ""
         finally:
             client.close()
