@@ -109,6 +109,10 @@ def bind_listening_socket(host: str, port: int) -> socket.socket:
 # its per-address limit (server/auth.py TokenAttempts): the console takes the address
 # of the connection as it is.
 PROXY_HEADERS = False
+# uvicorn's HTTP parser. h11, pure Python, took about 50 us per chunk of a chunked body:
+# 360 KB of 1-byte chunks from one client held the event loop, and a viewer's e-stop,
+# for 3.4 s (four such clients: 7 s); httptools parses them in C.
+HTTP_PARSER = "httptools"
 
 
 @contextlib.contextmanager
@@ -122,7 +126,7 @@ def serving_in_thread(app: Any, sock: socket.socket,
     """
     import uvicorn
 
-    server = uvicorn.Server(uvicorn.Config(app, log_level="warning",
+    server = uvicorn.Server(uvicorn.Config(app, log_level="warning", http=HTTP_PARSER,
                                            proxy_headers=PROXY_HEADERS))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
@@ -246,6 +250,7 @@ def _serve(args: argparse.Namespace) -> int:
         # the protocol layer before it is buffered.
         config = uvicorn.Config(create_app(console, guard=guard), log_level="warning",
                                 timeout_graceful_shutdown=3, proxy_headers=PROXY_HEADERS,
+                                http=HTTP_PARSER,
                                 ws_max_size=MAX_VISER_CLIENT_MESSAGE_BYTES)
         uvicorn.Server(config).run(sockets=[sock])
     except (KeyboardInterrupt, _StopRequestedError):

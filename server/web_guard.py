@@ -108,6 +108,8 @@ def change_refusal(headers: Headers) -> str | None:
     if headers.get(CHANGE_HEADER) != CHANGE_HEADER_VALUE:
         return (f"a change needs the header '{CHANGE_HEADER}: {CHANGE_HEADER_VALUE}' "
                 f"(the console's page sends it; scripts must too)")
+    if len(headers.getlist("origin")) > 1:
+        return "a request with more than one Origin header is refused"
     origin = headers.get("origin")
     if origin is not None and not is_own_origin(origin, headers.get("host", "")):
         return "a change from a page of another origin is refused"
@@ -121,6 +123,8 @@ def upgrade_refusal(headers: Headers) -> str | None:
     """Why a websocket upgrade is refused: an Origin other than the console's own.
     Browsers always send Origin on an upgrade; a client without one is not a browser
     (a script, the benchmark's viewers) and no page can make it connect, so it passes."""
+    if len(headers.getlist("origin")) > 1:
+        return "a websocket with more than one Origin header is refused"
     origin = headers.get("origin")
     if origin is not None and not is_own_origin(origin, headers.get("host", "")):
         return "a websocket from a page of another origin is refused"
@@ -135,9 +139,12 @@ class GuardPolicy:
     max_body_bytes: int = MAX_BODY_BYTES
 
     def host_refusal(self, headers: Headers) -> str | None:
-        host = headers.get("host")
-        if host is None:
+        hosts = headers.getlist("host")
+        if not hosts:
             return "the request has no Host header"
+        if len(hosts) > 1:  # h11 refuses these itself, httptools passes them on
+            return "the request has more than one Host header"
+        host = hosts[0]
         if host_name(host) not in self.allowed_hosts:
             return ("this console does not answer to that Host; start it with "
                     "--allowed-host NAME for each name it is reached by")

@@ -285,6 +285,46 @@ def test_a_10_mb_body_gets_413_at_once_and_the_estop_still_applies(
     assert served.http.get("/api/params").json() == before
 
 
+def test_a_second_host_or_origin_header_is_refused(served: Served) -> None:
+    """uvicorn's httptools parser passes duplicate headers on (h11 refused them): the
+    guard refuses a second Host or Origin itself, whatever the first one says."""
+    host = served.url.removeprefix("http://")
+    for extra, status in ((f"Host: {host}\r\nHost: attacker.example\r\n", 400),
+                          (f"Host: {host}\r\nOrigin: {served.url}\r\nOrigin: {EVIL}\r\n",
+                           403)):
+        request = (f"POST /api/estop HTTP/1.1\r\n{extra}{CHANGE_HEADER}: 1\r\n"
+                   "Content-Length: 0\r\nConnection: close\r\n\r\n").encode()
+        with socket.create_connection(("127.0.0.1", int(host.split(":")[1])), 10) as sock:
+            sock.sendall(request)
+            answer = b""
+            while chunk := sock.recv(65536):
+                answer += chunk
+        assert int(answer.split(b" ")[1]) == status, (extra, answer[:200])
+    assert not served.http.get("/api/state").json()["estop"]
+
+
+def test_bodies_of_one_byte_chunks_do_not_hold_the_estop_up(served: Served) -> None:
+    """The attack: four clients each sending 60000 chunks of one byte (360 KB) held the
+    event loop, and a viewer's e-stop, for up to 7 s (h11 parses each chunk in Python).
+    Bound: 1 s, or on a machine so busy that an e-stop alone takes longer, 5 times that."""
+    with bare_http(served) as viewer:
+        idle_s = sorted(estop_round_trip_s(viewer) for _ in range(3))[1]
+        body = b"".join(b"1\r\n \r\n" for _ in range(60000)) + b"0\r\n\r\n"
+        attackers = [threading.Thread(target=raw_request, args=(
+            served, head(served, "Transfer-Encoding: chunked\r\n"), iter([body])))
+            for _ in range(4)]
+        for attacker in attackers:
+            attacker.start()
+        try:
+            time.sleep(0.05)
+            during_s = max(estop_round_trip_s(viewer) for _ in range(5))
+        finally:
+            for attacker in attackers:
+                attacker.join(30)
+            served.http.post("/api/estop/reset", headers=operator(served))
+    assert during_s < max(1.0, 5 * idle_s), (during_s, idle_s)
+
+
 def test_a_body_at_the_limit_is_read_and_one_byte_more_is_not(served: Served) -> None:
     padding = " " * (MAX_BODY_BYTES - len('{"beta_mN": 80}'))
     at_limit = f'{{"beta_mN": 80}}{padding}'.encode()
