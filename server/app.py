@@ -104,7 +104,12 @@ from server.loop_process import LoopProcess, allowed_cpus, pin_process
 from server.scene import ConsoleScene, hold_still_for_replay
 from server.stream import SampleBuffer, StreamHub, cancel_task
 from server.viser_gate import PROXY_HEADER, answering_only, asset_path
-from server.web_guard import GuardPolicy, RequestGuard, allowed_host_names
+from server.web_guard import (
+    GuardPolicy,
+    RequestGuard,
+    allowed_host_names,
+    document_request_guard,
+)
 from sessions.api import make_router as make_sessions_router
 from sessions.catalogue import default_sessions_dir
 from sessions.console_api import make_console_router
@@ -697,6 +702,7 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),
     app.add_middleware(RequestGuard,
                        policy=guard or GuardPolicy(allowed_host_names()))
     document_operator_security(app)
+    document_request_guard(app)
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -262,3 +262,32 @@ def _json_answer(status: int, reason: str) -> tuple[Message, Message]:
         headers.append((b"connection", b"close"))
     return ({"type": "http.response.start", "status": status, "headers": headers},
             {"type": "http.response.body", "body": body})
+
+
+def document_request_guard(app: Any) -> None:
+    """Declare, in the app's OpenAPI schema, the change header on every state-changing
+    operation (prefilled, so /docs' "Try it out" sends it) and the guard's answers."""
+    build_schema = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build_schema()
+        for operations in schema.get("paths", {}).values():
+            for method, operation in operations.items():
+                if method.upper() not in STATE_CHANGING_METHODS:
+                    continue
+                operation.setdefault("parameters", []).append({
+                    "name": CHANGE_HEADER, "in": "header", "required": True,
+                    "description": "marks a request the console's own page or a script "
+                                   "made; a page of another site cannot send it",
+                    "schema": {"type": "string", "enum": [CHANGE_HEADER_VALUE],
+                               "default": CHANGE_HEADER_VALUE}})
+                responses = operation.setdefault("responses", {})
+                responses["403"] = {"description": f"no `{CHANGE_HEADER}: "
+                                    f"{CHANGE_HEADER_VALUE}`, or another site's Origin"}
+                responses["413"] = {"description": f"a body over {MAX_BODY_BYTES} bytes"}
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi

@@ -244,6 +244,28 @@ def test_the_api_documentation_renders_offline(console: RunningConsole, page: An
         docs.close()
 
 
+def test_try_it_out_in_the_api_documentation_can_change_the_console(
+        console: RunningConsole, page: Any) -> None:
+    """Regression: /docs' "Try it out" sent no X-RCM-Request, so every change it tried
+    got 403; the schema now declares the header, prefilled."""
+    api(console.url, "/api/estop/reset", method="POST")
+    docs = page.context.browser.new_page(viewport=VIEWPORT)
+    try:
+        docs.goto(console.url + "docs")
+        operation = docs.locator("#operations-console-post_estop_api_estop_post")
+        operation.locator(".opblock-summary").click()
+        operation.get_by_role("button", name="Try it out").click()
+        operation.get_by_role("button", name="Execute").click()
+        operation.locator(".live-responses-table tbody .response-col_status").first.wait_for(
+            timeout=10000)
+        assert operation.locator(".live-responses-table tbody .response-col_status").first \
+            .inner_text().strip() == "200"
+        wait_for(lambda: api(console.url, "/api/state")["estop"], 5, "the e-stop")
+    finally:
+        docs.close()
+        api(console.url, "/api/estop/reset", method="POST")
+
+
 def test_the_server_logged_no_errors(console: RunningConsole, page: Any) -> None:
     """Everything above ran without an exception in the server (loop, scene, proxy)."""
     log = console.stderr_path.read_text()

@@ -224,5 +224,5 @@ def test_a_killed_server_shows_no_link_within_a_second(
             time.sleep(0.6)
             assert page.evaluate("window.rcmConsole.estop.tries") >= 2  # it keeps trying
     finally:
+        doomed.process.kill()  # also when the test failed before its own SIGKILL
         doomed.process.wait(10)
-        doomed.stop()
