@@ -67,7 +67,7 @@ def console_page(url: str, panel_ready: Callable[[Any], Any]) -> Iterator[Any]:
             # which is also when the server counts it as connected.
             wait_for(lambda: api(url, "/api/health")["viser_clients"] >= 1, 60,
                      "the viser client to connect")
-            panel_ready(scene_frame(page)).wait_for(timeout=30000)
+            panel_ready(scene_frame(page)).wait_for(timeout=90000)
             wait_for(lambda: page.evaluate("window.rcmConsole.messages") > 5, 20,
                      "the stream")
             dismiss_software_rendering_notice(page)

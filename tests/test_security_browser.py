@@ -90,7 +90,7 @@ def open_console(browser: Any, console: RunningConsole) -> Any:
     page.goto(console.url)
     wait_for(lambda: get_json(console.url, "/api/health")["viser_clients"] > clients, 60,
              "the viser client to connect")
-    scene_frame(page).get_by_text("beta (mN)").wait_for(timeout=30000)
+    scene_frame(page).get_by_text("beta (mN)").wait_for(timeout=90000)
     wait_for(lambda: page.evaluate("window.rcmConsole.messages") > 3, 20, "the stream")
     dismiss_software_rendering_notice(page)
     return page
