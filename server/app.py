@@ -51,7 +51,7 @@ import math
 import secrets
 import urllib.error
 import urllib.request
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from concurrent.futures import Future
 from importlib import resources
 from pathlib import Path
@@ -546,7 +546,7 @@ def api_router(console: Console) -> APIRouter:
         """The state (as GET /api/state) as one JSON text message per new sample, at up
         to the hub's rate; a client that reads slowly gets the newest state only."""
         await websocket.accept()
-        sender = asyncio.create_task(console.hub.serve(websocket.send_text))
+        sender = asyncio.create_task(console.hub.serve(_sender(websocket)))
         receiver = asyncio.create_task(_until_disconnect(websocket))
         await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
         for task in (sender, receiver):
@@ -555,6 +555,23 @@ def api_router(console: Console) -> APIRouter:
             await websocket.close()
 
     return router
+
+
+def _sender(websocket: WebSocket) -> Callable[[str | bytes], Awaitable[None]]:
+    """Send one message to the client; a client uvicorn has already closed (its
+    keepalive ping went unanswered) ends the sender as a disconnect. uvicorn refuses a
+    send after its own close with a RuntimeError, not with a disconnect."""
+    async def send(message: str | bytes) -> None:
+        try:
+            if isinstance(message, bytes):
+                await websocket.send_bytes(message)
+            else:
+                await websocket.send_text(message)
+        except RuntimeError as exc:
+            if "after sending 'websocket.close'" not in str(exc):
+                raise
+            raise WebSocketDisconnect(code=1011, reason="closed by the server") from exc
+    return send
 
 
 def _log_unexpected(exc: BaseException | None, what: str) -> None:
@@ -633,11 +650,9 @@ async def _proxy_viser_socket(websocket: WebSocket, port: int, secret: str) -> N
     await websocket.accept(subprotocol=upstream.subprotocol)
 
     async def downstream() -> None:
+        send = _sender(websocket)
         async for message in upstream:
-            if isinstance(message, bytes):
-                await websocket.send_bytes(message)
-            else:
-                await websocket.send_text(message)
+            await send(message)
 
     refused = []
     budget = ByteBudget(VISER_CLIENT_BYTES_PER_S)

@@ -116,8 +116,8 @@ HTTP_PARSER = "httptools"
 
 
 @contextlib.contextmanager
-def serving_in_thread(app: Any, sock: socket.socket,
-                      start_timeout_s: float = 20.0) -> Iterator[str]:
+def serving_in_thread(app: Any, sock: socket.socket, start_timeout_s: float = 20.0,
+                      ws_ping_s: float = 20.0) -> Iterator[str]:
     """Serve `app` with uvicorn on the bound socket `sock` from a background thread;
     yields the base URL once uvicorn is up, and stops it (and closes `sock`) on exit.
 
@@ -127,7 +127,9 @@ def serving_in_thread(app: Any, sock: socket.socket,
     import uvicorn
 
     server = uvicorn.Server(uvicorn.Config(app, log_level="warning", http=HTTP_PARSER,
-                                           proxy_headers=PROXY_HEADERS))
+                                           proxy_headers=PROXY_HEADERS,
+                                           ws_ping_interval=ws_ping_s,
+                                           ws_ping_timeout=ws_ping_s))
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     try:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -124,3 +125,29 @@ def test_a_stalled_scene_client_does_not_grow_the_server(served: Served) -> None
     finally:
         stalled.close()
         bystander.close()
+
+
+def test_a_client_dropped_by_the_keepalive_leaves_without_an_error(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    # A stalled client answers no ping: uvicorn closes it (1011) and then refuses any
+    # further send with a RuntimeError, which the stream and the scene proxy take as the
+    # client gone (it was logged as a server failure, with a traceback).
+    with served_console(tmp_path, token=None, send_buffer_bytes=SEND_BUFFER_BYTES,
+                        ws_ping_s=0.5) as served:
+        hub = served.console.hub
+        stream = ws_client.connect(
+            f"{served.ws_url}/api/stream", sock=small_socket(served.ws_url, SMALL_RECEIVE_BUFFER),
+            proxy=None, max_queue=1, ping_interval=None, compression=None)
+        scene = ViserTestClient(served.ws_url, receive_buffer_bytes=SMALL_RECEIVE_BUFFER,
+                                max_queue=1)
+        try:
+            wait_for(lambda: hub.clients >= 1 and scene.frames > 0, 15, "both clients")
+            scene.stop_reading()
+            wait_for(lambda: hub.clients == 0, 15, "the keepalive to drop the stream client")
+            wait_for(lambda: served.console.viser_clients() == 0, 15,
+                     "the keepalive to drop the scene client")
+        finally:
+            stream.socket.close()
+            scene.close()
+    failures = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert not failures, [r.getMessage() for r in failures]

@@ -49,8 +49,10 @@ class Served:
 def served_console(sessions_dir: Path, token: str | None = TOKEN,
                    period_s: float = 0.01,
                    send_buffer_bytes: int | None = None,
-                   guard: GuardPolicy | None = None) -> Iterator[Served]:
-    """guard: the app's request guard (default: create_app's).
+                   guard: GuardPolicy | None = None,
+                   ws_ping_s: float = 20.0) -> Iterator[Served]:
+    """guard: the app's request guard (default: create_app's). ws_ping_s: uvicorn's
+    websocket keepalive (ping interval, and how long it waits for the pong).
 
     send_buffer_bytes: a fixed kernel send buffer for every connection (they inherit
     the listening socket's), instead of Linux's autotuned one of up to megabytes, so
@@ -63,7 +65,8 @@ def served_console(sessions_dir: Path, token: str | None = TOKEN,
     if send_buffer_bytes is not None:
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, send_buffer_bytes)
     try:
-        with serving_in_thread(create_app(console, guard=guard), sock) as url:
+        with serving_in_thread(create_app(console, guard=guard), sock,
+                               ws_ping_s=ws_ping_s) as url:
             served = Served(console, url)
             yield served
             served.http.close()
