@@ -5,6 +5,7 @@ re-simulate with another beta from the panel and see the re-run's |tau| overlaid
 
 from __future__ import annotations
 
+import json
 import re
 import time
 from collections.abc import Iterator
@@ -58,12 +59,15 @@ def test_record_replay_scrub_and_resimulate_in_the_browser(
         console: RunningConsole, page: Any, tmp_path: Path) -> None:
     url = console.url
     api(url, "/api/params", {"strategy": "adaptive"}, method="PUT")
-    api(url, "/api/master", {"theta1_rad_s": 0.05, "insertion_mm_s": 0.1})
 
     # Record from the panel: the button, the file name and the elapsed time.
     click(page, "Start recording")
     recording = wait_for(lambda: (r := api(url, "/api/recording"))["recording"] and r,
                          what="the recording to start")
+    # The motion starts inside the recording, so that the re-run's beta acts on it: a
+    # master set before a slow click had driven theta1 to its joint limit before the
+    # recording began, and a robot held at a limit is the same under every beta.
+    api(url, "/api/master", {"theta1_rad_s": 0.05, "insertion_mm_s": 0.1})
     scene_frame(page).get_by_text(recording["file"]).wait_for(timeout=10000)
     wait_for(lambda: page.locator("#chip-rec").is_visible(), what="the REC chip")
     click(page, "Rotate eye")
@@ -125,7 +129,7 @@ def test_record_replay_scrub_and_resimulate_in_the_browser(
     click(page, "Re-simulate")
     resim = wait_for(lambda: (r := api(url, "/api/replay/resim"))["status"] == "done" and r,
                      60, what="the re-simulation")
-    assert resim["changes"] == {"beta_mN": 20.0} and resim["identical"] is False
+    assert resim["changes"] == {"beta_mN": 20.0} and resim["identical"] is False, json.dumps(resim)
     wait_for(lambda: page.evaluate(
         "window.rcmConsole.columns.rerun.filter((v) => v != null).length") > 10, 10,
         what="the re-run trace")
