@@ -43,7 +43,12 @@ from sessions.catalogue import (
 )
 from sessions.reader import SessionError
 from sessions.resim import ResimError, check_request
-from sessions.resim_worker import ResimWorker, ResimWorkerError, resim_summary
+from sessions.resim_worker import (
+    ResimBusyError,
+    ResimWorker,
+    ResimWorkerError,
+    resim_summary,
+)
 
 # Keys of the console's earlier re-simulation body, which took these three as numbers.
 _FORMER_KEYS = ("beta_mN", "c_mN", "l_r")
@@ -148,6 +153,8 @@ def make_router(sessions_dir: Path,
             raise HTTPException(status_code=400, detail=str(exc)) from exc
         except SessionError as exc:
             raise HTTPException(status_code=422, detail=str(exc)) from exc
+        except ResimBusyError as exc:
+            raise HTTPException(status_code=409, detail=str(exc)) from exc
         except ResimWorkerError as exc:
             raise HTTPException(status_code=503, detail=str(exc)) from exc
 

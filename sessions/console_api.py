@@ -46,7 +46,7 @@ from sessions.player import ConsolePlayer, PlayerError
 from sessions.recording import RecordingError
 from sessions.replay import MAX_SPEED, MIN_SPEED
 from sessions.resim import ResimError
-from sessions.resim_worker import ResimWorkerError
+from sessions.resim_worker import ResimBusyError, ResimWorkerError
 
 # Bodies (server/bodies.py) refuse unknown keys, non-finite numbers and booleans for
 # numbers, and state each value's range in the OpenAPI schema (wide bounds of sense; the
@@ -103,7 +103,7 @@ def http_errors() -> Iterator[None]:
         raise HTTPException(400, str(exc)) from exc
     except SessionNotFoundError as exc:
         raise HTTPException(404, str(exc)) from exc
-    except (PlayerError, RecordingStateError) as exc:
+    except (PlayerError, RecordingStateError, ResimBusyError) as exc:
         raise HTTPException(409, str(exc)) from exc
     except RecordingError as exc:
         raise HTTPException(500, str(exc)) from exc

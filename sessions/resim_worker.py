@@ -37,11 +37,18 @@ class ResimWorkerError(RuntimeError):
     """The worker process died (it is replaced on the next request)."""
 
 
+class ResimBusyError(RuntimeError):
+    """A re-simulation is running already: one runs at a time (HTTP 409)."""
+
+
 class ResimWorker:
-    """One re-simulation process, used one request at a time (thread-safe)."""
+    """One re-simulation process, used one request at a time (thread-safe): a request
+    while another runs is refused, not queued, so that waiting requests cannot pile up
+    on the web server's threads."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
+        self._busy = threading.Lock()
         self._pool: ProcessPoolExecutor | None = None
 
     def _executor(self) -> ProcessPoolExecutor:
@@ -57,16 +64,21 @@ class ResimWorker:
 
     def run(self, path: str, strategy: str | None, overrides: list[str]) -> dict[str, Any]:
         """Re-simulate (blocks until done). Raises what `sessions.resim.resimulate` raises
-        (ResimError, SessionError) or ResimWorkerError."""
-        pool = self._executor()
+        (ResimError, SessionError), ResimBusyError or ResimWorkerError."""
+        if not self._busy.acquire(blocking=False):
+            raise ResimBusyError("a re-simulation is running; try again when it is done")
         try:
-            return pool.submit(resim_summary, path, strategy, list(overrides)).result()
-        except BrokenProcessPool as exc:
-            with self._lock:
-                if self._pool is pool:
-                    self._pool = None
-            raise ResimWorkerError("the re-simulation process stopped unexpectedly; "
-                                   "try again") from exc
+            pool = self._executor()
+            try:
+                return pool.submit(resim_summary, path, strategy, list(overrides)).result()
+            except BrokenProcessPool as exc:
+                with self._lock:
+                    if self._pool is pool:
+                        self._pool = None
+                raise ResimWorkerError("the re-simulation process stopped unexpectedly; "
+                                       "try again") from exc
+        finally:
+            self._busy.release()
 
     def close(self) -> None:
         with self._lock:
