@@ -626,9 +626,13 @@ class ConsoleScene:
 
         state = self.player.state()
         active = state["active"]
-        for handle in (self.replay_md, self.replay_play, self.replay_speed,
-                       self.replay_time, self.replay_leave):
+        for handle in (self.replay_play, self.replay_speed, self.replay_time,
+                       self.replay_leave):
             handle.visible = active
+        # A replay whose file went bad ended by itself: the panel says why.
+        self.replay_md.visible = active or state["error"] is not None
+        if not active and state["error"] is not None:
+            self.replay_md.content = f"**Replay stopped:** {state['error']}"
         for handle in self._motion_controls:
             handle.disabled = active
         for handle in self._motion_groups:

@@ -3,7 +3,8 @@
 `ConsolePlayer` is the one replay state that the API (`/api/replay...`), the panel, the
 3D scene and the page's traces share, so that each shows what the others changed:
 
-- control (any thread): `start(session_id)` loads a session from the sessions directory
+- control (any thread): `start(session_id)` opens a session of the sessions directory
+  (a `StreamedSession`: its samples stay in the file; one session is opened at a time)
   and pauses at its start; `play`, `pause`, `set_speed` (0.25x to 8x), `seek`, `stop`.
 - the scene thread calls `frame()` at each update (the sample to pose the twin with,
   the samples since the last frame for the trail, the recorded parameters in force);
@@ -21,6 +22,8 @@ the file); the traces' axis is the recorded twin time `t_s`, as live.
 
 from __future__ import annotations
 
+import bisect
+import logging
 import math
 import threading
 import time
@@ -29,11 +32,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from sessions.catalogue import Catalogue
-from sessions.reader import Session, SessionError, load_session
+from sessions.reader import SessionError
 from sessions.replay import MAX_SPEED, MIN_SPEED, SPEEDS, Replay, ReplayFrame
 from sessions.resim import check_request, prepare
 from sessions.resim_worker import ResimWorker
+from sessions.streamed import StreamedSession
+
+log = logging.getLogger(__name__)
 
 # The page's traces show this much twin time (web_assets/console.js TRACE_WINDOW_S).
 TRACE_WINDOW_S = 20.0
@@ -57,38 +65,59 @@ class PlayerFrame:
     params: dict[str, Any]
 
 
-def params_timeline(session: Session) -> list[dict[str, Any]]:
+def trace_start(t_s: np.ndarray, resets_after: np.ndarray, until: int,
+                window_s: float) -> int:
+    """The first sample of a trace ending at sample `until`: twin time within window_s
+    of its own, and after the last recorded reset before it."""
+    run_start = 0
+    k = int(np.searchsorted(resets_after, until, side="left"))
+    if k > 0:
+        run_start = int(resets_after[k - 1]) + 1
+    run = t_s[run_start:until + 1]
+    return run_start + int(np.searchsorted(run, t_s[until] - window_s, side="left"))
+
+
+class ParamsTimeline:
     """The controller parameters in force at each recorded sample: the metadata's,
-    changed by the "params" and "strategy" events in recorded order."""
-    params = dict(session.metadata.get("params") or {})
-    timeline: list[dict[str, Any]] = []
-    for kind, index in session.order:
-        if kind == "sample":
-            timeline.append(params)
-            continue
-        event = session.events[index]
-        data = event.get("data") or {}
-        if event.get("kind") == "params":
-            if isinstance(data.get("params"), dict):
-                params = dict(data["params"])
+    changed by the "params" and "strategy" events in recorded order (kept as the
+    points where they change)."""
+
+    def __init__(self, session: StreamedSession) -> None:
+        params = dict(session.metadata.get("params") or {})
+        self._starts = [0]
+        self._params = [params]
+        for event, position in zip(session.events, session.event_positions, strict=True):
+            data = event.get("data") or {}
+            if event.get("kind") == "params":
+                if isinstance(data.get("params"), dict):
+                    params = dict(data["params"])
+                else:
+                    changes = data.get("changes") if isinstance(data.get("changes"), dict) \
+                        else {k: v for k, v in data.items() if k != "source"}
+                    params = {**params, **changes}
+            elif event.get("kind") == "strategy" and "strategy" in data:
+                params = {**params, "strategy": data["strategy"]}
             else:
-                changes = data.get("changes") if isinstance(data.get("changes"), dict) \
-                    else {k: v for k, v in data.items() if k != "source"}
-                params = {**params, **changes}
-        elif event.get("kind") == "strategy" and "strategy" in data:
-            params = {**params, "strategy": data["strategy"]}
-    return timeline
+                continue
+            if self._starts[-1] == position:
+                self._params[-1] = params
+            else:
+                self._starts.append(position)
+                self._params.append(params)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        return self._params[bisect.bisect_right(self._starts, index) - 1]
 
 
 class _Loaded:
     """A session on the player."""
 
-    def __init__(self, session_id: str, session: Session, replay: Replay) -> None:
+    def __init__(self, session_id: str, session: StreamedSession, replay: Replay) -> None:
         self.session_id = session_id
         self.session = session
         self.replay = replay
-        self.params = params_timeline(session)
-        self.rerun_force_mN: list[float] | None = None
+        self.params = ParamsTimeline(session)
+        self.rerun_force_mN: np.ndarray | None = None
 
 
 class ConsolePlayer:
@@ -111,29 +140,39 @@ class ConsolePlayer:
         self.generation = 0
         self._resim: dict[str, Any] = {"status": "idle"}
         self._resim_running = threading.Lock()
+        self._opening = threading.Lock()
+        self._error: str | None = None
 
     # ---- control -------------------------------------------------------------------
 
     def start(self, session_id: str) -> dict[str, Any]:
         """Show session `session_id`, paused at its start. Raises InvalidSessionIdError,
-        SessionNotFoundError, SessionError (unreadable) or PlayerError (being recorded)."""
+        SessionNotFoundError, SessionError (unreadable) or PlayerError (being recorded,
+        or another session being opened: one is read at a time)."""
         path = self.catalogue.path(session_id)
         if self.is_recording(path):
             raise PlayerError(f"session {session_id!r} is being recorded; stop the "
                               "recording first")
-        session = load_session(path)
-        if not session.samples:
-            raise SessionError(f"{path}: the session has no samples to replay")
+        if not self._opening.acquire(blocking=False):
+            raise PlayerError("another session is being opened; try again when it is on")
+        try:
+            session = StreamedSession.open(path)
+            session.prefetch(0)
+        finally:
+            self._opening.release()
         loaded = _Loaded(session_id, session, Replay(session, self.clock))
         with self._lock:
             previous = self._loaded
             self._loaded = loaded
+            self._error = None
             self.generation += 1
             if previous is None or previous.session_id != session_id:
                 if self._resim.get("status") != "running":
                     self._resim = {"status": "idle"}
             else:
                 loaded.rerun_force_mN = previous.rerun_force_mN
+        if previous is not None:
+            previous.session.close()
         self.worker.warm()  # a re-simulation is likely next; start its process now
         return self.state()
 
@@ -161,17 +200,28 @@ class ConsolePlayer:
             raise ValueError(f"seek position must be a finite number of seconds, "
                              f"got {position_s!r}")
         with self._lock:
-            self._require().replay.seek(float(position_s))
+            loaded = self._require()
+            loaded.replay.seek(float(position_s))
             self.generation += 1
+            state = self.state()
+        # Read there now, on this thread: the stream reads the sample on the event loop.
+        try:
+            loaded.session.prefetch(state["index"])
+        except SessionError as exc:
+            self._abandon(loaded, exc)
             return self.state()
+        return state
 
     def stop(self) -> dict[str, Any]:
         """Leave the replay (back to the live twin); nothing happens if none is on."""
         with self._lock:
-            if self._loaded is not None:
-                self._loaded = None
+            previous, self._loaded = self._loaded, None
+            if previous is not None:
                 self.generation += 1
-            return self.state()
+            state = self.state()
+        if previous is not None:
+            previous.session.close()
+        return state
 
     def close(self) -> None:
         self.stop()
@@ -181,6 +231,18 @@ class ConsolePlayer:
         if self._loaded is None:
             raise PlayerError("no replay is on; start one with a session id")
         return self._loaded
+
+    def _abandon(self, loaded: _Loaded, exc: SessionError) -> None:
+        """The file of a replay became unreadable: leave the replay (the live twin shows
+        again) and say why in `state()["error"]`."""
+        with self._lock:
+            if self._loaded is not loaded:
+                return  # left or replaced meanwhile: its file was closed on purpose
+            self._loaded = None
+            self.generation += 1
+            self._error = f"the replay of {loaded.session_id} stopped: {exc}"
+        log.warning("replay of %s stopped: %s", loaded.session_id, exc)
+        loaded.session.close()
 
     def _settle(self, loaded: _Loaded) -> None:
         """A replay that played to the end pauses there (Play then starts it over)."""
@@ -202,10 +264,12 @@ class ConsolePlayer:
 
     def state(self) -> dict[str, Any]:
         """The player: {active, session, position_s, duration_s, index, samples, playing,
-        speed, ended, generation, speeds, recorded {...}, resim {...}}."""
+        speed, ended, generation, speeds, recorded {...}, resim {...}, error (why the
+        last replay stopped by itself, or None)}."""
         with self._lock:
             loaded = self._loaded
             base = {"active": loaded is not None, "generation": self.generation,
+                    "error": self._error,
                     "speeds": list(SPEEDS), "min_speed": MIN_SPEED, "max_speed": MAX_SPEED,
                     "resim": self.resim_state()}
             if loaded is None:
@@ -219,7 +283,7 @@ class ConsolePlayer:
             return {**base, "session": loaded.session_id, "position_s": position,
                     "duration_s": clock.duration_s,
                     "index": loaded.session.index_at(position),
-                    "samples": len(loaded.session.samples), "playing": clock.playing,
+                    "samples": len(loaded.session), "playing": clock.playing,
                     "speed": clock.speed, "ended": clock.at_end,
                     "recorded": {key: meta.get(key) for key in (
                         "scenario", "strategy", "created", "label", "source", "seed")}
@@ -244,7 +308,11 @@ class ConsolePlayer:
             if loaded is None:
                 return None
             self._settle(loaded)
-            frame = loaded.replay.frame()
+            try:
+                frame = loaded.replay.frame()
+            except SessionError as exc:
+                self._abandon(loaded, exc)
+                return None
             return PlayerFrame(loaded.session_id, self.generation, frame,
                                loaded.params[frame.index])
 
@@ -256,11 +324,16 @@ class ConsolePlayer:
             if loaded is None:
                 return None
             state = self.state()
-            index = state["index"]
-            rerun = loaded.rerun_force_mN
-            return {"sample": loaded.session.samples[index], "params": loaded.params[index],
-                    "rerun_force_mN": None if rerun is None else rerun[index],
-                    "replay": state}
+        index = state["index"]
+        rerun = loaded.rerun_force_mN
+        try:
+            sample = loaded.session.sample(index)
+        except SessionError as exc:
+            self._abandon(loaded, exc)
+            return None
+        return {"sample": sample, "params": loaded.params[index],
+                "rerun_force_mN": None if rerun is None else float(rerun[index]),
+                "replay": state}
 
     def trace(self, until_index: int | None = None,
               window_s: float = TRACE_WINDOW_S) -> dict[str, Any]:
@@ -273,38 +346,37 @@ class ConsolePlayer:
             raise ValueError(f"window_s must be > 0, got {window_s}")
         with self._lock:
             loaded = self._require()
-            samples = loaded.session.samples
+            generation = self.generation
             if until_index is None:
                 until_index = loaded.session.index_at(loaded.replay.clock.position_s)
-            if isinstance(until_index, bool) or not isinstance(until_index, int) \
-                    or not 0 <= until_index < len(samples):
-                raise ValueError(f"until_index must be within 0..{len(samples) - 1}, "
-                                 f"got {until_index!r}")
-            end_t = samples[until_index]["t_s"]
-            first = until_index
-            while first > 0 and samples[first - 1]["t_s"] <= samples[first]["t_s"] \
-                    and end_t - samples[first - 1]["t_s"] <= window_s:
-                first -= 1
-            stride = max(1, -(-(until_index - first + 1) // MAX_TRACE_POINTS))
-            # Thin from the end, so that the newest sample is always in.
-            indices = list(range(until_index, first - 1, -stride))[::-1]
-            rerun = loaded.rerun_force_mN
-            columns: dict[str, list[Any]] = {key: [] for key in (
-                "t", "norm", "beta", "betaC", "a", "b", "c", "q1", "q2", "q3", "q4", "q5",
-                "th1", "th2", "rerun")}
-            for i in indices:
-                s, p = samples[i], loaded.params[i]
-                force = s["force_mN"]
-                row = {"t": s["t_s"], "norm": force["norm"], "beta": p.get("beta_mN"),
-                       "betaC": p.get("beta_mN", 0.0) + p.get("c_mN", 0.0),
-                       "a": force["a"], "b": force["b"], "c": force["c"],
-                       **{f"q{k + 1}": s["q_mm"][k] for k in range(5)},
-                       "th1": s["theta_rad"][0], "th2": s["theta_rad"][1],
-                       "rerun": None if rerun is None else rerun[i]}
-                for key, value in row.items():
-                    columns[key].append(value)
-            return {"session": loaded.session_id, "generation": self.generation,
-                    "until_index": until_index, "columns": columns}
+        session = loaded.session
+        if isinstance(until_index, bool) or not isinstance(until_index, int) \
+                or not 0 <= until_index < len(session):
+            raise ValueError(f"until_index must be within 0..{len(session) - 1}, "
+                             f"got {until_index!r}")
+        first = trace_start(session.sample_t_s, session.resets_after, until_index, window_s)
+        stride = max(1, -(-(until_index - first + 1) // MAX_TRACE_POINTS))
+        # Thin from the end, so that the newest sample is always in.
+        first += (until_index - first) % stride
+        indices = range(first, until_index + 1, stride)
+        rerun = loaded.rerun_force_mN
+        columns: dict[str, list[Any]] = {key: [] for key in (
+            "t", "norm", "beta", "betaC", "a", "b", "c", "q1", "q2", "q3", "q4", "q5",
+            "th1", "th2", "rerun")}
+        for i, s in zip(indices, session.samples(first, until_index + 1, stride),
+                        strict=True):
+            p = loaded.params[i]
+            force = s["force_mN"]
+            row = {"t": s["t_s"], "norm": force["norm"], "beta": p.get("beta_mN"),
+                   "betaC": p.get("beta_mN", 0.0) + p.get("c_mN", 0.0),
+                   "a": force["a"], "b": force["b"], "c": force["c"],
+                   **{f"q{k + 1}": s["q_mm"][k] for k in range(5)},
+                   "th1": s["theta_rad"][0], "th2": s["theta_rad"][1],
+                   "rerun": None if rerun is None else float(rerun[i])}
+            for key, value in row.items():
+                columns[key].append(value)
+        return {"session": loaded.session_id, "generation": generation,
+                "until_index": until_index, "columns": columns}
 
     # ---- re-simulation -----------------------------------------------------------
 
@@ -356,8 +428,8 @@ class ConsolePlayer:
                 raise
             overlay = result.pop("overlay")
             with self._lock:
-                if len(overlay["rerun_force_mN"]) == len(loaded.session.samples):
-                    loaded.rerun_force_mN = list(overlay["rerun_force_mN"])
+                if len(overlay["rerun_force_mN"]) == len(loaded.session):
+                    loaded.rerun_force_mN = np.array(overlay["rerun_force_mN"], dtype=float)
                 self._resim = {"status": "done", **request, **result}
                 if self._loaded is loaded:
                     self.generation += 1  # the page redraws its traces with the overlay

@@ -2,9 +2,10 @@
 
 `SessionReader` keeps the file open and reads only the chunks a query needs (through
 MCAP's chunk index), for scrubbing long sessions: `sample_at(time_s)`,
-`records(start_s, end_s)`. `load_session` reads a whole session into memory as a
-`Session` (samples as dicts equal to `Sample.to_dict()`, events, and their session
-times), which is what replay, inspection and re-simulation use.
+`records(start_s, end_s)`, `messages(...)` undecoded. `load_session` reads a whole
+session into memory as a `Session` (samples as dicts equal to `Sample.to_dict()`,
+events, and their session times), which is what re-simulation uses; replay reads its
+session as it plays (`sessions.streamed.StreamedSession`).
 
 Session time: seconds since the first message of the file (see sessions/recording.py).
 Every problem with a file (not MCAP, cut short, not a session, undecodable message)
@@ -246,7 +247,8 @@ class SessionReader:
     def _time_ns(self, time_s: float) -> int:
         return self.start_ns + round(time_s * 1e9)
 
-    def _decode(self, channel_topic: str, message: Message) -> Record:
+    def decode(self, channel_topic: str, message: Message) -> Record:
+        """A message of `messages` as a Record (SessionError if it is not JSON)."""
         try:
             data = json.loads(message.data)
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -263,13 +265,19 @@ class SessionReader:
         ending_before = None
         if end_s is not None and end_s != float("inf"):
             ending_before = max(self.start_ns, self._time_ns(end_s))
+        for topic, message in self.messages(topics, starting_at, ending_before, reverse):
+            yield self.decode(topic, message)
+
+    def messages(self, topics: tuple[str, ...] = (SAMPLE_TOPIC, EVENT_TOPIC),
+                 starting_at_ns: int | None = None, ending_before_ns: int | None = None,
+                 reverse: bool = False) -> Iterator[tuple[str, Message]]:
+        """(topic, undecoded message) with starting_at_ns <= log time < ending_before_ns,
+        in recorded order; reads only the chunks of that span."""
         try:
             for _, channel, message in self._reader.iter_messages(
-                    topics=list(topics), starting_at=starting_at, ending_before=ending_before,
-                    reverse=reverse):
-                yield self._decode(channel.topic, message)
-        except SessionError:
-            raise
+                    topics=list(topics), starting_at=starting_at_ns,
+                    ending_before=ending_before_ns, reverse=reverse):
+                yield channel.topic, message
         except _MCAP_FAILURES as exc:
             raise SessionError(f"{self.path}: damaged data ({exc}). Run `rcm-console "
                                f"sessions recover {self.path}`.") from exc

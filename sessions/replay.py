@@ -1,10 +1,10 @@
 """Replay of a recorded session: where in the session a player is, frame by frame.
 
 `ReplayClock` turns play / pause / speed (0.25x to 8x) / seek into a session time
-against a monotonic clock; `Replay` couples it with a loaded `Session` and hands the
-console, at each scene update, the sample to show, the samples since the previous
-frame (for the traces) and the events crossed (to flash "eye rotation", "e-stop"...).
-No I/O and no threads: the console calls `frame()` from its scene task.
+against a monotonic clock; `Replay` couples it with a `StreamedSession` and hands the
+console, at each scene update, the sample to show, the newest samples since the
+previous frame (for the scene's trail) and the events crossed (to flash "eye
+rotation", "e-stop"...). No threads: the console calls `frame()` from its scene task.
 """
 
 from __future__ import annotations
@@ -14,11 +14,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from sessions.reader import Session
+from sessions.streamed import BLOCK_SAMPLES, StreamedSession
 
 MIN_SPEED = 0.25
 MAX_SPEED = 8.0
 SPEEDS = (0.25, 0.5, 1.0, 2.0, 4.0, 8.0)
+# A frame carries at most this many of the samples since the previous one (the newest).
+MAX_NEW_SAMPLES = 1000
 
 
 class ReplayClock:
@@ -78,8 +80,8 @@ class ReplayClock:
 @dataclass(frozen=True)
 class ReplayFrame:
     """What to show now. index/sample: the current sample; time_s: the player's session
-    time; new_samples: samples since the last frame, in order (all of them up to index
-    after a seek backwards, for redrawing the traces); events: events crossed since the
+    time; new_samples: samples since the last frame, in order, at most MAX_NEW_SAMPLES
+    (the newest; after a seek, those up to index); events: events crossed since the
     last frame (none after a seek); ended: the player reached the end."""
 
     index: int
@@ -92,13 +94,12 @@ class ReplayFrame:
 
 
 class Replay:
-    """A player over a loaded session (which must have samples)."""
+    """A player over a streamed session."""
 
-    def __init__(self, session: Session, clock: Callable[[], float] = time.monotonic) -> None:
-        if not session.samples:
-            raise ValueError(f"{session.path}: the session has no samples to replay")
+    def __init__(self, session: StreamedSession,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.session = session
-        self.clock = ReplayClock(session.sample_times_s[-1], clock)
+        self.clock = ReplayClock(float(session.sample_times_s[-1]), clock)
         self._last_index: int | None = None
         self._last_time_s = 0.0
         self._seeked = True
@@ -112,13 +113,12 @@ class Replay:
         index = self.session.index_at(time_s)
         last = self._last_index
         seeked = self._seeked or last is None or index < last
-        if seeked:
-            new = self.session.samples[: index + 1]
-            events: list[dict[str, Any]] = []
-        else:
-            new = self.session.samples[last + 1: index + 1]
-            events = self.session.events_between(self._last_time_s, time_s) \
-                if time_s > self._last_time_s else []
+        first_new = 0 if seeked or last is None else last + 1
+        new = self.session.samples(max(first_new, index + 1 - MAX_NEW_SAMPLES), index + 1)
+        events = [] if seeked or time_s <= self._last_time_s else \
+            self.session.events_between(self._last_time_s, time_s)
         self._last_index, self._last_time_s, self._seeked = index, time_s, False
-        return ReplayFrame(index, self.session.samples[index], time_s, new, events,
-                           self.clock.at_end, seeked)
+        sample = new[-1] if new else self.session.sample(index)
+        if self.clock.playing:  # the stream's reads, on the event loop, find it cached
+            self.session.prefetch(index + BLOCK_SAMPLES)
+        return ReplayFrame(index, sample, time_s, new, events, self.clock.at_end, seeked)

@@ -153,8 +153,9 @@ def test_the_token_unlocks_one_browser_only(
 
         operator.set_value(mine.field, TOKEN)
         operator.set_value(mine.button, True)
-        wait_for(lambda: mine.operator, 5, "the unlock")
-        assert mine.note.content == OPERATOR_TEXT and mine.field.value == ""
+        # The unlock sets the flag, then the controls, then the note (the panel's thread).
+        wait_for(lambda: mine.operator and mine.note.content == OPERATOR_TEXT, 5, "the unlock")
+        assert mine.field.value == ""
         assert not theirs.operator and theirs.note.content == VIEWER_TEXT
         wait_for(lambda: operator.disabled_updates(beta._impl.uuid)[-1:] == [False], 5,
                  "the operator's controls enabled")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 from test_sessions_support import scripted_session
 
-from sessions.reader import load_session
 from sessions.replay import Replay, ReplayClock
+from sessions.streamed import StreamedSession
 
 
 class FakeClock:
@@ -49,7 +49,7 @@ def test_clock_play_pause_speed_seek():
 def test_replay_frames_follow_the_session(tmp_path):
     path = tmp_path / "run.mcap"
     scenario, samples = scripted_session(path)
-    session = load_session(path)
+    session = StreamedSession.open(path)
     clock = FakeClock()
     replay = Replay(session, clock)
     first = replay.frame()
@@ -70,3 +70,4 @@ def test_replay_frames_follow_the_session(tmp_path):
     assert back.seeked and back.index == 10 and len(back.new_samples) == 11
     clock.now += 100
     assert replay.frame().ended
+    session.close()
