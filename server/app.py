@@ -75,6 +75,7 @@ from fastapi.staticfiles import StaticFiles
 from fastapi_offline import FastAPIOffline
 from pydantic import Field, model_validator
 from starlette.concurrency import run_in_threadpool
+from starlette.routing import Match
 
 from controller.kinematics import HpsmKinematics
 from controller.params import AIRS_VARIANTS, STRATEGIES
@@ -115,6 +116,7 @@ from sessions.catalogue import default_sessions_dir
 from sessions.console_api import make_console_router
 from sessions.live import LiveRecording
 from sessions.player import ConsolePlayer
+from sessions.responses import document_errors, errors
 
 log = logging.getLogger(__name__)
 
@@ -384,6 +386,8 @@ class PresetBody(RequestBody):
 
 
 AxisComponent = Annotated[Number, Field(ge=-1000.0, le=1000.0)]
+# An axis is a direction: one component at least this large (the schema says so too).
+MIN_AXIS_COMPONENT = 1e-6
 
 
 class EyeRotationBody(RequestBody):
@@ -393,14 +397,18 @@ class EyeRotationBody(RequestBody):
                               description="rotation angle (rad), within +-pi/2")
     axis: tuple[AxisComponent, AxisComponent, AxisComponent] = Field(
         (0.0, 1.0, 0.0), description="rotation axis through the eye centre (base frame; "
-                                     "any non-zero length, components within +-1000)")
+                                     f"any length, components within +-1000, one of them "
+                                     f"at least {MIN_AXIS_COMPONENT:g} in magnitude)",
+        json_schema_extra={"contains": {"anyOf": [{"minimum": MIN_AXIS_COMPONENT},
+                                                  {"maximum": -MIN_AXIS_COMPONENT}]}})
     duration_s: Number = Field(0.5, ge=0.0, le=60.0,
                                description="ramp duration (s), 0 for a step")
 
     @model_validator(mode="after")
     def _axis_not_zero(self) -> EyeRotationBody:
-        if math.hypot(*self.axis) < 1e-6:
-            raise ValueError("axis must be a non-zero vector")
+        if max(abs(v) for v in self.axis) < MIN_AXIS_COMPONENT:
+            raise ValueError(f"axis must have a component of at least "
+                             f"{MIN_AXIS_COMPONENT:g} in magnitude")
         return self
 
 
@@ -432,6 +440,27 @@ async def applied(future: Future[Any]) -> dict[str, Any]:
         raise HTTPException(409, str(exc)) from exc
     except ValueError as exc:
         raise HTTPException(422, str(exc)) from exc
+
+
+# What a request the loop applies can answer besides 200 (`applied`).
+LOOP_ERRORS = errors(409, 422, 503)
+
+
+def document_presets(app: FastAPI, names: tuple[str, ...]) -> None:
+    """Name, in the app's OpenAPI schema, the presets `PresetBody` takes (this console's;
+    any other name is answered 422)."""
+    build_schema = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = build_schema()
+            preset = schema.get("components", {}).get("schemas", {}).get("PresetBody")
+            if preset is not None:
+                preset["properties"]["name"]["enum"] = list(names)
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 def api_router(console: Console) -> APIRouter:
@@ -487,9 +516,12 @@ def api_router(console: Console) -> APIRouter:
     def get_params() -> dict[str, Any]:
         return loop.status.params.to_dict()
 
-    @router.put("/params", summary="change some controller parameters (422 on bad input)")
+    @router.put("/params", summary="change some controller parameters (422 on bad input)",
+                 responses=LOOP_ERRORS)
     async def put_params(body: ParamsUpdate) -> dict[str, Any]:
         changes = body.model_dump(exclude_none=True)
+        if not changes:  # nothing to change: nothing changes, and no event is recorded
+            return {"params": loop.status.params.to_dict()}
         return await applied(loop.set_params(changes, source="api"))
 
     @router.get("/master", summary="the held master command, the preset playing, presets")
@@ -498,46 +530,55 @@ def api_router(console: Console) -> APIRouter:
         return {**command_dict(status.master), "preset": status.preset,
                 "presets": {name: p.description for name, p in loop.presets.items()}}
 
-    @router.post("/master", summary="hold a virtual-master command (ends a preset)")
+    @router.post("/master", summary="hold a virtual-master command (ends a preset)",
+                 responses=LOOP_ERRORS)
     async def post_master(body: MasterCommandBody) -> dict[str, Any]:
         if body.theta1_rad_s or body.theta2_rad_s or body.insertion_mm_s:
             refuse_motion_during_replay()
         return await applied(loop.set_master(body.theta1_rad_s, body.theta2_rad_s,
                                              body.insertion_mm_s, source="api"))
 
-    @router.post("/master/preset", summary="play a master preset from now")
+    @router.post("/master/preset", summary="play a master preset from now",
+                 responses=LOOP_ERRORS)
     async def post_preset(body: PresetBody) -> dict[str, Any]:
         refuse_motion_during_replay()
         return await applied(loop.play_preset(body.name, source="api"))
 
-    @router.post("/eye-rotation", summary="rotate the eye about its centre from now")
+    @router.post("/eye-rotation", summary="rotate the eye about its centre from now",
+                 responses=LOOP_ERRORS)
     async def post_eye_rotation(body: EyeRotationBody) -> dict[str, Any]:
         refuse_motion_during_replay()
         return await applied(loop.rotate_eye(body.angle_rad, body.axis, body.duration_s,
                                              source="api"))
 
-    @router.post("/estop", summary="latch the emergency stop")
+    @router.post("/estop", summary="latch the emergency stop",
+                 responses=LOOP_ERRORS)
     async def post_estop() -> dict[str, Any]:
         return await applied(loop.estop(source="api"))
 
-    @router.post("/estop/reset", summary="release the emergency stop")
+    @router.post("/estop/reset", summary="release the emergency stop",
+                 responses=LOOP_ERRORS)
     async def post_estop_reset() -> dict[str, Any]:
         return await applied(loop.estop_reset(source="api"))
 
-    @router.post("/reset", summary="reset the twin to the scenario's initial state")
+    @router.post("/reset", summary="reset the twin to the scenario's initial state",
+                 responses=LOOP_ERRORS)
     async def post_reset() -> dict[str, Any]:
         refuse_motion_during_replay()
         return await applied(loop.reset(source="api"))
 
-    @router.post("/reset-learning", summary="set the approximator's W and b to zero")
+    @router.post("/reset-learning", summary="set the approximator's W and b to zero",
+                 responses=LOOP_ERRORS)
     async def post_reset_learning() -> dict[str, Any]:
         return await applied(loop.reset_learning(source="api"))
 
-    @router.post("/pause", summary="stop stepping the twin (changes still apply)")
+    @router.post("/pause", summary="stop stepping the twin (changes still apply)",
+                 responses=LOOP_ERRORS)
     async def post_pause() -> dict[str, Any]:
         return await applied(loop.set_paused(True, source="api"))
 
-    @router.post("/resume", summary="step the twin again")
+    @router.post("/resume", summary="step the twin again",
+                 responses=LOOP_ERRORS)
     async def post_resume() -> dict[str, Any]:
         return await applied(loop.set_paused(False, source="api"))
 
@@ -714,10 +755,13 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),
     app.state.console = console
     app.state.operator_access = console.access
     # Before any route: the Host, the change header and Origin, the body's size.
-    app.add_middleware(RequestGuard,
-                       policy=guard or GuardPolicy(allowed_host_names()))
+    app.add_middleware(RequestGuard, policy=guard or GuardPolicy(allowed_host_names()),
+                       serves=lambda scope: any(route.matches(scope)[0] is Match.FULL
+                                                for route in app.router.routes))
     document_operator_security(app)
     document_request_guard(app)
+    document_errors(app)
+    document_presets(app, tuple(console.loop.presets))
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -46,6 +46,8 @@ from fastapi import APIRouter, FastAPI, HTTPException
 from starlette.requests import HTTPConnection
 from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
 
+from sessions.responses import errors
+
 log = logging.getLogger(__name__)
 
 TOKEN_ENV = "RCM_CONSOLE_TOKEN"
@@ -257,22 +259,24 @@ def client_address(connection: HTTPConnection) -> str:
 
 def checked_header(connection: HTTPConnection) -> bool:
     """Whether the request's Authorization header carries the token; 429 (HTTPException)
-    while its address has sent too many wrong ones, which a wrong one here counts."""
+    for a token while its address has sent too many wrong ones, which a wrong one here
+    counts. A request without a token is no attempt: it is answered 401 as ever."""
     access = app_access(connection.app)
     if not access.required:
         return True
+    header = connection.headers.get("authorization")
+    if header is None:
+        return False
     client = client_address(connection)
     wait_s = access.attempts.retry_after_s(client)
     if wait_s is not None:
         raise HTTPException(429, f"too many wrong operator tokens from this address; try "
                                  f"again in {math.ceil(wait_s)} s",
                             headers={"Retry-After": str(math.ceil(wait_s))})
-    header = connection.headers.get("authorization")
     if access.allows_header(header):
         return True
-    if header is not None:
-        access.attempts.failed(client)
-        log.warning("wrong operator token from %s", client)
+    access.attempts.failed(client)
+    log.warning("wrong operator token from %s", client)
     return False
 
 
@@ -296,10 +300,8 @@ def document_operator_security(app: FastAPI) -> None:
                 if needs_token(method, path):
                     operation["security"] = [{SECURITY_SCHEME: []}]
                     responses = operation.setdefault("responses", {})
-                    responses["401"] = {"description": "the operator token is missing or "
-                                                       "wrong"}
-                    responses["429"] = {"description": "too many wrong tokens from this "
-                                                       "address; see Retry-After"}
+                    for code, response in errors(401, 429).items():
+                        responses[str(code)] = response
         app.openapi_schema = schema
         return schema
 
@@ -311,7 +313,8 @@ def operator_router() -> APIRouter:
     Authorization header carries it (the page uses this to show its token state)."""
     router = APIRouter(prefix="/api", tags=["console"])
 
-    @router.get("/operator", summary="is a token required, and does this request carry it")
+    @router.get("/operator", summary="is a token required, and does this request carry it",
+                responses=errors(429))
     def operator(connection: HTTPConnection) -> dict[str, bool]:
         return {"token_required": app_access(connection.app).required,
                 "operator": checked_header(connection)}

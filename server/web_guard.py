@@ -157,11 +157,15 @@ class _BodyTooLargeError(Exception):
 
 class RequestGuard:
     """The ASGI middleware (see the module docstring): `app.add_middleware(RequestGuard,
-    policy=GuardPolicy(...))`."""
+    policy=GuardPolicy(...), serves=...)`. serves(scope): whether a route takes this
+    method at this path; a change no route takes goes on unchecked to the router, which
+    answers it 404 or 405 and runs nothing."""
 
-    def __init__(self, app: ASGIApp, policy: GuardPolicy) -> None:
+    def __init__(self, app: ASGIApp, policy: GuardPolicy,
+                 serves: Callable[[Scope], bool] = lambda scope: True) -> None:
         self.app = app
         self.policy = policy
+        self.serves = serves
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "websocket":
@@ -192,7 +196,8 @@ class RequestGuard:
     async def _http(self, scope: Scope, receive: Receive, send: Send) -> None:
         headers = Headers(scope=scope)
         status, reason = 400, self.policy.host_refusal(headers)
-        if reason is None and scope["method"].upper() in STATE_CHANGING_METHODS:
+        if reason is None and scope["method"].upper() in STATE_CHANGING_METHODS \
+                and self.serves(scope):
             status, reason = 403, change_refusal(headers)
         if reason is None:
             status, reason = 413, self._declared_size_refusal(headers)

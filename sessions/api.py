@@ -32,11 +32,13 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, HTTPException
+from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from controller.params import STRATEGIES
 from sessions.catalogue import (
+    SESSION_ID_REGEX,
     Catalogue,
     InvalidSessionIdError,
     SessionNotFoundError,
@@ -49,6 +51,7 @@ from sessions.resim_worker import (
     ResimWorkerError,
     resim_summary,
 )
+from sessions.responses import errors
 
 # Keys of the console's earlier re-simulation body, which took these three as numbers.
 _FORMER_KEYS = ("beta_mN", "c_mN", "l_r")
@@ -78,6 +81,13 @@ class ResimRequest(BaseModel):
                     f"give {', '.join(former)} as overrides: "
                     + json.dumps({"set": [f"{key}={body[key]}" for key in former]}))
         return body
+
+
+# A session id in a path, as documented (an id that does not match is answered 400
+# by the route itself, with the reason, not 422 by the schema).
+SessionIdPath = Annotated[str, PathParam(
+    description="a session id from GET /api/sessions",
+    json_schema_extra={"pattern": SESSION_ID_REGEX})]
 
 
 def make_router(sessions_dir: Path,
@@ -115,8 +125,8 @@ def make_router(sessions_dir: Path,
             entries.append(entry)
         return {"dir": str(catalogue.dir), "sessions": entries}
 
-    @router.get("/api/sessions/{session_id}")
-    def inspect(session_id: str) -> dict[str, Any]:
+    @router.get("/api/sessions/{session_id}", responses=errors(400, 404, 409, 422))
+    def inspect(session_id: SessionIdPath) -> dict[str, Any]:
         path = path_of(session_id)
         if path.resolve() in active():
             raise HTTPException(status_code=409, detail=f"session {session_id!r} is being "
@@ -126,14 +136,17 @@ def make_router(sessions_dir: Path,
         except SessionError as exc:
             raise HTTPException(status_code=422, detail=str(exc)) from exc
 
-    @router.get("/api/sessions/{session_id}/download")
-    def download(session_id: str) -> FileResponse:
+    @router.get("/api/sessions/{session_id}/download", response_class=FileResponse,
+                responses={200: {"description": "the session's MCAP file",
+                                 "content": {"application/octet-stream": {}}},
+                           **errors(400, 404)})
+    def download(session_id: SessionIdPath) -> FileResponse:
         path = path_of(session_id)
         return FileResponse(path, media_type="application/octet-stream",
                             filename=path.name)
 
-    @router.delete("/api/sessions/{session_id}")
-    def delete(session_id: str) -> dict[str, str]:
+    @router.delete("/api/sessions/{session_id}", responses=errors(400, 404, 409))
+    def delete(session_id: SessionIdPath) -> dict[str, str]:
         path = path_of(session_id)
         if path.resolve() in active():
             raise HTTPException(status_code=409, detail=f"session {session_id!r} is being "
@@ -141,8 +154,8 @@ def make_router(sessions_dir: Path,
         catalogue.delete(session_id)
         return {"deleted": session_id}
 
-    @router.post("/api/sessions/{session_id}/resim")
-    def resim(session_id: str, request: ResimRequest) -> dict[str, Any]:
+    @router.post("/api/sessions/{session_id}/resim", responses=errors(400, 404, 409, 422, 503))
+    def resim(session_id: SessionIdPath, request: ResimRequest) -> dict[str, Any]:
         path = path_of(session_id)
         try:
             check_request(path, request.strategy, request.set)  # at once, not in the worker

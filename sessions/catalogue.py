@@ -31,7 +31,9 @@ from sessions.schemas import SAMPLE_TOPIC
 
 SESSIONS_DIR_ENV = "RCM_SESSIONS_DIR"
 SUFFIX = ".mcap"
-_ID_PATTERN = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,199}")
+# A session id: a plain file name without `..` (and not hidden). The API declares it.
+SESSION_ID_REGEX = r"^(?!.*\.\.)[A-Za-z0-9][A-Za-z0-9._-]{0,199}$"
+_ID_PATTERN = re.compile(SESSION_ID_REGEX)
 _LABEL_CHARACTERS = re.compile(r"[^A-Za-z0-9_-]+")
 
 
@@ -76,8 +78,7 @@ def new_session_path(sessions_dir: str | Path, label: str | None = None,
 
 def is_valid_id(session_id: str) -> bool:
     """A plain session name: no separators, no `..`, not hidden."""
-    return isinstance(session_id, str) and bool(_ID_PATTERN.fullmatch(session_id)) \
-        and ".." not in session_id
+    return isinstance(session_id, str) and bool(_ID_PATTERN.fullmatch(session_id))
 
 
 def session_id(path: Path) -> str:

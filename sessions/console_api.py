@@ -40,19 +40,21 @@ from pydantic import ConfigDict, Field
 
 from server.bodies import Number, RequestBody
 from sessions.api import ResimRequest
-from sessions.catalogue import InvalidSessionIdError, SessionNotFoundError
+from sessions.catalogue import SESSION_ID_REGEX, InvalidSessionIdError, SessionNotFoundError
 from sessions.live import LiveRecording, RecordingStateError
 from sessions.player import ConsolePlayer, PlayerError
 from sessions.recording import RecordingError
 from sessions.replay import MAX_SPEED, MIN_SPEED
 from sessions.resim import ResimError
 from sessions.resim_worker import ResimBusyError, ResimWorkerError
+from sessions.responses import errors
 
 # Bodies (server/bodies.py) refuse unknown keys, non-finite numbers and booleans for
 # numbers, and state each value's range in the OpenAPI schema (wide bounds of sense; the
 # player's and the twin's checks still apply). ReplayResim keeps its own config.
 BODY_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
-SESSION_ID = Field(max_length=200, description="a session id from GET /api/sessions")
+SESSION_ID = Field(description="a session id from GET /api/sessions",
+                   json_schema_extra={"pattern": SESSION_ID_REGEX})
 
 
 class RecordingStart(RequestBody):
@@ -79,8 +81,8 @@ class ReplayResim(ResimRequest):
     session or of the one named."""
 
     model_config = BODY_CONFIG
-    session: str | None = Field(None, max_length=200,
-                                description="a session id; default: the one replayed")
+    session: str | None = Field(None, description="a session id; default: the one replayed",
+                                json_schema_extra={"pattern": SESSION_ID_REGEX})
 
 
 def finite(value: Any) -> Any:
@@ -128,12 +130,14 @@ def make_console_router(recording: LiveRecording, player: ConsolePlayer,
     def get_recording() -> dict[str, Any]:
         return finite(recording.state())
 
-    @router.post("/recording/start", summary="start recording the live loop now")
+    @router.post("/recording/start", summary="start recording the live loop now",
+                 responses=errors(409, 500))
     def start_recording(body: RecordingStart | None = None) -> dict[str, Any]:
         with http_errors():
             return finite(recording.start((body or RecordingStart()).label))
 
-    @router.post("/recording/stop", summary="stop recording; the file is closed and indexed")
+    @router.post("/recording/stop", summary="stop recording; the file is closed and indexed",
+                 responses=errors(409, 500))
     def stop_recording() -> dict[str, Any]:
         with http_errors():
             return finite(recording.stop())
@@ -142,27 +146,32 @@ def make_console_router(recording: LiveRecording, player: ConsolePlayer,
     def get_replay() -> dict[str, Any]:
         return finite(player.state())
 
-    @router.post("/replay/start", summary="replay a session in the console, paused at 0")
+    @router.post("/replay/start", summary="replay a session in the console, paused at 0",
+                 responses=errors(400, 404, 409, 422))
     def start_replay(body: ReplayStart) -> dict[str, Any]:
         with http_errors():
             return finite(started(player.start(body.session)))
 
-    @router.post("/replay/play", summary="play the replay (from the start at the end)")
+    @router.post("/replay/play", summary="play the replay (from the start at the end)",
+                 responses=errors(409))
     def play() -> dict[str, Any]:
         with http_errors():
             return finite(player.play())
 
-    @router.post("/replay/pause", summary="pause the replay")
+    @router.post("/replay/pause", summary="pause the replay",
+                 responses=errors(409))
     def pause() -> dict[str, Any]:
         with http_errors():
             return finite(player.pause())
 
-    @router.post("/replay/speed", summary="replay speed, 0.25x to 8x")
+    @router.post("/replay/speed", summary="replay speed, 0.25x to 8x",
+                 responses=errors(409, 422))
     def speed(body: ReplaySpeed) -> dict[str, Any]:
         with http_errors():
             return finite(player.set_speed(body.speed))
 
-    @router.post("/replay/seek", summary="jump to a session time (s)")
+    @router.post("/replay/seek", summary="jump to a session time (s)",
+                 responses=errors(409, 422))
     def seek(body: ReplaySeek) -> dict[str, Any]:
         with http_errors():
             return finite(player.seek(body.time_s))
@@ -171,12 +180,14 @@ def make_console_router(recording: LiveRecording, player: ConsolePlayer,
     def stop_replay() -> dict[str, Any]:
         return finite(player.stop())
 
-    @router.get("/replay/trace", summary="trace columns up to a sample, as the page draws")
+    @router.get("/replay/trace", summary="trace columns up to a sample, as the page draws",
+                 responses=errors(409, 422))
     def trace(until_index: int | None = None) -> dict[str, Any]:
         with http_errors():
             return finite(player.trace(until_index))
 
-    @router.post("/replay/resim", summary="re-simulate the replayed (or given) session")
+    @router.post("/replay/resim", summary="re-simulate the replayed (or given) session",
+                 responses=errors(400, 404, 409, 422, 503))
     def resim(body: ReplayResim) -> dict[str, Any]:
         with http_errors():
             if body.session is not None and body.session != player.session_id:

@@ -92,7 +92,7 @@ def test_params_partial_update_and_invalid_values(server: Server) -> None:
     assert server.state()["params"]["strategy"] == "airs"
 
     for body, words in (({"beta_mN": -3}, "beta_mN"), ({"strategy": "magic"}, "strategy"),
-                        ({"l_r": "fast"}, "l_r"), ({"gain": 2}, "gain"), ({}, "no param")):
+                        ({"l_r": "fast"}, "l_r"), ({"gain": 2}, "gain")):
         response = server.http.put("/api/params", json=body)
         assert response.status_code == 422, body
         assert words in json.dumps(response.json()["detail"])

@@ -234,13 +234,14 @@ def test_guessing_the_token_gets_429_with_retry_after(tmp_path: Any) -> None:
             assert response.status_code == 401, guess
         for method, path, headers in (("PUT", "/api/params", {"Authorization": "Bearer x"}),
                                       ("PUT", "/api/params", BEARER),  # even the right one
-                                      ("PUT", "/api/params", {}),
                                       ("GET", "/api/operator", BEARER)):
             response = served.http.request(method, path, json={"beta_mN": 70.0},
                                            headers=headers)
             assert response.status_code == 429, (method, path)
             assert 0 < int(response.headers["retry-after"]) <= WRONG_TOKEN_WINDOW_S
             assert "too many wrong" in response.json()["detail"]
+        # No token is no guess: 401 as ever (OpenAPI's answer to a missing credential).
+        assert served.http.put("/api/params", json={"beta_mN": 70.0}).status_code == 401
         # The e-stop needs no token: it stays open to that address too.
         assert served.http.post("/api/estop").status_code == 200
         assert served.http.get("/api/params").json()["beta_mN"] != 70.0

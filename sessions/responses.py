@@ -1,0 +1,60 @@
+"""The API's error answers as its routes declare them in the OpenAPI document.
+
+Every error body is {"detail": ...}: a sentence, or, for a body that failed validation,
+the list of its problems. A route states its own answers with `responses=errors(...)`;
+`document_errors(app)` adds what every route with a body can answer (400, 422) and
+gives every 422 the error body above (FastAPI's default says a list only).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import FastAPI
+
+ERROR_MEANINGS = {
+    400: "the body is not JSON, or a session id or re-simulation override is not valid",
+    401: "the operator token is missing or wrong",
+    404: "no such session",
+    409: "not possible now; the detail says why (a replay on or off, a recording on or "
+         "off, a re-simulation running, a session being opened or recorded, a robot "
+         "plant)",
+    422: "a value of the wrong type or out of range, or a session file that cannot be "
+         "read",
+    429: "too many wrong operator tokens from this address; see Retry-After",
+    500: "the recording cannot be written",
+    503: "the control loop or the re-simulation process did not answer",
+}
+
+ERROR_BODY: dict[str, Any] = {"application/json": {"schema": {
+    "type": "object", "required": ["detail"],
+    "properties": {"detail": {"anyOf": [{"type": "string"}, {"type": "array"}]}}}}}
+
+
+def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """A route's `responses=`: the error answers `codes`, each with its meaning."""
+    return {code: {"description": ERROR_MEANINGS[code], "content": ERROR_BODY}
+            for code in codes}
+
+
+def document_errors(app: FastAPI) -> None:
+    """Declare, in the app's OpenAPI schema, 400 and 422 on every operation with a body
+    (FastAPI answers them before the route runs) and the error body on every 422."""
+    build_schema = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        schema = build_schema()
+        for operations in schema.get("paths", {}).values():
+            for operation in operations.values():
+                responses = operation.setdefault("responses", {})
+                if "requestBody" in operation:
+                    for code in (400, 422):
+                        responses.setdefault(str(code), errors(code)[code])
+                if "422" in responses:
+                    responses["422"] = errors(422)[422]
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
