@@ -116,7 +116,7 @@ from sessions.catalogue import default_sessions_dir
 from sessions.console_api import make_console_router
 from sessions.live import LiveRecording
 from sessions.player import ConsolePlayer
-from sessions.responses import document_errors, errors
+from sessions.responses import amend_openapi, document_errors, errors
 
 log = logging.getLogger(__name__)
 
@@ -449,18 +449,12 @@ LOOP_ERRORS = errors(409, 422, 503)
 def document_presets(app: FastAPI, names: tuple[str, ...]) -> None:
     """Name, in the app's OpenAPI schema, the presets `PresetBody` takes (this console's;
     any other name is answered 422)."""
-    build_schema = app.openapi
+    def amend(schema: dict[str, Any]) -> None:
+        preset = schema.get("components", {}).get("schemas", {}).get("PresetBody")
+        if preset is not None:
+            preset["properties"]["name"]["enum"] = list(names)
 
-    def openapi() -> dict[str, Any]:
-        if app.openapi_schema is None:
-            schema = build_schema()
-            preset = schema.get("components", {}).get("schemas", {}).get("PresetBody")
-            if preset is not None:
-                preset["properties"]["name"]["enum"] = list(names)
-            app.openapi_schema = schema
-        return app.openapi_schema
-
-    app.openapi = openapi  # type: ignore[method-assign]
+    amend_openapi(app, amend)
 
 
 def api_router(console: Console) -> APIRouter:

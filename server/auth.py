@@ -46,7 +46,7 @@ from fastapi import APIRouter, FastAPI, HTTPException
 from starlette.requests import HTTPConnection
 from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
 
-from sessions.responses import errors
+from sessions.responses import amend_openapi, errors
 
 log = logging.getLogger(__name__)
 
@@ -282,12 +282,7 @@ def checked_header(connection: HTTPConnection) -> bool:
 
 def document_operator_security(app: FastAPI) -> None:
     """Mark, in the app's OpenAPI schema, the operations that need the token."""
-    build_schema = app.openapi
-
-    def openapi() -> dict[str, Any]:
-        if app.openapi_schema is not None:
-            return app.openapi_schema
-        schema = build_schema()
+    def amend(schema: dict[str, Any]) -> None:
         schemes = schema.setdefault("components", {}).setdefault("securitySchemes", {})
         schemes[SECURITY_SCHEME] = {
             "type": "http", "scheme": "bearer",
@@ -302,10 +297,8 @@ def document_operator_security(app: FastAPI) -> None:
                     responses = operation.setdefault("responses", {})
                     for code, response in errors(401, 429).items():
                         responses[str(code)] = response
-        app.openapi_schema = schema
-        return schema
 
-    app.openapi = openapi  # type: ignore[method-assign]
+    amend_openapi(app, amend)
 
 
 def operator_router() -> APIRouter:

@@ -20,6 +20,8 @@ from typing import Any
 
 from starlette.datastructures import Headers
 
+from sessions.responses import amend_openapi
+
 log = logging.getLogger(__name__)
 
 Scope = MutableMapping[str, Any]
@@ -272,12 +274,7 @@ def _json_answer(status: int, reason: str) -> tuple[Message, Message]:
 def document_request_guard(app: Any) -> None:
     """Declare, in the app's OpenAPI schema, the change header on every state-changing
     operation (prefilled, so /docs' "Try it out" sends it) and the guard's answers."""
-    build_schema = app.openapi
-
-    def openapi() -> dict[str, Any]:
-        if app.openapi_schema is not None:
-            return app.openapi_schema
-        schema = build_schema()
+    def amend(schema: dict[str, Any]) -> None:
         for operations in schema.get("paths", {}).values():
             for method, operation in operations.items():
                 if method.upper() not in STATE_CHANGING_METHODS:
@@ -292,7 +289,5 @@ def document_request_guard(app: Any) -> None:
                 responses["403"] = {"description": f"no `{CHANGE_HEADER}: "
                                     f"{CHANGE_HEADER_VALUE}`, or another site's Origin"}
                 responses["413"] = {"description": f"a body over {MAX_BODY_BYTES} bytes"}
-        app.openapi_schema = schema
-        return schema
 
-    app.openapi = openapi
+    amend_openapi(app, amend)

@@ -8,6 +8,7 @@ gives every 422 the error body above (FastAPI's default says a list only).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from fastapi import FastAPI
@@ -37,15 +38,25 @@ def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
             for code in codes}
 
 
-def document_errors(app: FastAPI) -> None:
-    """Declare, in the app's OpenAPI schema, 400 and 422 on every operation with a body
-    (FastAPI answers them before the route runs) and the error body on every 422."""
+def amend_openapi(app: FastAPI, amend: Callable[[dict[str, Any]], None]) -> None:
+    """Have `amend` change the app's OpenAPI schema once, when it is first built (after
+    the amendments installed before it)."""
     build_schema = app.openapi
 
     def openapi() -> dict[str, Any]:
-        if app.openapi_schema is not None:
-            return app.openapi_schema
-        schema = build_schema()
+        if app.openapi_schema is None:
+            schema = build_schema()
+            amend(schema)
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+def document_errors(app: FastAPI) -> None:
+    """Declare, in the app's OpenAPI schema, 400 and 422 on every operation with a body
+    (FastAPI answers them before the route runs) and the error body on every 422."""
+    def amend(schema: dict[str, Any]) -> None:
         for operations in schema.get("paths", {}).values():
             for operation in operations.values():
                 responses = operation.setdefault("responses", {})
@@ -54,7 +65,5 @@ def document_errors(app: FastAPI) -> None:
                         responses.setdefault(str(code), errors(code)[code])
                 if "422" in responses:
                     responses["422"] = errors(422)[422]
-        app.openapi_schema = schema
-        return schema
 
-    app.openapi = openapi  # type: ignore[method-assign]
+    amend_openapi(app, amend)
