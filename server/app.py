@@ -103,6 +103,7 @@ from server.loop import (
 )
 from server.loop_process import LoopProcess, allowed_cpus, pin_process
 from server.scene import ConsoleScene, hold_still_for_replay
+from server.slots import CLOSE_TRY_AGAIN_LATER, ConnectionSlots
 from server.stream import SampleBuffer, StreamHub, cancel_task
 from server.viser_gate import PROXY_HEADER, answering_only, asset_path
 from server.web_guard import (
@@ -198,6 +199,9 @@ class _StreamFeed:
 # millisecond at p99.9 (server/loop.py ControlLoop); spinning the last millisecond
 # holds a 1 kHz loop to its period.
 DEFAULT_SPIN_S = 0.001
+# Websocket clients at once: the page's stream and scene, per browser tab (server.slots).
+MAX_STREAM_CLIENTS = 64
+MAX_VISER_CLIENTS = 32
 
 
 class Console:
@@ -246,6 +250,8 @@ class Console:
         self.hub = StreamHub(_StreamFeed(self.loop, self.loop.subscribe("stream", maxlen=64),
                                          self.player),
                              self.encode_message, stream_rate_hz)
+        self.stream_slots = ConnectionSlots(MAX_STREAM_CLIENTS, "state stream")
+        self.viser_slots = ConnectionSlots(MAX_VISER_CLIENTS, "3D scene")
         self.scene_rate_hz = scene_rate_hz
         self.viser_server: viser.ViserServer | None = None
         # What the proxy shows viser's internal port; nothing else gets in
@@ -503,8 +509,10 @@ def api_router(console: Console) -> APIRouter:
         return json_safe({**loop.stats(),
                           "stream": {"clients": console.hub.clients,
                                      "messages_sent": console.hub.messages_sent,
-                                     "client_dropped": console.hub.client_dropped},
-                          "viser_clients": console.viser_clients()})
+                                     "client_dropped": console.hub.client_dropped,
+                                     "refused": console.stream_slots.refused},
+                          "viser_clients": console.viser_clients(),
+                          "viser_refused": console.viser_slots.refused})
 
     @router.get("/params", summary="the controller parameters in use")
     def get_params() -> dict[str, Any]:
@@ -581,11 +589,15 @@ def api_router(console: Console) -> APIRouter:
         """The state (as GET /api/state) as one JSON text message per new sample, at up
         to the hub's rate; a client that reads slowly gets the newest state only."""
         await websocket.accept()
-        sender = asyncio.create_task(console.hub.serve(_sender(websocket)))
-        receiver = asyncio.create_task(_until_disconnect(websocket))
-        await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
-        for task in (sender, receiver):
-            _log_unexpected(await cancel_task(task), "stream client")
+        with console.stream_slots.held() as free:
+            if not free:
+                await websocket.close(CLOSE_TRY_AGAIN_LATER, console.stream_slots.refusal())
+                return
+            sender = asyncio.create_task(console.hub.serve(_sender(websocket)))
+            receiver = asyncio.create_task(_until_disconnect(websocket))
+            await asyncio.wait({sender, receiver}, return_when=asyncio.FIRST_COMPLETED)
+            for task in (sender, receiver):
+                _log_unexpected(await cancel_task(task), "stream client")
         with contextlib.suppress(Exception):
             await websocket.close()
 
@@ -791,6 +803,11 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),
 
     @app.websocket("/viser")
     async def viser_socket(websocket: WebSocket) -> None:
-        await _proxy_viser_socket(websocket, console.viser_port, console.viser_secret)
+        with console.viser_slots.held() as free:
+            if not free:
+                await websocket.accept()
+                await websocket.close(CLOSE_TRY_AGAIN_LATER, console.viser_slots.refusal())
+                return
+            await _proxy_viser_socket(websocket, console.viser_port, console.viser_secret)
 
     return app
