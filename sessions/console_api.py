@@ -53,7 +53,7 @@ from sessions.responses import errors
 # numbers, and state each value's range in the OpenAPI schema (wide bounds of sense; the
 # player's and the twin's checks still apply). ReplayResim keeps its own config.
 BODY_CONFIG = ConfigDict(extra="forbid", allow_inf_nan=False)
-SESSION_ID = Field(description="a session id from GET /api/sessions",
+SESSION_ID = Field(max_length=200, description="a session id from GET /api/sessions",
                    json_schema_extra={"pattern": SESSION_ID_REGEX})
 
 
@@ -81,7 +81,8 @@ class ReplayResim(ResimRequest):
     session or of the one named."""
 
     model_config = BODY_CONFIG
-    session: str | None = Field(None, description="a session id; default: the one replayed",
+    session: str | None = Field(None, max_length=200,
+                                description="a session id; default: the one replayed",
                                 json_schema_extra={"pattern": SESSION_ID_REGEX})
 
 

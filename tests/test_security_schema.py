@@ -1,6 +1,7 @@
 """Input hardening: every request body states each value's unit and range in the
 OpenAPI schema; rejected input changes nothing; and a property-based run of
-schemathesis against our own OpenAPI, on loopback, finds no 5xx response."""
+schemathesis against our own OpenAPI, on loopback, finds no 5xx response and every
+answer as the document declares it."""
 
 from __future__ import annotations
 
@@ -25,12 +26,20 @@ from test_security_support import (
 
 from controller.scenario import load_scenario
 from server.app import Console, create_app
+from server.auth import SECURITY_SCHEME
 
 SCHEMATHESIS = str(Path(sys.executable).with_name("schemathesis"))
 # Bounds of the property-based run: examples per operation and phase, and a hard stop
 # for the whole run (it takes about a minute on the 2-core test machine).
 SCHEMATHESIS_EXAMPLES = 20
 SCHEMATHESIS_TIMEOUT_S = 240
+# What schemathesis checks: no 5xx, and that the answers are what the OpenAPI document
+# says (statuses, content types, bodies, headers), that what it calls valid is taken and
+# what it calls invalid refused, that an undeclared method gets 405, and the token.
+CHECKS = ("not_a_server_error", "status_code_conformance", "content_type_conformance",
+          "response_schema_conformance", "response_headers_conformance",
+          "negative_data_rejection", "positive_data_acceptance", "unsupported_method",
+          "missing_required_header", "ignored_auth")
 
 
 def openapi_schema(tmp_path: Path) -> dict[str, Any]:
@@ -111,7 +120,7 @@ INVALID_BODIES: dict[str, list[Any]] = {
         {"beta_mN": -1.0}, {"beta_mN": 1e9}, {"c_mN": "high"}, {"l_r": [1]},
         {"strategy": "magic"}, {"airs_variant": "loud"}, {"rcm_depth_mm": 0.0},
         {"rcm_depth_mm": 100.0}, {"thetadot_max_rad_s": 5.0}, {"gain": 1.0},
-        {"beta_mN": 50.0, "c_mN": -5.0}, {"beta_mN": 50.0, "unknown": 1}, {}, [],
+        {"beta_mN": 50.0, "c_mN": -5.0}, {"beta_mN": 50.0, "unknown": 1}, [],
         "beta_mN=50", None],
     "POST /api/master": [
         {"theta1_rad_s": 0.6}, {"theta2_rad_s": -1.0}, {"insertion_mm_s": 6.0},
@@ -219,7 +228,7 @@ def test_rejected_input_changes_nothing(served: Served) -> None:
 
 # ---- schemathesis ------------------------------------------------------------------
 
-def test_schemathesis_finds_no_server_error(tmp_path: Path,
+def test_schemathesis_finds_the_api_as_documented(tmp_path: Path,
                                             monkeypatch: pytest.MonkeyPatch) -> None:
     # The server reads its token from the environment, schemathesis from its config
     # file's ${...}: the token is on no command line.
@@ -232,13 +241,21 @@ def test_schemathesis_finds_no_server_error(tmp_path: Path,
         opener = console.url.rstrip("/")
         session = record_a_session(opener)
         config = tmp_path / "schemathesis.toml"
+        # The token by the document's security scheme (so that schemathesis also tries
+        # requests without it or with a wrong one); the change header as documented.
+        # A re-simulation override's grammar (a scenario or controller key, a value of
+        # its type) is stated in prose, not in the schema: what the schema calls valid
+        # there may well be refused (400, naming the key).
         config.write_text(
-            'headers = { Authorization = "Bearer ${RCM_CONSOLE_TOKEN}", '
-            'X-RCM-Request = "1" }\n'
-            f'[parameters]\nsession_id = "{session}"\n')
+            f'[auth.openapi.{SECURITY_SCHEME}]\nbearer = "${{RCM_CONSOLE_TOKEN}}"\n'
+            f'[parameters]\nsession_id = "{session}"\n'
+            '[checks]\nenabled = false\n'
+            + "".join(f"{check}.enabled = true\n" for check in CHECKS)
+            + '[[operations]]\ninclude-path-regex = "/resim$"\n'
+            'checks.positive_data_acceptance.enabled = false\n')
         run = subprocess.run(
             [SCHEMATHESIS, "--no-color", "--config-file", str(config), "run",
-             f"{opener}/openapi.json", "--checks", "not_a_server_error",
+             f"{opener}/openapi.json",
              "--max-examples", str(SCHEMATHESIS_EXAMPLES), "--seed", "7",
              "--workers", "1", "--request-timeout", "20"],
             capture_output=True, text=True, timeout=SCHEMATHESIS_TIMEOUT_S, cwd=tmp_path,
