@@ -521,10 +521,8 @@ def api_router(console: Console) -> APIRouter:
     @router.put("/params", summary="change some controller parameters (422 on bad input)",
                  responses=LOOP_ERRORS)
     async def put_params(body: ParamsUpdate) -> dict[str, Any]:
-        changes = body.model_dump(exclude_none=True)
-        if not changes:  # nothing to change: nothing changes, and no event is recorded
-            return {"params": loop.status.params.to_dict()}
-        return await applied(loop.set_params(changes, source="api"))
+        return await applied(loop.set_params(body.model_dump(exclude_none=True),
+                                             source="api"))
 
     @router.get("/master", summary="the held master command, the preset playing, presets")
     def get_master() -> dict[str, Any]:
@@ -804,8 +802,9 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),
     @app.websocket("/viser")
     async def viser_socket(websocket: WebSocket) -> None:
         with console.viser_slots.held() as free:
-            if not free:
-                await websocket.accept()
+            if not free:  # accepted as viser's client asks, so that it sees the 1013
+                offered = list(websocket.scope.get("subprotocols", []))
+                await websocket.accept(subprotocol=offered[0] if offered else None)
                 await websocket.close(CLOSE_TRY_AGAIN_LATER, console.viser_slots.refusal())
                 return
             await _proxy_viser_socket(websocket, console.viser_port, console.viser_secret)

@@ -564,8 +564,7 @@ class ControlLoop:
         return self.submit(lambda: self._do_set_params(dict(changes), source))
 
     def _do_set_params(self, changes: dict[str, Any], source: str) -> dict[str, Any]:
-        if not changes:
-            raise ValueError("no parameters given")
+        # No changes: nothing changes and no event is sent; the answer is as for any.
         old = self.runtime.params
         new = self.runtime.set_params(self._last_q_mm, **changes)
         if new.strategy != old.strategy:

@@ -38,7 +38,7 @@ from sessions.catalogue import Catalogue
 from sessions.reader import SessionError
 from sessions.replay import MAX_SPEED, MIN_SPEED, SPEEDS, Replay, ReplayFrame
 from sessions.resim import check_request, prepare
-from sessions.resim_worker import ResimWorker
+from sessions.resim_worker import ResimBusyError, ResimWorker
 from sessions.streamed import StreamedSession
 
 log = logging.getLogger(__name__)
@@ -157,10 +157,14 @@ class ConsolePlayer:
             raise PlayerError("another session is being opened; try again when it is on")
         try:
             session = StreamedSession.open(path)
-            session.prefetch(0)
+            try:
+                session.prefetch(0)
+                loaded = _Loaded(session_id, session, Replay(session, self.clock))
+            except BaseException:
+                session.close()
+                raise
         finally:
             self._opening.release()
-        loaded = _Loaded(session_id, session, Replay(session, self.clock))
         with self._lock:
             previous = self._loaded
             self._loaded = loaded
@@ -201,16 +205,19 @@ class ConsolePlayer:
                              f"got {position_s!r}")
         with self._lock:
             loaded = self._require()
-            loaded.replay.seek(float(position_s))
-            self.generation += 1
-            state = self.state()
-        # Read there now, on this thread: the stream reads the sample on the event loop.
+        # Read there first, on this thread, then seek: the stream, on the event loop,
+        # then finds the sample cached.
         try:
-            loaded.session.prefetch(state["index"])
+            loaded.session.prefetch(loaded.session.index_at(float(position_s)))
         except SessionError as exc:
             self._abandon(loaded, exc)
             return self.state()
-        return state
+        with self._lock:
+            if self._loaded is not loaded:
+                raise PlayerError("the replay changed during the seek; seek again")
+            loaded.replay.seek(float(position_s))
+            self.generation += 1
+            return self.state()
 
     def stop(self) -> dict[str, Any]:
         """Leave the replay (back to the live twin); nothing happens if none is on."""
@@ -308,13 +315,14 @@ class ConsolePlayer:
             if loaded is None:
                 return None
             self._settle(loaded)
-            try:
-                frame = loaded.replay.frame()
-            except SessionError as exc:
-                self._abandon(loaded, exc)
-                return None
-            return PlayerFrame(loaded.session_id, self.generation, frame,
-                               loaded.params[frame.index])
+            plan = loaded.replay.advance()
+            generation = self.generation
+        try:  # the file is read with the player unlocked: the stream waits for no disk
+            frame = loaded.replay.read(plan)
+        except SessionError as exc:
+            self._abandon(loaded, exc)
+            return None
+        return PlayerFrame(loaded.session_id, generation, frame, loaded.params[frame.index])
 
     def current(self) -> dict[str, Any] | None:
         """For the page's stream: {sample, params, rerun_force_mN, replay}; None when no
@@ -363,8 +371,13 @@ class ConsolePlayer:
         columns: dict[str, list[Any]] = {key: [] for key in (
             "t", "norm", "beta", "betaC", "a", "b", "c", "q1", "q2", "q3", "q4", "q5",
             "th1", "th2", "rerun")}
-        for i, s in zip(indices, session.samples(first, until_index + 1, stride),
-                        strict=True):
+        try:
+            samples = session.samples(first, until_index + 1, stride)
+        except SessionError:
+            if self._loaded is not loaded:  # left or replaced meanwhile: its file closed
+                raise PlayerError("the replay changed; ask for its trace again") from None
+            raise
+        for i, s in zip(indices, samples, strict=True):
             p = loaded.params[i]
             force = s["force_mN"]
             row = {"t": s["t_s"], "norm": force["norm"], "beta": p.get("beta_mN"),
@@ -419,9 +432,13 @@ class ConsolePlayer:
             request = {"session": loaded.session_id, "strategy": strategy,
                        "changes": changes, "overrides": overrides}
             with self._lock:
-                self._resim = {"status": "running", **request}
+                previous, self._resim = self._resim, {"status": "running", **request}
             try:
                 result = self.worker.run(str(loaded.session.path), strategy, overrides)
+            except ResimBusyError as exc:  # another route's re-simulation: nothing ran
+                with self._lock:
+                    self._resim = previous
+                raise PlayerError(str(exc)) from exc
             except Exception as exc:
                 with self._lock:
                     self._resim = {"status": "error", **request, "error": str(exc)}

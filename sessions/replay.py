@@ -93,6 +93,20 @@ class ReplayFrame:
     seeked: bool
 
 
+@dataclass(frozen=True)
+class FramePlan:
+    """What the next frame shows, before its samples are read: the current index, the
+    first new sample (first_new..index), the events crossed, and the player's state."""
+
+    index: int
+    time_s: float
+    first_new: int
+    events: list[dict[str, Any]]
+    ended: bool
+    seeked: bool
+    playing: bool
+
+
 class Replay:
     """A player over a streamed session."""
 
@@ -109,16 +123,28 @@ class Replay:
         self._seeked = True
 
     def frame(self) -> ReplayFrame:
+        """The next frame: `advance`, then `read`."""
+        return self.read(self.advance())
+
+    def advance(self) -> FramePlan:
+        """Move the frame bookkeeping on to the player's time (no file read: a caller
+        that holds a lock others wait for reads the frame after it lets go)."""
         time_s = self.clock.position_s
         index = self.session.index_at(time_s)
         last = self._last_index
         seeked = self._seeked or last is None or index < last
         first_new = 0 if seeked or last is None else last + 1
-        new = self.session.samples(max(first_new, index + 1 - MAX_NEW_SAMPLES), index + 1)
         events = [] if seeked or time_s <= self._last_time_s else \
             self.session.events_between(self._last_time_s, time_s)
         self._last_index, self._last_time_s, self._seeked = index, time_s, False
-        sample = new[-1] if new else self.session.sample(index)
-        if self.clock.playing:  # the stream's reads, on the event loop, find it cached
-            self.session.prefetch(index + BLOCK_SAMPLES)
-        return ReplayFrame(index, sample, time_s, new, events, self.clock.at_end, seeked)
+        return FramePlan(index, time_s, max(first_new, index + 1 - MAX_NEW_SAMPLES), events,
+                         self.clock.at_end, seeked, self.clock.playing)
+
+    def read(self, plan: FramePlan) -> ReplayFrame:
+        """The frame of `plan`, read from the session (SessionError if it cannot be)."""
+        new = self.session.samples(plan.first_new, plan.index + 1)
+        sample = new[-1] if new else self.session.sample(plan.index)
+        if plan.playing:  # the stream's reads, on the event loop, find it cached
+            self.session.prefetch(plan.index + BLOCK_SAMPLES)
+        return ReplayFrame(plan.index, sample, plan.time_s, new, plan.events, plan.ended,
+                           plan.seeked)

@@ -71,7 +71,7 @@ def test_a_change_takes_effect_at_the_step_its_event_names() -> None:
 
 
 @pytest.mark.parametrize("changes", [{"beta_mN": -1.0}, {"strategy": "bogus"},
-                                     {"no_such": 1.0}, {"l_r": float("nan")}, {}])
+                                     {"no_such": 1.0}, {"l_r": float("nan")}])
 def test_an_invalid_change_is_refused_and_changes_nothing(changes: dict[str, Any]) -> None:
     loop = make_loop()
     events: list[str] = []
@@ -83,6 +83,17 @@ def test_an_invalid_change_is_refused_and_changes_nothing(changes: dict[str, Any
         future.result(timeout=0)
     assert loop.sim.params == before
     assert events == []
+
+
+def test_an_empty_change_changes_nothing_and_sends_no_event() -> None:
+    loop = make_loop()
+    events: list[str] = []
+    loop.add_event_listener(lambda kind, *_: events.append(kind))
+    before = loop.sim.params
+    future = loop.set_params({})
+    loop.tick()
+    assert future.result(timeout=0)["params"] == before.to_dict()
+    assert loop.sim.params == before and events == []
 
 
 def test_master_command_moves_the_twin_and_bad_values_are_refused() -> None:
