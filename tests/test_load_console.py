@@ -174,9 +174,11 @@ def test_twenty_stream_clients_and_three_browsers(tmp_path: Path,
                     max_queue=1, ping_interval=None, compression=None))
                 slow_scene = ViserTestClient(ws_url, receive_buffer_bytes=4096, max_queue=1)
                 stalled.append(slow_scene)
+                # Three Chromium pages load viser's scene at once on two cores: under
+                # load each takes tens of seconds (CI timed out at 90 s twice).
                 wait_for(lambda: (h := console.get_json("/api/health"))["stream_clients"]
                          >= STREAM_CLIENTS + BROWSERS + 1
-                         and h["viser_clients"] >= BROWSERS + 1, 90, "every client")
+                         and h["viser_clients"] >= BROWSERS + 1, 180, "every client")
                 slow_scene.stop_reading()
                 loaded = measure(console, WINDOW_S)
                 rss_loaded = rss_mb(console.process.pid)
