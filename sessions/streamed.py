@@ -57,8 +57,6 @@ class StreamedSession:
         self._blocks: OrderedDict[int, list[bytes]] = OrderedDict()
         self.path = reader.path
         self.metadata = reader.metadata
-        self.summary = reader.session_summary
-        self.duration_s = reader.duration_s
         self.sample_log_times_ns = log_times_ns
         self.sample_times_s = (log_times_ns - reader.start_ns) / 1e9
         self.sample_t_s = t_s
