@@ -46,6 +46,7 @@ from fastapi import APIRouter, FastAPI, HTTPException
 from starlette.requests import HTTPConnection
 from viser._messages import GuiUpdateMessage, Message, ViewerCameraMessage
 
+from server.viser_loop import ViserLoop
 from sessions.responses import amend_openapi, errors
 
 log = logging.getLogger(__name__)
@@ -456,6 +457,9 @@ class PanelAccess:
         self._handles: dict[str, Any] = {}
         self._accepted: dict[str, Any] = {}
         self._local = threading.local()
+        # viser runs the callbacks below on its thread pool; what they change in the
+        # panel is changed on viser's loop (`ViserLoop`).
+        self.viser = ViserLoop(server)
         if access.required:
             self.protect_new_controls()
             server.on_client_connect(self._client_connected)
@@ -521,7 +525,7 @@ class PanelAccess:
             if getattr(self._local, "restoring", False):
                 return  # our own put-back of a refused value: nothing happened
             if not self.is_operator(event.client):
-                self._refuse(handle, uuid, event.client)
+                self.viser.run(self._refuse, handle, uuid, event.client)
                 return
             self._accepted[uuid] = handle.value
             for callback in callbacks:
@@ -545,6 +549,9 @@ class PanelAccess:
     # ---- per-browser widgets ---------------------------------------------------------
 
     def _client_connected(self, client: viser.ClientHandle) -> None:
+        self.viser.run(self._add_widgets, client)
+
+    def _add_widgets(self, client: viser.ClientHandle) -> None:
         if client.client_id not in self.server.get_clients():
             return  # gone already (viser runs this callback later, on its thread pool)
         base = self._order
@@ -554,7 +561,7 @@ class PanelAccess:
                                     hint="the operator token this console was started with")
         button = client.gui.add_button("Unlock controls", order=orders[2])
         widgets = _ClientWidgets(client, note, field, button)
-        button.on_click(lambda _event: self._toggle(widgets))
+        button.on_click(lambda _event: self.viser.run(self._toggle, widgets))
         with self._lock:
             self._clients[client.client_id] = widgets
 

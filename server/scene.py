@@ -23,8 +23,10 @@ which session, and the motion controls are disabled; the live loop keeps running
 unseen. Leaving the replay shows the live twin again.
 
 Threads: `ConsoleScene.start()` runs its own updater thread at `rate_hz` (30-60 Hz,
-viser batches messages per 1/60 s), separate from the control loop; viser calls the panel callbacks
-on its own threads and they only queue requests on the loop.
+viser batches messages per 1/60 s), separate from the control loop; viser calls the panel
+callbacks on its own threads and they only queue requests on the loop. Both read what
+they show on their own thread and change the scene and panel on viser's event loop
+(`ViserLoop`).
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ from server.auth import OPEN_ACCESS, OperatorAccess, PanelAccess
 from server.loop import MASTER_MAX_INSERTION_MM_S, LoopStatus, command_dict
 from server.loop_process import LoopProcess
 from server.stream import SampleBuffer
+from server.viser_loop import ViserLoop
 from sessions.live import LiveRecording
 from sessions.player import ConsolePlayer, PlayerFrame
 from sessions.reader import sample_from_dict
@@ -191,6 +194,24 @@ def resim_text(resim: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+@dataclass(frozen=True)
+class _SessionsView:
+    """The sessions panel's inputs, read off viser's loop."""
+
+    recording: dict[str, Any]  # LiveRecording.state()
+    player: dict[str, Any]  # ConsolePlayer.state()
+    labels: dict[str, str] | None  # the dropdown (label -> id), when re-listed
+
+
+@dataclass(frozen=True)
+class _PanelView:
+    """A panel refresh's inputs, read off viser's loop."""
+
+    status: LoopStatus
+    status_text: str | None
+    sessions: _SessionsView | None
+
+
 @dataclass
 class _Binding:
     """A panel input kept in step with one value of the loop's state."""
@@ -211,6 +232,7 @@ class ConsoleScene:
         if not 1.0 <= rate_hz <= 120.0:
             raise ValueError(f"scene rate must be in [1, 120] Hz, got {rate_hz}")
         self.server = server
+        self.viser = ViserLoop(server)
         self.loop = loop
         self.robot = robot
         self.eye = eye
@@ -512,10 +534,13 @@ class ConsoleScene:
         try:
             action()
         except Exception as exc:  # every refusal is shown; none may kill the callback
-            self._show_notice(f"**Rejected:** {exc}")
-        self._sync_sessions()
+            self.viser.run(self._show_notice, f"**Rejected:** {exc}")
+        sessions = self._read_sessions()
+        if sessions is not None:
+            self.viser.run(self._show_sessions, sessions)
 
     def _show_notice(self, text: str) -> None:
+        """On viser's loop: a notice shown for a few seconds."""
         self.notice_md.content = text
         self.notice_md.visible = True
         self._notice_until = time.monotonic() + 6.0
@@ -540,7 +565,11 @@ class ConsoleScene:
         hold_still_for_replay(self.loop)
 
     def _refresh_sessions(self) -> None:
-        """The dropdown: the readable sessions, newest first, as "id · duration · strategy"."""
+        self.viser.run(self._show_session_list, self._list_sessions())
+
+    def _list_sessions(self) -> dict[str, str]:
+        """The dropdown's sessions: the readable ones, newest first, as "id · duration ·
+        strategy" -> id (reads the sessions directory)."""
         assert self.player is not None
         self._sessions_listed_at = time.monotonic()
         recording = self.recording.active_paths() if self.recording else set()
@@ -551,6 +580,10 @@ class ConsoleScene:
                 continue
             duration = entry["duration_s"] or 0.0
             labels[f"{entry['id']} · {duration:.1f} s · {entry['strategy']}"] = entry["id"]
+        return labels
+
+    def _show_session_list(self, labels: dict[str, str]) -> None:
+        """On viser's loop: the dropdown lists `labels`, keeping the chosen session."""
         if labels == self._session_labels:
             return
         current = self._session_labels.get(str(self.session_dropdown.value))
@@ -593,20 +626,32 @@ class ConsoleScene:
                                        rel_tol=0.0, abs_tol=1e-9)}
         strategy = str(self.resim_strategy.value)
         self._resim_busy = True
-        self.resim_button.disabled = True
-        self.resim_md.content = "re-simulating…"
+        self.viser.run(self._show_resim_busy, True)
         try:
             self.player.resimulate(None if strategy == AS_RECORDED else strategy,
                                    [f"{key}={value!r}" for key, value in changes.items()])
         finally:
             self._resim_busy = False
-            self.resim_button.disabled = False
+            self.viser.run(self._show_resim_busy, False)
 
-    def _sync_sessions(self) -> None:
-        """Recording and replay controls from the recording's and the player's state."""
+    def _show_resim_busy(self, busy: bool) -> None:
+        self.resim_button.disabled = busy
+        if busy:
+            self.resim_md.content = "re-simulating…"
+
+    def _read_sessions(self) -> _SessionsView | None:
+        """The recording's and the player's state, and the session list when it is due
+        (may wait on the player's lock and read the sessions directory)."""
         if self.recording is None or self.player is None:
-            return
-        rec = self.recording.state()
+            return None
+        recording = self.recording.state()
+        due = time.monotonic() - self._sessions_listed_at > SESSION_LIST_PERIOD_S
+        labels = self._list_sessions() if due else None
+        return _SessionsView(recording, self.player.state(), labels)
+
+    def _show_sessions(self, view: _SessionsView) -> None:
+        """On viser's loop: recording and replay controls from `view`."""
+        rec = view.recording
         if rec["recording"]:
             self.record_button.label = "Stop recording"
             self.record_md.content = (
@@ -621,10 +666,10 @@ class ConsoleScene:
                 f"last: **{last['file']}** · {last['duration_s']:.1f} s · "
                 f"{last['samples']} samples"
                 + (f"  \n**Error:** {last['error']}" if last["error"] else ""))
-        if time.monotonic() - self._sessions_listed_at > SESSION_LIST_PERIOD_S:
-            self._refresh_sessions()
+        if view.labels is not None:
+            self._show_session_list(view.labels)
 
-        state = self.player.state()
+        state = view.player
         active = state["active"]
         for handle in (self.replay_play, self.replay_speed, self.replay_time,
                        self.replay_leave):
@@ -695,14 +740,25 @@ class ConsoleScene:
         def done(f: Future[Any]) -> None:
             exc = f.exception()
             if exc is not None:
-                self.notice_md.content = f"**Rejected:** {exc}"
-                self.notice_md.visible = True
-                self._notice_until = time.monotonic() + 6.0
+                self.viser.run(self._show_notice, f"**Rejected:** {exc}")
         future.add_done_callback(done)
         return future
 
-    def _sync_panel(self, sample: Sample | None) -> None:
+    def _read_panel(self, sample: Sample | None) -> _PanelView:
+        """What the panel shows now, with `sample` the newest live one."""
         status = self.loop.status
+        sessions = self._read_sessions()
+        text = None
+        if sessions is not None and sessions.player["active"]:
+            text = self._replay_status_text(sessions.player, status)
+        elif sample is not None:
+            text = self._status_text(sample, status)
+        return _PanelView(status, text, sessions)
+
+    def _show_panel(self, view: _PanelView) -> None:
+        """On viser's loop: the panel from `view`; an input the operator touched in the
+        last OPERATOR_HOLD_S, or whose change is on its way, is left alone."""
+        status = view.status
         now = time.time()  # viser stamps handles with time.time()
         for binding in self._bindings:
             if binding.pending is not None and not binding.pending.done():
@@ -726,12 +782,10 @@ class ConsoleScene:
         self.pause_button.label = "Resume" if status.paused else "Pause"
         if self.notice_md.visible and time.monotonic() > self._notice_until:
             self.notice_md.visible = False
-        self._sync_sessions()
-        replay = self.player.state() if self.player is not None else None
-        if replay is not None and replay["active"]:
-            self.status_md.content = self._replay_status_text(replay, status)
-        elif sample is not None:
-            self.status_md.content = self._status_text(sample, status)
+        if view.sessions is not None:
+            self._show_sessions(view.sessions)
+        if view.status_text is not None:
+            self.status_md.content = view.status_text
 
     def _replay_status_text(self, replay: dict[str, Any], status: LoopStatus) -> str:
         lines = []
@@ -790,18 +844,26 @@ class ConsoleScene:
 
     def update(self) -> None:
         """One frame: poses from the newest samples (the replay's while one is on; the
-        live samples are then drained and left unseen); the panel every third frame."""
+        live samples are then drained and left unseen); the panel every third frame.
+        Read here (the replay's frame may read its file), shown on viser's loop."""
         samples = self.buffer.drain()
         shown = self.player.frame() if self.player is not None else None
+        latest = self.loop.latest
+        panel = self._read_panel(samples[-1] if samples else latest) \
+            if self._frames % 3 == 0 else None
+        self._frames += 1
+        self.viser.run(self._show_frame, samples, shown, latest, panel)
+
+    def _show_frame(self, samples: list[Sample], shown: PlayerFrame | None,
+                    latest: Sample | None, panel: _PanelView | None) -> None:
         if shown is not None:
             self._show_replay(shown)
         elif samples:
             self._show_live(samples)
-        elif self.displayed_replay is not None and self.loop.latest is not None:
-            self._show_live([self.loop.latest])  # left a replay while the loop is paused
-        if self._frames % 3 == 0:
-            self._sync_panel(samples[-1] if samples else self.loop.latest)
-        self._frames += 1
+        elif self.displayed_replay is not None and latest is not None:
+            self._show_live([latest])  # left a replay while the loop is paused
+        if panel is not None:
+            self._show_panel(panel)
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
