@@ -36,6 +36,8 @@ from controller.twin.plant import advance, observe
 from server.loop import PERIOD_ERROR_BIN_US
 
 LOOP_PERIOD_S = 0.001
+# How long the viewers' processes may take to start and read their first messages (s).
+VIEWER_START_TIMEOUT_S = 60.0
 
 
 def time_calls_us(call: Callable[[], Any], count: int, warmup: int = 50) -> np.ndarray:
@@ -203,6 +205,20 @@ def _viewer(ws_url: str, seconds: float, counts: Any, index: int) -> None:
         scene_reader.join()
 
 
+def wait_for_viewers(counts: Any, processes: list[multiprocessing.process.BaseProcess],
+                     timeout_s: float) -> None:
+    """Until every viewer has counted a stream message and a scene frame; RuntimeError
+    if one exits first or `timeout_s` passes."""
+    deadline = time.monotonic() + timeout_s
+    while not all(count > 0 for count in counts[:]):
+        if any(p.exitcode is not None for p in processes):
+            raise RuntimeError("a viewer exited before it read the stream and the scene")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"the viewers did not read the stream and the scene within "
+                               f"{timeout_s:g} s (messages read: {list(counts[:])})")
+        time.sleep(0.05)
+
+
 def live_loop(seconds: float, viewers: int, record: bool,
               progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """The console at 1 kHz on the twin, as `rcm-console serve` runs it (the loop in its
@@ -231,12 +247,14 @@ def live_loop(seconds: float, viewers: int, record: bool,
                 ws_url = base.replace("http://", "ws://")
                 for index in range(viewers):
                     viewer = spawn.Process(target=_viewer,
-                                           args=(ws_url, seconds + 30.0, counts, index),
+                                           args=(ws_url, VIEWER_START_TIMEOUT_S + seconds + 30.0,
+                                                 counts, index),
                                            daemon=True)
                     viewer.start()
                     processes.append(viewer)
-                # Let the viewers connect before the measurement starts.
-                time.sleep(2.0 if viewers else 0.0)
+                # The measurement starts once every viewer reads both (a viewer's
+                # process takes seconds to start on a busy machine).
+                wait_for_viewers(counts, processes, VIEWER_START_TIMEOUT_S)
                 loop = console.loop
                 if record:
                     console.recording.start("bench")
