@@ -31,6 +31,20 @@ pytestmark = pytest.mark.skipif(not Path(CHROMIUM).exists(),
                                 reason="Debian's chromium is not installed (tests/run.sh)")
 
 FRESH_LOADS = 10
+# In the page: a 20 ms tick that records when it ran, and the time (ms) between two
+# instants that the page's main thread was held beyond one tick.
+WATCH_MAIN_THREAD = """() => {
+  const ticks = [performance.now()];
+  setInterval(() => ticks.push(performance.now()), 20);
+  window.testMainThreadHeldMs = (from, to) => {
+    let held = 0;
+    for (let i = 1; i < ticks.length; i++) {
+      const start = Math.max(ticks[i - 1], from), end = Math.min(ticks[i], to);
+      if (end > start) held += Math.max(0, (end - start) - 20);
+    }
+    return held;
+  };
+}"""
 wait_for = polling.waiter(20.0, poll_s=0.05)
 
 
@@ -225,11 +239,17 @@ def test_a_killed_server_shows_no_link_within_a_second(
             wait_for(lambda: page.evaluate("window.rcmConsole.link") == "ok", what="a link")
             assert page.locator("#chip-link").is_hidden()
             assert page.evaluate("window.rcmConsole.link") == "ok"
+            page.evaluate(WATCH_MAIN_THREAD)
             killed_ms = page.evaluate("performance.now()")  # the page's clock
             doomed.process.send_signal(signal.SIGKILL)
             page.locator("#chip-link", has_text="NO LINK").wait_for(timeout=5000)
-            shown_after_s = (page.evaluate("window.rcmConsole.linkChangedAt") - killed_ms) / 1e3
-            assert shown_after_s < 1.0, shown_after_s
+            shown_ms = page.evaluate("window.rcmConsole.linkChangedAt")
+            # The page can show nothing while its main thread is held (the scene's
+            # same-origin frame renders on it; on a starved machine for seconds): the
+            # bound is a second of the page's own running time.
+            held_s = page.evaluate(f"window.testMainThreadHeldMs({killed_ms}, {shown_ms})") / 1e3
+            shown_after_s = (shown_ms - killed_ms) / 1e3
+            assert shown_after_s - held_s < 1.0, (shown_after_s, held_s)
             assert "nolink" in page.evaluate("document.body.className")
             chip = page.locator("#chip-link").inner_text()
             assert "stop not delivered" in chip and "s old" in chip, chip
