@@ -1,22 +1,12 @@
 """HPSM kinematics: tool axis, RCM angles and the 5x5 RCM Jacobian.
 
-Frames and units
-----------------
-Base frame: x, y horizontal, z up, origin at the lower gimbal A at home. Everything
-here is in millimetres and radians; the URDF is in metres (as the format asks) and
-the conversion happens only inside this module.
-
-Joint vector q = [q1, q2, q3, q4, q5] in mm (an assumption, docs/assumptions.md):
-lower gimbal A = (q1, q2, 0), upper gimbal B = (q3, q4, h), tool axis
-t = (A - B) / |A - B| (pointing down, into the eye), insertion q5 slides the tool
-along t, tip = A + (d0 + q5) t.
-
-RCM angles: theta1 = atan((q1 - q3) / h), theta2 = atan((q2 - q4) / h).
-
-The 5x5 Jacobian J(a, q) maps qdot (mm/s) to
-[velocity of the tool's material point at depth a below A on the axis (mm/s, 3);
-theta1dot, theta2dot (rad/s)]. Pinocchio holds the serial-equivalent chain loaded
-from the URDF; the map between its coordinates and q is analytic.
+`HpsmKinematics` is the robot model (a `RobotKinematics`: what the controller, the twin
+and the scene need); `Pose` is what a step needs of a joint vector. Base frame: x, y
+horizontal, z up, origin at the lower gimbal A at home; mm and rad (the URDF is in m).
+Joints q = [q1..q5] in mm; RCM angles theta1 = atan((q1 - q3) / h),
+theta2 = atan((q2 - q4) / h); J(a, q) maps qdot (mm/s) to [velocity of the axis point
+at depth a below A (mm/s, 3); theta1dot, theta2dot (rad/s)].
+Why and how: docs/modules.md.
 """
 
 from __future__ import annotations

@@ -64,6 +64,14 @@ def first_event_end_s(scenario: Scenario) -> float | None:
     return scenario.events[0].start_s + scenario.events[0].duration_s
 
 
+def summary_metrics(scenario: Scenario, strategy: str, seed: int,
+                    samples: Sequence[Sample]) -> dict[str, Any]:
+    """A run's metrics as `rcm-console run` prints them: what ran, then `run_metrics`
+    with the peak force after the first eye rotation."""
+    return {"scenario": scenario.name, "strategy": strategy, "seed": seed,
+            **run_metrics(samples, first_event_end_s(scenario))}
+
+
 def relative_metrics(strategy_metrics: dict[str, Any],
                      fixed_metrics: dict[str, Any]) -> dict[str, float]:
     """Force reduction and angle range relative to the fixed strategy, in percent.

@@ -1,22 +1,12 @@
 """The controller's side of a control loop, apart from any plant.
 
-`controller.simulation.Simulation` fuses the twin and the controller into one `step`.
-A loop that drives other plants (a robot over the network) needs the two apart:
-read the joints and the force from the plant, run the controller here, let a safety
-supervisor check the command, send it to the plant. This module holds the middle part:
-
 - `ControllerRuntime`: the controller's mutable state (parameters, the RCM point in
-  use, the learned W and b) and its step. The step does not keep its learning by
-  itself: the caller `commit`s it, so that a supervisor can freeze learning.
-- `SimulationRuntime`: the same, with its state kept in a `Simulation` (the twin), so
-  that what reads a Simulation (the sessions' snapshot, the re-simulation) sees the
-  loop's learning as it is.
-- `held_output`: what the controller reports for a step the supervisor holds (zero
-  command, no learning).
-- The `Sample` of a step is built by `controller.simulation.assemble_sample`, the
-  same function `Simulation.step` uses.
+  use, the learned W and b) and its step, whose learning the caller `commit`s.
+- `SimulationRuntime`: the same, with its state kept in a `Simulation` (the twin).
+- `held_output`: the report of a step the supervisor holds (zero command, no learning).
 
 Units: mm, mN, rad, s; base frame (z up) unless a name says abc (sensor frame).
+Why and how: docs/modules.md.
 """
 
 from __future__ import annotations

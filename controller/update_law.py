@@ -3,16 +3,9 @@
 Delta W_ij = l_r * step * tau^T R J_(1:3, j) S(q) thetadot_i
 Delta b_ij = l_r * step * tau^T R J_(1:3, j) thetadot_i
 
-Since tau (sensor frame) = R tau_xyz, tau^T R = tau_xyz^T, so the term is the base-frame
-force projected on column j of the translation rows of the Jacobian at the RCM point in
-use. With the force convention of controller.forces (trocar on tool, restoring), a
-change d_kappa of the approximator changes the next force by
--lambda * step * J_t d_kappa thetadot, so this update equals
--(l_r / lambda) * d g / d(W, b): gradient descent on g = |tau|^2 / 2 (Eq. 13) with the
-stiffness lambda merged into the learning rate, as the paper does.
-
-Units: tau in mN, J in mm/mm, thetadot in rad/s, step in s; the gain therefore carries
-mm / (mN rad^2) so that kappa is in mm/rad.
+`update_direction` is their common factor, `weight_bias_update` the two updates.
+Units: tau in mN, J in mm/mm, thetadot in rad/s, step in s; the gain in mm / (mN rad^2),
+so that kappa is in mm/rad. Why and how: docs/modules.md.
 """
 
 from __future__ import annotations

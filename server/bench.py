@@ -4,7 +4,9 @@ writing, the headless run and the full live loop at 1 kHz.
 Every measurement returns plain numbers (microseconds, fractions, ratios). The
 reference step below is a plain numpy transcription of the paper's equations, kept so
 the optimised `controller.step.controller_step` can be checked against it (a test does)
-and timed beside it.
+and timed beside it. The live loop's and the viewers' imports are made where they run:
+each viewer is a spawned process that imports this module, and the web app's imports
+take 4.6 s (see `server.cli`).
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ from controller.scenario import load_scenario
 from controller.simulation import Simulation, run_scenario
 from controller.step import LearningState, OperatorCommand, controller_step, rcm_depth
 from controller.twin.plant import advance, observe
-from server.loop import PERIOD_ERROR_BIN_US
+from server.runtime.loop import PERIOD_ERROR_BIN_US
 
 LOOP_PERIOD_S = 0.001
 # How long the viewers' processes may take to start and read their first messages (s).
@@ -182,7 +184,7 @@ def _viewer(ws_url: str, seconds: float, counts: Any, index: int) -> None:
 
     from websockets.sync.client import connect
 
-    from server.viser_wire import CAMERA, SUBPROTOCOL, decode_frame, encode
+    from server.web.viser_wire import CAMERA, SUBPROTOCOL, decode_frame, encode
 
     end = time.monotonic() + seconds
 
@@ -227,9 +229,9 @@ def live_loop(seconds: float, viewers: int, record: bool,
     (stream and scene) and, if asked, a recording through the console's own recording
     path; returns the period error percentiles and the overrun fraction, counted by the
     loop itself."""
-    from server.app import Console, create_app
-    from server.cli_serve import bind_listening_socket, serving_in_thread
-    from server.loop_process import allowed_cpus, dedicated_cpu, pin_process
+    from server.runtime.loop_process import allowed_cpus, dedicated_cpu, pin_process
+    from server.web.app import Console, create_app
+    from server.web.serving import bind_listening_socket, serving_in_thread
 
     allowed = allowed_cpus()
     with tempfile.TemporaryDirectory() as folder:

@@ -223,7 +223,7 @@ def inspect_session(path: str | Path) -> dict[str, Any]:
         "dropped": summary.get("dropped"),
         "channels": channels,
         "events": events,
-        # As `rcm-console run` prints them (server/cli_run.py summary_metrics).
+        # As `rcm-console run` prints them (`controller.metrics.summary_metrics`).
         "metrics": None if run is None else {
             "scenario": _scenario_of(meta, path).name, "strategy": meta.get("strategy", ""),
             "seed": meta.get("seed", 0), **run},

@@ -1,26 +1,11 @@
 """Recording the console's live control loop, started and stopped from the API or the panel.
 
 `LiveRecording` owns at most one recording at a time of a running control loop
-(server/loop.py `ControlLoop`, server/loop_process.py `LoopProcess`, or anything with
-the same `attach` and `detach`). The loop is never kept waiting on a file:
-
-- start: the file is named and created here (`new_session_path`); then the loop's
-  `attach`, between two steps, copies the twin's state (`copy_state`, about 0.1 ms)
-  and the parameters in force, and plugs in a `_Tap`, which from that step on keeps
-  every sample and event with the wall-clock time it arrived. Back on the caller's
-  thread the snapshot is encoded, the `Recorder` opens the file and writes its
-  metadata, and the tap hands it what it kept (with the original times) and forwards
-  everything after that.
-- stop: `detach` unplugs the tap; the recorder is then closed (its queue written,
-  summary and index added) on the caller's thread.
-
-The file of the recording in progress is in `active_paths()`, so the catalogue lists it
-as "recording" (it has no index until it is closed) and refuses to delete it.
-
-A loop that drives a robot (no twin: the attachment's `twin_state` is None) is recorded
-the same way, without a twin snapshot: its metadata names the plant, and a
-re-simulation of it starts the twin from the scenario's initial state (sessions/resim.py
-says so in its notes).
+(the console's `ControlLoop` or `LoopProcess`, or anything with the same `attach`
+and `detach`: a `ControlLoopLike`), and never keeps the loop waiting on a file.
+`start` plugs a tap into the loop between two steps and hands what it keeps to a
+`Recorder`; `stop` unplugs it and closes the file. The file of the recording in
+progress is in `active_paths()`. Why and how: docs/modules.md.
 """
 
 from __future__ import annotations
@@ -45,7 +30,7 @@ LOOP_TIMEOUT_S = 3.0
 
 
 class ControlLoopLike(Protocol):
-    """What a live recording needs of the control loop (server/loop.py ControlLoop)."""
+    """What a live recording needs of the control loop (server.runtime.loop ControlLoop)."""
 
     scenario: Any  # the live scenario (its seed and raw TOML go in the metadata)
     plant_kind: str  # "twin", "udp" or "tcp"
@@ -97,7 +82,7 @@ class _Tap:
             if kind not in self._unknown_kinds:
                 self._unknown_kinds.add(kind)
                 log.warning("recording leaves out %r events: not a session event kind "
-                            "(sessions/schemas.py EVENT_KINDS)", kind)
+                            "(sessions.schemas EVENT_KINDS)", kind)
             return
         recorder = self._recorder
         if recorder is None:

@@ -1,23 +1,12 @@
 """The console's replay: one recorded session at a time, shown in place of the live twin.
 
 `ConsolePlayer` is the one replay state that the API (`/api/replay...`), the panel, the
-3D scene and the page's traces share, so that each shows what the others changed:
-
-- control (any thread): `start(session_id)` opens a session of the sessions directory
-  (a `StreamedSession`: its samples stay in the file; one session is opened at a time)
-  and pauses at its start; `play`, `pause`, `set_speed` (0.25x to 8x), `seek`, `stop`.
-- the scene thread calls `frame()` at each update (the sample to pose the twin with,
-  the samples since the last frame for the trail, the recorded parameters in force);
-- the stream calls `current()` for the page's message (the sample, the parameters,
-  the player's state) and the page calls `trace(until_index)` after a change of
-  `generation` (a start, seek, pause or finished re-simulation) to redraw its traces
-  over the last TRACE_WINDOW_S of twin time, as they looked live;
-- `resimulate(...)` re-runs the session's operator inputs with other parameters in a
-  separate process (sessions/resim_worker.py) and keeps the re-run's |tau| beside each
-  recorded sample, for the overlay on the page's force trace.
-
+3D scene and the page's traces share: control (`start(session_id)`, `play`, `pause`,
+`set_speed` 0.25x to 8x, `seek`, `stop`), `frame()` for the scene (a `PlayerFrame`),
+`current()` for the stream, `trace(until_index)` for the page's traces, and
+`resimulate(...)` for a re-run beside the recording.
 Times: `position_s` and `duration_s` are session time (s since the first message of
-the file); the traces' axis is the recorded twin time `t_s`, as live.
+the file); the traces' axis is the recorded twin time `t_s`. Why and how: docs/modules.md.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ session into memory as a `Session` (samples as dicts equal to `Sample.to_dict()`
 events, and their session times), which is what re-simulation uses; replay reads its
 session as it plays (`sessions.streamed.StreamedSession`).
 
-Session time: seconds since the first message of the file (see sessions/recording.py).
+Session time: seconds since the first message of the file (see sessions.recording).
 Every problem with a file (not MCAP, cut short, not a session, undecodable message)
 raises SessionError with a message that names the file and what to do.
 """

@@ -1,22 +1,12 @@
 """Recording sessions to MCAP: headless runs (`record_run`) and the live loop (`Recorder`).
 
-A session file holds, in this order: a metadata record `rcm.session` (scenario name and
-raw TOML dict, seed, strategy, parameters, step, software version, optionally a twin
-state snapshot), then chunks of messages on the channels of sessions/schemas.py, then at
-close a metadata record `rcm.session.summary` (duration, sample count, peak and mean
-force, samples dropped) and MCAP's summary section with the indexes.
-
-Times: each message's log_time is nanoseconds since the Unix epoch; every message of a
-file has a later log_time than the one before (ties are broken by one nanosecond), so
-sorting by log_time gives the order in which things happened. A live recording stamps
-the wall clock when `Recorder.sample()`/`event()` is called; a headless run stamps the
-start of the recording plus the twin time of the sample. Session time (what replay and
-the catalogue show) is log_time minus the first message's log_time.
-
-Crash safety: the live recorder closes the open chunk and flushes the file every
-`flush_period_s` (0.5 s), so a SIGKILL loses at most what arrived since (about 0.5 s,
-plus the queue the writer thread had not reached). The file then lacks its summary;
-`rcm-console sessions recover FILE` (sessions/recover.py) rebuilds it.
+A session file (`SessionWriter`) holds a metadata record `rcm.session`, chunks of
+messages on the channels of sessions.schemas, then at close a metadata record
+`rcm.session.summary` and MCAP's summary section with the indexes. Each message's
+log_time is ns since the Unix epoch, later than the one before; session time is
+log_time minus the first message's. The live recorder flushes every `flush_period_s`
+(0.5 s); `rcm-console sessions recover` (sessions.recover) rebuilds a file that a crash
+left without its summary. Why and how: docs/modules.md.
 """
 
 from __future__ import annotations
@@ -41,9 +31,9 @@ from mcap.writer import CompressionType, Writer
 
 from controller.metrics import column_metrics, first_event_end_s
 from controller.params import ControllerParams
+from controller.sample_buffer import SampleBuffer
 from controller.scenario import Scenario, build_scenario
 from controller.simulation import Sample, Simulation
-from server.stream import SampleBuffer
 from sessions.schemas import (
     CHANNELS,
     EVENT_KINDS,
@@ -54,6 +44,7 @@ from sessions.schemas import (
     SUMMARY_METADATA_NAME,
     TF_TOPIC,
 )
+from sessions.snapshot import capture_state
 
 # Metadata every session carries (see session_metadata()).
 REQUIRED_METADATA = ("scenario", "scenario_raw", "seed", "strategy", "params", "step_s",
@@ -494,7 +485,6 @@ def start_recording(sim: Simulation, path: str | Path, *, label: str = "",
     do that directly). The console's loop, in its own thread or process, goes through
     `sessions.live.LiveRecording` instead, which uses the loop's `attach`.
     """
-    from sessions.snapshot import capture_state
 
     metadata = session_metadata(sim.scenario, sim.params, sim.seed, source="console",
                                 label=label, initial_state=capture_state(sim))

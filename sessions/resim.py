@@ -2,27 +2,11 @@
 with the recorded parameters (to check that the twin reproduces it) or with others
 ("what if beta had been lower?").
 
-The twin is rebuilt from the recording's metadata: the scenario from its raw TOML dict
-(`build_scenario`), the seed, the parameters in force at the first recorded step, and
-the twin state snapshot when the recording started mid-run. Then the records are
-replayed in order: an event with step k is applied when the twin is about to take
-step k (params -> `set_params`, eye-rotation -> `rotate_eye`, which starts at the
-twin's current time, reset, reset-learning, strategy), and each recorded sample's
-master command drives the step of the same number. A console session's steps run
-through the console's own control cycle (server/cycle.py `twin_cycle`), whose supervisor
-only clamps (the trips come from the recording) and holds the twin from an estop, or a
-safety trip, to the operator's reset, as the console's did (zero command, no learning):
-the supervisor's speed and joint-limit clamps and its held steps re-run exactly.
-Steps whose samples the recorder dropped are driven by the last master command known
-(from "master" events or the sample before).
-
-The operator's inputs are replayed as recorded (open loop): an operator who would have
-reacted to a different force is not re-simulated; nor is a scripted sweep's reversal.
-
-Overrides: `--strategy S` and controller keys in `--set` (beta_mN=50,
-controller.l_r=2) hold for the whole re-run: recorded changes of those keys are
-skipped, recorded changes of other keys still apply. Other `--set` keys change the
-scenario (eye.rotational_stiffness_mNmm_per_rad=...), as in `rcm-console run`.
+`prepare` checks a request and rebuilds the twin from the recording's metadata (a
+`ResimSetup`); `resimulate` replays the records through the console's control cycle (a
+`ResimResult`); `metrics` compares the two runs; `record_rerun` writes the re-run as a
+session. `--strategy S` and controller keys in `--set` hold for the whole re-run; other
+`--set` keys change the scenario. Errors: `ResimError`. Why and how: docs/modules.md.
 """
 
 from __future__ import annotations
@@ -33,8 +17,10 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from controller.metrics import first_event_end_s, run_metrics
+from controller.cycle import twin_cycle
+from controller.metrics import summary_metrics
 from controller.params import ControllerParams
+from controller.safety import SafetyLimits
 from controller.scenario import (
     Scenario,
     ScenarioError,
@@ -44,14 +30,13 @@ from controller.scenario import (
 )
 from controller.simulation import Sample, Simulation
 from controller.step import OperatorCommand
-from server.cycle import twin_cycle
-from server.safety import SafetyLimits
 from sessions.reader import (
     Session,
     SessionError,
     SessionReader,
     load_session,
     master_command,
+    sample_from_dict,
 )
 from sessions.recording import SessionWriter, session_metadata
 from sessions.snapshot import restore_state
@@ -359,26 +344,15 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
     return result
 
 
-def summary_metrics_of(scenario: Scenario, strategy: str, seed: int,
-                       samples: list[Sample]) -> dict[str, Any]:
-    """The metrics `rcm-console run` prints, for any list of samples."""
-    from server.cli_run import summary_metrics
-
-    return summary_metrics(scenario, strategy, seed,
-                           run_metrics(samples, first_event_end_s(scenario)))
-
-
 def metrics(result: ResimResult) -> dict[str, Any]:
     """{original, rerun} run metrics plus what changed and whether the re-run matches."""
-    from sessions.reader import sample_from_dict
-
     original_samples = [sample_from_dict(d) for d in result.original]
     rerun_samples = [result.rerun[i] for i in result.rerun_for_original]
     out: dict[str, Any] = {
-        "original": summary_metrics_of(result.scenario, result.original_params.strategy,
+        "original": summary_metrics(result.scenario, result.original_params.strategy,
                                        result.seed, original_samples) if original_samples
         else None,
-        "rerun": summary_metrics_of(result.scenario, result.params.strategy, result.seed,
+        "rerun": summary_metrics(result.scenario, result.params.strategy, result.seed,
                                     rerun_samples) if rerun_samples else None,
         "changes": result.changes,
         "identical": result.identical,

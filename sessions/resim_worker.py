@@ -16,20 +16,19 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
+from sessions.resim import metrics, resimulate
+
 
 def resim_summary(path: str, strategy: str | None, overrides: list[str]) -> dict[str, Any]:
     """Re-simulate the session at `path`: `sessions.resim.metrics` plus
     {"overlay": {time_s, original_force_mN, rerun_force_mN}}. Runs in the worker."""
-    from sessions.resim import metrics, resimulate
-
     result = resimulate(path, strategy, overrides)
     return {**metrics(result), "overlay": result.force_overlay()}
 
 
 def _ready() -> bool:
-    # Importing the twin takes the new process a second or two; do it before a request.
-    import sessions.resim  # noqa: F401
-
+    # The new process imports this module (and the twin) to run it: a second or two,
+    # spent before the first request.
     return True
 
 

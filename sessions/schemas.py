@@ -10,7 +10,7 @@ Every message is JSON (`message_encoding = "json"`) with a JSON schema
 - `/scene` (`foxglove.SceneUpdate`): eye, trocar, needle, RCM point, pivot, force
   arrow, in metres (Foxglove's 3D panel works in metres; the controller in mm).
 
-The two Foxglove schemas are the official text (sessions/foxglove_schemas.py).
+The two Foxglove schemas are the official text (sessions.foxglove_schemas).
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ SCENE_TOPIC = "/scene"
 
 # What an event's `data` holds, by kind (an event with step k took effect before the
 # sample of step k). These are the events of the console's control loop
-# (server/loop.py); any kind may also carry "source" (who asked) and other notes.
+# (server.runtime.loop); any kind may also carry "source" (who asked) and other notes.
 #   params        {"changes": {key: value, ...}, "params": {all after}}: a change passed
 #                 to Simulation.set_params (a bare {key: value, ...} is read the same)
 #   eye-rotation  {angle_rad, axis [3], duration_s}: Simulation.rotate_eye, starting at
@@ -42,13 +42,13 @@ SCENE_TOPIC = "/scene"
 #   master        {theta1_rad_s, theta2_rad_s, insertion_mm_s}: the operator's command
 #                 from step k on (every sample also carries the command it was given)
 #   estop         {}: emergency stop latched: from step k the twin is held (zero command,
-#                 no learning; server/cycle.py ControlCycle)
+#                 no learning; controller.cycle ControlCycle)
 #   estop-reset   {}: the stop is released
 #   reset         {}: Simulation.reset() (step numbers and twin time restart at 0)
 #   reset-learning {}: Simulation.reset_learning()
 #   strategy      {strategy}: a strategy switch (Simulation.set_params(strategy=...))
 #   pause         {paused}: the loop stopped or resumed stepping (no effect on the twin)
-# The console loop's safety supervisor (server/loop.py, server/safety.py) adds:
+# The console loop's safety supervisor (server.runtime.loop, controller.safety) adds:
 #   safety-trip   {reason, detail, what}: a latched trip; from step k the plant is held as
 #                 for an emergency stop, until the operator's reset ("estop-reset" clears
 #                 the trips too; "safety-reset" says which were cleared)
@@ -141,7 +141,7 @@ EVENT_SCHEMA: dict[str, Any] = {
                  "description": "the event took effect before the sample of this step"},
         "t_s": _number("twin time when the event took effect, s"),
         "data": {"type": "object", "description": "kind-specific values (see "
-                 "sessions/schemas.py EVENT_KINDS)"},
+                 "sessions.schemas EVENT_KINDS)"},
     }, "An operator action or scenario event during a session."),
 }
 

@@ -18,4 +18,6 @@ fi
 .venv/bin/pip install -q --disable-pip-version-check -e '.[test]'
 
 .venv/bin/ruff check .
+# The layers of docs/architecture.md ([tool.importlinter] in pyproject.toml).
+.venv/bin/lint-imports
 .venv/bin/pytest "$@"

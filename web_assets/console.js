@@ -385,7 +385,7 @@
   setInterval(showLink, 200);
 
   // ---- operator token --------------------------------------------------------------
-  // With a token set on the server, every change needs it (server/auth.py); viewing and
+  // With a token set on the server, every change needs it (server/web/auth.py); viewing and
   // the emergency stop do not. The page keeps the operator's token for this tab only
   // (sessionStorage) and sends it with each request. The 3D panel asks for it itself.
 

@@ -1,23 +1,12 @@
 """Quasi-static eye and trocar model (an assumption: docs/assumptions.md).
 
-The eye is a rigid sphere that rotates about its centre. The trocar is a short
-cannula on the sclera whose centre moves with the eye. The force on the tool is a
-spring on the part of the tool-axis-to-trocar-centre distance beyond the cannula's
-clearance (stiffness k_contact), in series with the eye's own rotational compliance
-(tangential stiffness k_eye = K_rot / r^2 at the trocar):
+The eye (`EyeParams`, `EyeState`) is a rigid sphere that rotates about its centre; the
+trocar, a short cannula on the sclera, moves with it. `solve_contact` gives the `Contact`:
+the force on the tool (base frame, mm, mN), from the axis toward the trocar centre,
 
     |F| = k_series * max(d - clearance, 0),   k_series = k_contact k_eye / (k_contact + k_eye)
 
-directed from the axis toward the trocar centre (the trocar pushes the tool back). The
-eye yields by |F| / k_eye at the trocar. Beyond a breakaway force the eye slips
-(perfectly plastic: its rest orientation moves so that |F| stays at the breakaway force;
-the phantom's servo holder, or the ex-vivo eye's tissue, gives way). An optional creep
-lets a soft eye drift slowly toward where it is pushed. Axial friction is ignored, as in
-the paper. Frames: base frame, mm, mN.
-
-Optional damping (Kelvin-Voigt on the eye's yield: the servo holding the phantom eye is
-PD-controlled, orbital and ex-vivo tissue is viscoelastic) makes the yield a state of its
-own; with damping 0 the model is the quasi-static series spring above.
+until the eye slips at a breakaway force (creep, damping optional). Why and how: docs/modules.md.
 """
 
 from __future__ import annotations

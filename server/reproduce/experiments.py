@@ -1,20 +1,11 @@
 """The paper's experiments as a grid of independent twin runs, run over the cores and
 aggregated into one JSON-ready results object.
 
-Experiments (scenario names are the built-ins in controller/scenarios/):
-- Fig. 4-5: `phantom-master-slave`, fixed vs adaptive, N repeats; traces kept.
-- Fig. 6: `phantom-sweep`, adaptive over l_r x beta, N repeats each, plus N fixed runs
-  as the reference; metrics only.
-- Fig. 7 and Table I: `porcine-sweep`, fixed, adaptive (l_r = 3, beta = 100 mN), AIRS
-  (C = 100 %, the "stall" reading of Eq. 27) and AIRS read literally, N repeats; traces
-  kept.
-
-Seeds: repeat r of every configuration uses noise seed r, so the same command gives the
-same numbers, and relative metrics compare a strategy's run with the fixed run of the
-same scenario and seed. Repeats differ only in the sensor noise (the twin has no other
-randomness).
-
-Units: forces in mN, joints in mm, angles in rad, steps numbered from 1 as in the paper.
+`build_grid` lists the runs (`RunSpec`s for Fig. 4-5, Fig. 6, Fig. 7 and Table I, N
+repeats each, repeat r with noise seed r), `run_all` runs them on `jobs` processes
+(`execute`, a `RunOutcome` each), `aggregate` builds the results object and `reproduce`
+does it all, claims included. Units: forces in mN, joints in mm, angles in rad, steps
+numbered from 1 as in the paper. Why and how: docs/modules.md.
 """
 
 from __future__ import annotations

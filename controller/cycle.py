@@ -1,0 +1,101 @@
+"""One control cycle: read the plant, run the controller, let the supervisor decide,
+command the plant, and describe the step as a `Sample`.
+
+`ControlCycle` is plant + controller runtime + supervisor, stepped one cycle at a time
+(`step`, a `CycleResult`); `twin_cycle` is the console's cycle on a twin. A held step
+(emergency stop or a trip) runs no controller: it commands zero and learns nothing.
+The console's loop (server.runtime.loop) and the re-simulation (sessions.resim) both
+run it. Why and how: docs/modules.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.plant import Plant, TwinPlant
+from controller.runtime import ControllerRuntime, SimulationRuntime, held_output
+from controller.safety import Limited, SafetyLimits, Supervisor, Trip
+from controller.simulation import Sample, Simulation, assemble_sample
+from controller.step import OperatorCommand
+
+
+@dataclass(frozen=True)
+class CycleResult:
+    """One cycle's outcome. sample: None when the plant has never given a reading.
+    trips: latched this cycle. clamps_started: clamp reasons that acted this cycle and
+    not the one before, with the supervisor's detail line."""
+
+    sample: Sample | None
+    trips: tuple[Trip, ...] = ()
+    clamps_started: tuple[str, ...] = ()
+    clamp_detail: str = ""
+
+
+class ControlCycle:
+    """plant + controller runtime + supervisor, stepped one cycle at a time."""
+
+    def __init__(self, plant: Plant, runtime: ControllerRuntime,
+                 supervisor: Supervisor) -> None:
+        self.plant = plant
+        self.runtime = runtime
+        self.supervisor = supervisor
+
+    def step(self, command: OperatorCommand) -> CycleResult:
+        plant, supervisor = self.plant, self.supervisor
+        step, t_s = plant.step_index, plant.t_s
+        reading = plant.read()
+        trips = supervisor.check(reading, plant.health(), step, t_s)
+        plant.set_stop(supervisor.estop)
+        if reading is None:  # nothing to control from: hold, and say so
+            supervisor.no_clamp()
+            plant.set_enabled(False)
+            plant.command(np.zeros(5))
+            return CycleResult(None, tuple(trips))
+
+        previous_clamps = supervisor.clamping
+        limited: Limited | None = None
+        pose = self.runtime.robot.pose(reading.q_mm)  # once, for the controller and sample
+        if supervisor.motion_allowed and not supervisor.stale_hold(reading):
+            output = self.runtime.step(reading.q_mm, reading.tau_abc_mN, command,
+                                       plant.period_s, pose=pose)
+            verdict = supervisor.limit(output.qdot_mm_s, reading.q_mm, plant.period_s,
+                                       step, t_s)
+            if isinstance(verdict, Trip):
+                trips.append(verdict)
+            else:
+                limited = verdict
+                self.runtime.commit(output)
+        if limited is None:
+            if "stale-hold" not in supervisor.clamping:
+                supervisor.no_clamp()
+            output = held_output(self.runtime, reading.q_mm, reading.tau_abc_mN)
+            qdot, stopped, given = np.zeros(5), np.zeros(5, dtype=bool), \
+                OperatorCommand.zero()
+        else:
+            qdot, stopped, given = limited.qdot_mm_s, limited.at_limit, command
+
+        plant.set_enabled(limited is not None)
+        plant_at_limit = plant.command(qdot)
+        runtime = self.runtime
+        sample = assemble_sample(step, t_s, reading.q_mm, reading.tau_abc_mN, output, qdot,
+                                 runtime.robot, runtime.rcm_point_mm, runtime.params.strategy,
+                                 given, np.asarray(plant_at_limit, dtype=bool) | stopped,
+                                 reading.truth, pose=pose)
+        started = tuple(c for c in supervisor.clamping if c not in previous_clamps)
+        return CycleResult(sample, tuple(trips), started,
+                           limited.detail if limited is not None and started else "")
+
+
+def twin_cycle(sim: Simulation, limits: SafetyLimits | None = None, *,
+               trips: bool = True) -> ControlCycle:
+    """The console's cycle on the twin `sim` (its state stays in `sim`), with the
+    supervisor's limits (default: the scenario's [safety] table). trips=False: a
+    supervisor that only clamps, for a re-simulation that takes trips from a recording.
+    """
+    if limits is None:
+        limits = SafetyLimits.from_scenario_raw(sim.scenario.raw)
+    supervisor = Supervisor(limits, sim.robot.joint_lower_mm, sim.robot.joint_upper_mm,
+                            trips=trips)
+    return ControlCycle(TwinPlant(sim), SimulationRuntime(sim), supervisor)

@@ -1,0 +1,321 @@
+"""The panel's Sessions and Re-simulate folders: record the live loop, choose a
+session, replay it in place of the live twin (play, speed, seek, leave) and re-run it
+with other values, both runs' metrics side by side."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import viser
+
+from controller.params import STRATEGIES
+from server.runtime.loop import command_dict
+from server.runtime.loop_process import LoopProcess
+from server.web.viser_loop import ViserLoop
+from sessions.live import LiveRecording
+from sessions.player import ConsolePlayer
+from sessions.replay import SPEEDS
+
+# A control the operator touched this recently is left alone by the re-synchronisation,
+# so that it cannot overwrite a change whose request is still on its way.
+OPERATOR_HOLD_S = 0.3
+NO_SESSIONS = "(no sessions yet)"
+AS_RECORDED = "as recorded"
+# How often the panel re-reads the sessions directory for its list (s).
+SESSION_LIST_PERIOD_S = 5.0
+
+
+def speed_label(speed: float) -> str:
+    return f"{speed:g}x"
+
+
+def hold_still_for_replay(loop: LoopProcess) -> None:
+    """Stop the virtual master (and any preset) when a replay takes over the view: the
+    operator no longer sees the live twin, so it must not keep moving."""
+    status = loop.status
+    if status.preset is not None or any(command_dict(status.master).values()):
+        loop.set_master(0.0, 0.0, 0.0, source="replay")
+
+
+def resim_text(resim: dict[str, Any]) -> str:
+    """The panel's account of the latest re-simulation: both runs' metrics side by side."""
+    status = resim.get("status")
+    if status == "running":
+        return "re-simulating…"
+    if status == "error":
+        return f"**Re-simulation failed:** {resim.get('error')}"
+    if status != "done" or not resim.get("original") or not resim.get("rerun"):
+        return ""
+    original, rerun = resim["original"], resim["rerun"]
+    # The changes hold the strategy too, when one was asked for.
+    what = ", ".join(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}"
+                     for k, v in (resim.get("changes") or {}).items())
+    # A bare | ends a table cell (GitHub-flavoured markdown, as viser renders): \| is one.
+    rows = [("strategy", "strategy", "{}"),
+            ("mean \\|tau\\| (mN)", "mean_force_mN", "{:.0f}"),
+            ("peak \\|tau\\| (mN)", "peak_force_mN", "{:.0f}"),
+            ("theta1 range (rad)", "theta1_range_rad", "{:.3f}"),
+            ("theta2 range (rad)", "theta2_range_rad", "{:.3f}"),
+            ("mean RCM error (mm)", "mean_rcm_error_mm", "{:.3f}"),
+            ("learning steps", "learning_steps", "{}")]
+    lines = [f"**Re-run of {resim.get('session')}** ({what or 'nothing changed'})", "",
+             "| | recorded | re-run |", "|---|---|---|"]
+    for label, key, form in rows:
+        def cell(metrics: dict[str, Any], key: str = key, form: str = form) -> str:
+            value = metrics.get(key)
+            return "–" if value is None else form.format(value)
+        lines.append(f"| {label} | {cell(original)} | {cell(rerun)} |")
+    if resim.get("identical"):
+        lines.append("\nThe re-run reproduces every recorded sample exactly.")
+    return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class SessionsView:
+    """The sessions panel's inputs, read off viser's loop."""
+
+    recording: dict[str, Any]  # LiveRecording.state()
+    player: dict[str, Any]  # ConsolePlayer.state()
+    labels: dict[str, str] | None  # the dropdown (label -> id), when re-listed
+
+
+class SessionsPanel:
+    """The sessions folders of the panel, built in `gui`'s current place.
+
+    motion_controls, motion_groups: the panel's inputs that move the live twin, disabled
+    (or hidden, for button groups, which viser cannot disable) during a replay.
+    show_notice: shows a refusal in the panel (on viser's loop).
+    Callbacks run on viser's threads and may block briefly; `show` runs on viser's loop.
+    """
+
+    def __init__(self, gui: Any, viser_loop: ViserLoop, loop: LoopProcess,
+                 recording: LiveRecording, player: ConsolePlayer,
+                 motion_controls: list[Any], motion_groups: list[Any],
+                 show_notice: Callable[[str], None]) -> None:
+        self.viser = viser_loop
+        self.loop = loop
+        self.recording = recording
+        self.player = player
+        self.motion_controls = motion_controls
+        self.motion_groups = motion_groups
+        self.show_notice = show_notice
+        self._session_labels: dict[str, str] = {}  # dropdown label -> session id
+        self._sessions_listed_at = -math.inf
+        self._timeline_touched_at = -math.inf
+        self._speed_touched_at = -math.inf
+        self._resim_filled_for: str | None = None
+        self._resim_busy = False
+        self._build(gui)
+
+    def _build(self, gui: Any) -> None:
+        with gui.add_folder("Sessions"):
+            self.record_label = gui.add_text("recording label", "",
+                                             hint="added to the file name (optional)")
+            self.record_button = gui.add_button("Start recording", color="red",
+                                                hint="record the live loop to MCAP")
+            self.record_button.on_click(lambda event: self._session_action(
+                self._toggle_recording))
+            self.record_md = gui.add_markdown("not recording")
+            self.session_dropdown = gui.add_dropdown("session", (NO_SESSIONS,),
+                                                     initial_value=NO_SESSIONS)
+            self.replay_button = gui.add_button("Replay session", hint="show the chosen "
+                                                "session instead of the live twin")
+            self.replay_button.on_click(lambda event: self._session_action(
+                self._start_replay))
+            gui.add_button("Refresh list").on_click(
+                lambda event: self._session_action(self._refresh_sessions))
+            self.replay_md = gui.add_markdown("", visible=False)
+            self.replay_play = gui.add_button("Play replay", visible=False)
+            self.replay_play.on_click(lambda event: self._session_action(
+                self._toggle_play))
+            self.replay_speed = gui.add_dropdown(
+                "speed", tuple(speed_label(v) for v in SPEEDS),
+                initial_value=speed_label(1.0), visible=False)
+            self.replay_speed.on_update(self._speed_changed)
+            self.replay_time = gui.add_slider("time (s)", 0.0, 1.0, 0.01, 0.0, visible=False)
+            self.replay_time.on_update(self._timeline_changed)
+            self.replay_leave = gui.add_button("Leave replay (back to live)", visible=False)
+            self.replay_leave.on_click(lambda event: self._session_action(self.player.stop))
+
+        with gui.add_folder("Re-simulate", expand_by_default=False):
+            gui.add_markdown("Re-run the replayed (or chosen) session's operator inputs "
+                             "with other values; the page overlays the re-run's |tau|.")
+            self.resim_strategy = gui.add_dropdown("strategy (re-run)",
+                                                   (AS_RECORDED, *STRATEGIES),
+                                                   initial_value=AS_RECORDED)
+            # Not "beta (mN)" again: labels name the panel's inputs (and tests find them).
+            labels = {"beta_mN": "beta (re-run, mN)", "c_mN": "c (re-run, mN)",
+                      "l_r": "l_r (re-run)"}
+            self.resim_inputs = {key: gui.add_number(label, 0.0, min=0.0,
+                                                     step=0.1 if key == "l_r" else 5.0)
+                                 for key, label in labels.items()}
+            self.resim_button = gui.add_button("Re-simulate")
+            self.resim_button.on_click(lambda event: self._session_action(self._resimulate))
+            self.resim_md = gui.add_markdown("")
+        self._refresh_sessions()
+
+    def _session_action(self, action: Callable[[], Any]) -> None:
+        """Run a sessions request; show a refusal in the panel as the loop's are shown."""
+        try:
+            action()
+        except Exception as exc:  # every refusal is shown; none may kill the callback
+            self.viser.run(self.show_notice, f"**Rejected:** {exc}")
+        self.viser.run(self.show, self.read())
+
+    def _toggle_recording(self) -> None:
+        if self.recording.recording:
+            self.recording.stop()
+            self._refresh_sessions()
+        else:
+            self.recording.start(str(self.record_label.value))
+
+    def _chosen_session(self) -> str:
+        chosen = self._session_labels.get(str(self.session_dropdown.value))
+        if chosen is None:
+            raise ValueError("choose a session first (record one, or Refresh list)")
+        return chosen
+
+    def _start_replay(self) -> None:
+        self.player.start(self._chosen_session())
+        hold_still_for_replay(self.loop)
+
+    def _refresh_sessions(self) -> None:
+        self.viser.run(self._show_session_list, self._list_sessions())
+
+    def _list_sessions(self) -> dict[str, str]:
+        """The dropdown's sessions: the readable ones, newest first, as "id · duration ·
+        strategy" -> id (reads the sessions directory)."""
+        self._sessions_listed_at = time.monotonic()
+        recording = self.recording.active_paths() if self.recording else set()
+        labels: dict[str, str] = {}
+        for entry in self.player.catalogue.list():
+            if entry["status"] != "ok" or \
+                    any(p.name == entry["file"] for p in recording):
+                continue
+            duration = entry["duration_s"] or 0.0
+            labels[f"{entry['id']} · {duration:.1f} s · {entry['strategy']}"] = entry["id"]
+        return labels
+
+    def _show_session_list(self, labels: dict[str, str]) -> None:
+        """On viser's loop: the dropdown lists `labels`, keeping the chosen session."""
+        if labels == self._session_labels:
+            return
+        current = self._session_labels.get(str(self.session_dropdown.value))
+        self._session_labels = labels
+        self.session_dropdown.options = tuple(labels) or (NO_SESSIONS,)
+        keep = next((label for label, sid in labels.items() if sid == current), None)
+        if keep is not None:
+            self.session_dropdown.value = keep
+
+    def _toggle_play(self) -> None:
+        if self.player.state()["playing"]:
+            self.player.pause()
+        else:
+            self.player.play()
+
+    def _speed_changed(self, event: viser.GuiEvent) -> None:
+        if event.client is None or not self.player.active:
+            return
+        self._speed_touched_at = time.monotonic()
+        speed = float(str(self.replay_speed.value).rstrip("x"))
+        self._session_action(lambda: self.player.set_speed(speed))
+
+    def _timeline_changed(self, event: viser.GuiEvent) -> None:
+        if event.client is None or not self.player.active:
+            return
+        self._timeline_touched_at = time.monotonic()
+        position = float(self.replay_time.value)
+        self._session_action(lambda: self.player.seek(position))
+
+    def _resimulate(self) -> None:
+        """Re-run with the panel's inputs; only values changed from the recorded ones
+        are held (a recorded change of an untouched value still applies)."""
+        if not self.player.active:
+            self._start_replay()
+        recorded = (self.player.state()["recorded"] or {}).get("params") or {}
+        changes = {key: float(handle.value) for key, handle in self.resim_inputs.items()
+                   if not math.isclose(float(handle.value), float(recorded.get(key, math.nan)),
+                                       rel_tol=0.0, abs_tol=1e-9)}
+        strategy = str(self.resim_strategy.value)
+        self._resim_busy = True
+        self.viser.run(self._show_resim_busy, True)
+        try:
+            self.player.resimulate(None if strategy == AS_RECORDED else strategy,
+                                   [f"{key}={value!r}" for key, value in changes.items()])
+        finally:
+            self._resim_busy = False
+            self.viser.run(self._show_resim_busy, False)
+
+    def _show_resim_busy(self, busy: bool) -> None:
+        self.resim_button.disabled = busy
+        if busy:
+            self.resim_md.content = "re-simulating…"
+
+    def read(self) -> SessionsView:
+        """The recording's and the player's state, and the session list when it is due
+        (may wait on the player's lock and read the sessions directory)."""
+        recording = self.recording.state()
+        due = time.monotonic() - self._sessions_listed_at > SESSION_LIST_PERIOD_S
+        labels = self._list_sessions() if due else None
+        return SessionsView(recording, self.player.state(), labels)
+
+    def show(self, view: SessionsView) -> None:
+        """On viser's loop: recording and replay controls from `view`."""
+        rec = view.recording
+        if rec["recording"]:
+            self.record_button.label = "Stop recording"
+            self.record_md.content = (
+                f"● Recording **{rec['file']}** · {rec['elapsed_s']:.1f} s · "
+                f"{rec['samples']} samples" + (f" · {rec['dropped']} dropped"
+                                               if rec["dropped"] else "")
+                + (f"  \n**Error:** {rec['error']}" if rec["error"] else ""))
+        else:
+            self.record_button.label = "Start recording"
+            last = rec["last"]
+            self.record_md.content = "not recording" if last is None else (
+                f"last: **{last['file']}** · {last['duration_s']:.1f} s · "
+                f"{last['samples']} samples"
+                + (f"  \n**Error:** {last['error']}" if last["error"] else ""))
+        if view.labels is not None:
+            self._show_session_list(view.labels)
+
+        state = view.player
+        active = state["active"]
+        for handle in (self.replay_play, self.replay_speed, self.replay_time,
+                       self.replay_leave):
+            handle.visible = active
+        # A replay whose file went bad ended by itself: the panel says why.
+        self.replay_md.visible = active or state["error"] is not None
+        if not active and state["error"] is not None:
+            self.replay_md.content = f"**Replay stopped:** {state['error']}"
+        for handle in self.motion_controls:
+            handle.disabled = active
+        for handle in self.motion_groups:
+            handle.visible = not active
+        if active:
+            self.replay_play.label = "Pause replay" if state["playing"] else "Play replay"
+            position, duration = state["position_s"], state["duration_s"]
+            self.replay_md.content = (
+                f"**REPLAY** of **{state['session']}**  \n{position:.2f} / {duration:.2f} s"
+                f" · {speed_label(state['speed'])} · "
+                f"{'playing' if state['playing'] else 'paused'}")
+            slider_max = max(math.ceil(duration * 100.0) / 100.0, 0.01)  # its label: 2 digits
+            if self.replay_time.max != slider_max:
+                self.replay_time.max = slider_max
+            if time.monotonic() - self._timeline_touched_at > OPERATOR_HOLD_S:
+                self.replay_time.value = round(min(position, slider_max), 2)
+            if time.monotonic() - self._speed_touched_at > OPERATOR_HOLD_S:
+                self.replay_speed.value = speed_label(state["speed"])
+            if self._resim_filled_for != state["session"]:
+                self._resim_filled_for = state["session"]
+                recorded = (state["recorded"] or {}).get("params") or {}
+                for key, handle in self.resim_inputs.items():
+                    if isinstance(recorded.get(key), int | float):
+                        handle.value = float(recorded[key])
+        self.resim_button.disabled = self._resim_busy
+        if not self._resim_busy:
+            self.resim_md.content = resim_text(state["resim"])

@@ -1,0 +1,30 @@
+"""Fixtures the test folders share: a console with the operator token served in this
+process, and one headless Chromium per module. A module that needs another console
+defines its own `served`."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from support.browser import CHROMIUM, CHROMIUM_ARGS, playwright_sync
+from support.console import Served, served_console
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Served]:
+    """The console (phantom-master-slave, 10 ms) with `support.console.TOKEN`."""
+    with served_console(tmp_path_factory.mktemp("sessions")) as served:
+        yield served
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    """Debian's Chromium, headless, for the module's pages."""
+    with playwright_sync.sync_playwright() as playwright:
+        chromium = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            yield chromium
+        finally:
+            chromium.close()

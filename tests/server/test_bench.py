@@ -1,0 +1,63 @@
+"""`rcm-console bench`: the reference step equals the optimised one, and the command
+prints every promised key."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from controller.forces import base_to_sensor
+from controller.step import LearningState, OperatorCommand, controller_step
+from server.bench import StepBench, reference_adaptive_step
+
+KEYS = ("controller_step_us_median", "controller_step_us_p99", "reference_step_us_median",
+        "twin_step_us_median", "loop_period_error_us_p50", "loop_period_error_us_p99",
+        "loop_overrun_fraction", "mcap_us_per_sample", "headless_realtime_factor")
+
+
+@pytest.mark.parametrize("rotating", [True, False])
+def test_reference_and_optimised_steps_agree(rotating: bool) -> None:
+    bench = StepBench.create()
+    rng = np.random.default_rng(7)
+    centres = bench.rbf.centres()
+    state_a = state_b = LearningState(rng.normal(size=(5, 2, bench.rbf.n_centres)) * 1e-3,
+                                      rng.normal(size=(5, 2)) * 1e-3)
+    params = bench.params.updated(beta_mN=50.0, c_mN=50.0)
+    command = OperatorCommand(np.array([0.05, -0.03]) if rotating else np.zeros(2), 0.2)
+    for _ in range(5):
+        q = rng.uniform(-8, 8, 5)
+        tau_abc = base_to_sensor(rng.normal(size=3) * 300.0, bench.robot.angles(q))
+        out = controller_step(params, bench.robot, bench.rbf, state_a, q, tau_abc, command,
+                              0.001, bench.rcm_point_mm)
+        qdot, state_b = reference_adaptive_step(params, bench.robot, centres,
+                                                bench.rbf.sigma_mm, state_b, q, tau_abc,
+                                                command, 0.001, bench.rcm_point_mm)
+        assert out.learning
+        assert out.module == ("robot-caused" if rotating else "human-caused")
+        assert np.allclose(out.qdot_mm_s, qdot, rtol=1e-10, atol=1e-12)
+        assert np.allclose(out.state.weights, state_b.weights, rtol=1e-10, atol=1e-15)
+        assert np.allclose(out.state.bias, state_b.bias, rtol=1e-10, atol=1e-15)
+        state_a = out.state
+
+
+@pytest.mark.slow
+def test_bench_json_prints_every_key() -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "server.cli", "bench", "--seconds", "2", "--steps", "200",
+         "--viewers", "1", "--json"], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout)
+    for key in KEYS:
+        assert isinstance(report[key], float) and report[key] >= 0, key
+    assert report["loop_ticks"] > 1000
+    assert report["loop_viewer_messages"][0] > 0  # the viewer read the stream
+    assert report["loop_viewer_scene_frames"][0] > 0  # and the 3D scene
+    assert report["reference_step_us_median"] > 0
+
+
+def test_bench_refuses_bad_arguments() -> None:
+    result = subprocess.run([sys.executable, "-m", "server.cli", "bench", "--seconds", "0"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "--seconds" in result.stderr

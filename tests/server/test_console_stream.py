@@ -1,0 +1,80 @@
+"""The stream hub: one encoder, newest-only delivery per client, a blocked client
+holds up nobody."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+
+import pytest
+
+from controller.sample_buffer import SampleBuffer
+from server.web.stream import StreamHub, cancel_task
+
+
+def test_hub_sends_each_client_the_newest_state_and_survives_a_blocked_one() -> None:
+    async def scenario() -> tuple[list[str], int, int, int]:
+        buffer: SampleBuffer[int] = SampleBuffer("stream", maxlen=8)
+        encoded: list[int] = []
+
+        def encode(item: int) -> str:
+            encoded.append(item)
+            return f"state {item}"
+
+        hub = StreamHub(buffer, encode, rate_hz=200.0)
+        hub_task = asyncio.create_task(hub.run())
+        received: list[str] = []
+        never = asyncio.Event()
+
+        async def reader_send(text: str) -> None:
+            received.append(text)
+
+        async def blocked_send(text: str) -> None:
+            await never.wait()  # a socket that is never drained
+
+        reader = asyncio.create_task(hub.serve(reader_send))
+        blocked = asyncio.create_task(hub.serve(blocked_send))
+        await asyncio.sleep(0.02)
+        for item in range(30):
+            for _ in range(3):  # several samples per hub tick: only the newest is sent
+                buffer.sample(item * 3)
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.05)
+        clients = hub.clients
+        dropped = hub.client_dropped
+        for task in (reader, blocked, hub_task):
+            await cancel_task(task)
+        return received, len(encoded), clients, dropped
+
+    received, encodes, clients, dropped = asyncio.run(scenario())
+    assert clients == 2
+    numbers = [int(text.split()[1]) for text in received]
+    assert numbers == sorted(numbers) and len(set(numbers)) == len(numbers)
+    assert numbers[-1] == 87  # the last sample pushed reached the reading client
+    assert len(received) == encodes  # one encoding per tick, shared by all clients
+    assert dropped > 0  # the blocked client's slot was superseded, not queued
+
+
+def test_hub_and_serve_clean_up_a_client_whose_send_fails() -> None:
+    async def scenario() -> int:
+        buffer: SampleBuffer[int] = SampleBuffer("stream")
+        hub = StreamHub(buffer, str, rate_hz=100.0)
+        hub_task = asyncio.create_task(hub.run())
+
+        async def failing_send(text: str) -> None:
+            raise ConnectionError("gone")
+
+        client = asyncio.create_task(hub.serve(failing_send))
+        await asyncio.sleep(0.02)
+        buffer.sample(1)
+        with contextlib.suppress(ConnectionError):
+            await asyncio.wait_for(client, 1.0)
+        await cancel_task(hub_task)
+        return hub.clients
+
+    assert asyncio.run(scenario()) == 0
+
+
+def test_hub_rejects_a_useless_rate() -> None:
+    with pytest.raises(ValueError):
+        StreamHub(SampleBuffer("s"), str, rate_hz=0.0)
