@@ -1,6 +1,6 @@
-"""Fixtures the test folders share: a console with the operator token served in this
-process, and one headless Chromium per module. A module that needs another console
-defines its own `served`."""
+"""Fixtures the test folders share: `rcm-console serve` as a user starts it, a console
+with the operator token served in this process, and one headless Chromium per module.
+A module that needs another console defines its own `console` or `served`."""
 
 from __future__ import annotations
 
@@ -9,7 +9,20 @@ from typing import Any
 
 import pytest
 from support.browser import CHROMIUM, CHROMIUM_ARGS, playwright_sync
+from support.cli import RunningConsole
 from support.console import Served, served_console
+
+
+@pytest.fixture(scope="module")
+def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningConsole]:
+    """`rcm-console serve` on a free port, its sessions in a folder of the test's."""
+    folder = tmp_path_factory.mktemp("console")
+    running = RunningConsole(folder, "serve", "--port", "0",
+                             "--sessions-dir", str(folder / "sessions"))
+    try:
+        yield running
+    finally:
+        running.stop()
 
 
 @pytest.fixture(scope="module")

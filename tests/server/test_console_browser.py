@@ -26,15 +26,6 @@ pytestmark = BROWSER_TESTS
 
 
 @pytest.fixture(scope="module")
-def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningConsole]:
-    running = RunningConsole(tmp_path_factory.mktemp("console"), "serve", "--port", "0")
-    try:
-        yield running
-    finally:
-        running.stop()
-
-
-@pytest.fixture(scope="module")
 def page(console: RunningConsole) -> Iterator[Any]:
     with console_page(console.url, lambda panel: panel.get_by_text("beta (mN)")) as page:
         yield page

@@ -12,7 +12,6 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-import pytest
 from support import polling
 from support.browser import (
     BROWSER_TESTS,
@@ -43,15 +42,6 @@ WATCH_MAIN_THREAD = """() => {
   };
 }"""
 wait_for = polling.waiter(20.0, poll_s=0.05)
-
-
-@pytest.fixture(scope="module")
-def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningConsole]:
-    running = RunningConsole(tmp_path_factory.mktemp("console"), "serve", "--port", "0")
-    try:
-        yield running
-    finally:
-        running.stop()
 
 
 @contextlib.contextmanager

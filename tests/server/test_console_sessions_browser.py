@@ -20,17 +20,6 @@ pytestmark = BROWSER_TESTS
 
 
 @pytest.fixture(scope="module")
-def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningConsole]:
-    folder = tmp_path_factory.mktemp("console-sessions")
-    running = RunningConsole(folder, "serve", "--port", "0",
-                             "--sessions-dir", str(folder / "sessions"))
-    try:
-        yield running
-    finally:
-        running.stop()
-
-
-@pytest.fixture(scope="module")
 def page(console: RunningConsole) -> Iterator[Any]:
     def sessions_panel(panel: Any) -> Any:
         return panel.get_by_role("button", name="Start recording")
