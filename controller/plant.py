@@ -3,7 +3,7 @@
 A *plant* (`Plant`) is what the loop drives: the twin in this process (`TwinPlant`, the
 default) or a robot over the network (`server.robot.network_plant.NetworkPlant`). Once
 per period the loop calls, in this order: `read()` (the newest `PlantReading`, None:
-none yet), then, after the controller and the safety supervisor, `set_stop(estop)`,
+none yet), after the supervisor's check `set_stop(estop)`, then after the controller
 `set_enabled(motion_allowed)` and `command(qdot_mm_s)`; `health()` (a `PlantHealth`)
 whenever it likes. A plant never blocks. Units: mm, mm/s, mN, s; joints q1..q5 as in
 controller.kinematics; the force in the sensor frame (abc). Why and how: docs/modules.md.

@@ -70,7 +70,7 @@ BACKLOG_BYTES = 1 << 20
 _HEADER = struct.Struct("<IBQ")
 _SAMPLE, _EVENT, _STATE = 1, 2, 3
 _PIPE_SIZE_BYTES = 1 << 20
-_F_SETPIPE_SZ = 1031  # fcntl's F_SETPIPE_SZ (Linux): a 1 MB pipe, about 1 s of samples
+_F_SETPIPE_SZ = 1031  # fcntl's F_SETPIPE_SZ (Linux): a 1 MiB pipe, about 1.9 s at 1 kHz
 _HISTORY_FRAMES = 4096
 _EXITED = "the control loop process has exited"
 

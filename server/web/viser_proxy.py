@@ -1,6 +1,6 @@
 """viser through the console's origin: its page and assets from its internal port
 (cached), and its websocket relayed both ways with each browser message checked
-first (`server.web.auth.viser_message_refusal`)."""
+first (`server.web.browser_messages.viser_message_refusal`)."""
 
 from __future__ import annotations
 
@@ -88,7 +88,7 @@ async def proxy_viser_socket(websocket: WebSocket, port: int, secret: str) -> No
     budget = ByteBudget(VISER_CLIENT_BYTES_PER_S)
 
     async def upstream_pump() -> None:
-        # Each browser message is checked before viser sees it (server.web.auth): a
+        # Each browser message is checked before viser sees it (viser_message_refusal): a
         # malformed or oversized one ends this browser's connection only.
         while True:
             message = await websocket.receive()
