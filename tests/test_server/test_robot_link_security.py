@@ -3,7 +3,7 @@ happy path with a shared key: motion, the e-stop acknowledged by the driver's ow
 the driver's watchdog on link loss.
 
 Console and fake robot run tick by tick on the test's clock over real loopback sockets
-(`Rig` of tests/server/test_robot_faults.py); an attacker is a process of its own sending real
+(`Rig` of tests/test_server/test_robot_faults.py); an attacker is a process of its own sending real
 datagrams, or, for a forged source address (which a test cannot send), bytes handed to
 the console's packet intake as if they had come from the robot's address.
 """

@@ -2,7 +2,7 @@
 `rcm-console fake-robot`. Killing the robot mid-motion stops commanded motion and shows
 the trip in /api/state while the server keeps serving; restarting it and resetting
 resumes; a force above the hard limit stops motion. (The bounds in periods are counted
-exactly in tests/server/test_robot_faults.py; here the clocks are real.)"""
+exactly in tests/test_server/test_robot_faults.py; here the clocks are real.)"""
 
 from __future__ import annotations
 

@@ -7,7 +7,7 @@ p99 and the overruns with no clients and with all of them, and their ratio, prin
 What is asserted is behaviour, not timings (the test machine is small and shared): the
 loop keeps stepping at its rate under load (a blocked loop fails this), the readers
 keep getting fresh states whatever the stalled consumers do, and the server's memory
-stays bounded (tests/server/test_load_slow_consumer.py looks at the stalled consumers closely:
+stays bounded (tests/test_server/test_load_slow_consumer.py looks at the stalled consumers closely:
 drop-oldest, counted). With two or more CPUs the server runs on CPU 0 and every client
 (this process, the browsers) on the others, as if the browsers were on other machines,
 and the server runs ahead of unrelated processes where allowed; with one CPU they share
