@@ -1,0 +1,26 @@
+"""The repository's layout as the tests depend on it: no folder of tests/ is named like
+a package of the project (pytest puts tests/ first on sys.path, so such a folder would
+stand in for the package, and its data files would be looked for there)."""
+
+from __future__ import annotations
+
+import importlib
+from importlib import resources
+from pathlib import Path
+
+import pytest
+
+PACKAGES = ("controller", "sessions", "server", "web_assets")
+TESTS = Path(__file__).resolve().parent
+
+
+def test_no_test_folder_is_named_like_a_package() -> None:
+    folders = {path.name for path in TESTS.iterdir() if path.is_dir()}
+    assert not folders & set(PACKAGES), folders & set(PACKAGES)
+
+
+@pytest.mark.parametrize("name", PACKAGES)
+def test_each_package_finds_its_data_in_its_own_folder(name: str) -> None:
+    package = importlib.import_module(name)
+    assert package.__file__ is not None, f"{name} is a namespace package here"
+    assert Path(str(resources.files(name))).resolve() == Path(package.__file__).resolve().parent
