@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
+
+from controller.bounds import Bounds
 
 STRATEGIES = ("fixed", "adaptive", "airs")
 AIRS_VARIANTS = ("stall", "literal")
@@ -69,25 +70,41 @@ class ControllerParams:
         return replace(self, **changes)
 
 
-_NON_NEGATIVE = ("beta_mN", "c_mN", "l_r", "lr_unit_mm_per_mN_rad2", "thetadot_max_rad_s",
-                 "airs_C", "rotation_deadband_rad_s", "max_kappa_step_mm_per_rad")
+# Every parameter's unit, range and meaning, declared once: ControllerParams checks
+# against it, and the API's body, the panel's sliders and the README's table are made
+# from it. The ranges are wide bounds of sense (the scenario files and the paper's
+# experiments sit well inside them).
+PARAMS: dict[str, Bounds] = {
+    "strategy": Bounds("fixed (software RCM, kappa = 0), adaptive (the paper's method), airs "
+                       "(the velocity-scaling baseline, Eq. 26-27)",
+                       choices=STRATEGIES),
+    "rcm_depth_mm": Bounds("RCM in use, this far below gimbal A on the tool axis", "mm",
+                           0.0, 100.0, open_low=True, open_high=True),
+    "beta_mN": Bounds("force threshold: the robot-caused module learns above it", "mN",
+                      0.0, 10_000.0, symbol="beta", slider=(0.0, 500.0), step=5.0),
+    "c_mN": Bounds("margin: the human-caused module acts above beta + c when no "
+                   "rotation is commanded", "mN", 0.0, 10_000.0,
+                   symbol="c", slider=(0.0, 500.0), step=5.0),
+    "l_r": Bounds("learning rate in the paper's units (stiffness merged in, Eq. 23); "
+                  "one unit is lr_unit_mm_per_mN_rad2", "", 0.0, 100.0,
+                  symbol="l_r", slider=(0.0, 5.0), step=0.1),
+    "lr_unit_mm_per_mN_rad2": Bounds("the twin's value of one unit of l_r, set per "
+                                     "tissue in the scenario", "mm / (mN rad^2)", 0.0, 1.0),
+    "thetadot_max_rad_s": Bounds("the human-caused module's turning rate per axis (Eq. 3)",
+                                 "rad/s", 0.0, 1.0, symbol="thetadot_max", slider=(0.0, 0.5),
+                                 step=0.005),
+    "airs_C": Bounds("AIRS deceleration proportion, 1 = 100 % (Eq. 27)", "", 0.0, 10.0,
+                     symbol="C (1 = 100 %)", slider=(0.0, 2.0), step=0.05),
+    "airs_variant": Bounds("stall (motion into force stops) or literal (Eq. 27 as printed)",
+                           choices=AIRS_VARIANTS),
+    "rotation_deadband_rad_s": Bounds("|thetadot_hat| above this counts as a rotation "
+                                      "command", "rad/s", 0.0, 0.1),
+    "max_kappa_step_mm_per_rad": Bounds("bound on the change of |kappa| per step; 0 = no "
+                                        "bound", "mm/rad", 0.0, 1000.0),
+}
 
 
 def validate_params(p: ControllerParams) -> None:
-    """Raise ValueError with one line naming the first invalid value."""
-    if p.strategy not in STRATEGIES:
-        raise ValueError(f"unknown strategy {p.strategy!r}; choose one of {', '.join(STRATEGIES)}")
-    if p.airs_variant not in AIRS_VARIANTS:
-        raise ValueError(f"unknown airs_variant {p.airs_variant!r}; choose one of "
-                         f"{', '.join(AIRS_VARIANTS)}")
-    for name in (*_NON_NEGATIVE, "rcm_depth_mm"):
-        value = getattr(p, name)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"{name} must be a number, got {value!r}")
-        if not math.isfinite(value):
-            raise ValueError(f"{name} must be finite, got {value!r}")
-    for name in _NON_NEGATIVE:
-        if getattr(p, name) < 0:
-            raise ValueError(f"{name} must be >= 0, got {getattr(p, name)!r}")
-    if not 0 < p.rcm_depth_mm < 100:
-        raise ValueError(f"rcm_depth_mm must be in (0, 100), got {p.rcm_depth_mm!r}")
+    """Raise ValueError with one line naming the first invalid value (PARAMS)."""
+    for f in fields(p):
+        PARAMS[f.name].check(f.name, getattr(p, f.name))

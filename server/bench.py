@@ -31,6 +31,7 @@ from controller.kinematics import HpsmKinematics
 from controller.metrics import run_metrics
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator
+from controller.requests import PlayPreset
 from controller.scenario import load_scenario
 from controller.simulation import Simulation, run_scenario
 from controller.step import LearningState, OperatorCommand, controller_step, rcm_depth
@@ -229,7 +230,7 @@ def live_loop(seconds: float, viewers: int, record: bool,
     (stream and scene) and, if asked, a recording through the console's own recording
     path; returns the period error percentiles and the overrun fraction, counted by the
     loop itself."""
-    from server.runtime.loop_process import allowed_cpus, dedicated_cpu, pin_process
+    from server.runtime.cpus import allowed_cpus, dedicated_cpu, pin_process
     from server.web.app import Console, create_app
     from server.web.serving import bind_listening_socket, serving_in_thread
 
@@ -260,7 +261,7 @@ def live_loop(seconds: float, viewers: int, record: bool,
                 loop = console.loop
                 if record:
                     console.recording.start("bench")
-                loop.play_preset("sweep").result(timeout=5)
+                loop.request(PlayPreset("sweep")).result(timeout=5)
                 before = loop.timing()
                 end = time.monotonic() + seconds
                 while (now := time.monotonic()) < end:
@@ -268,7 +269,7 @@ def live_loop(seconds: float, viewers: int, record: bool,
                     if progress is not None:
                         progress(1.0 - (end - time.monotonic()) / seconds)
                     if loop.status.preset is None:
-                        loop.play_preset("sweep")
+                        loop.request(PlayPreset("sweep"))
                 after = loop.timing()
                 if record:
                     recorded = console.recording.stop()["last"]

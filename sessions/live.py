@@ -18,9 +18,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Protocol
 
+from controller.events import EventKind
 from sessions.catalogue import new_session_path, session_id
 from sessions.recording import Recorder, RecordingError, session_metadata
-from sessions.schemas import EVENT_KINDS
 from sessions.snapshot import TwinState, encode_state
 
 log = logging.getLogger(__name__)
@@ -75,14 +75,14 @@ class _Tap:
         recorder.sample(sample)
 
     def event(self, kind: str, step: int, t_s: float, data: dict[str, Any]) -> None:
-        if kind not in EVENT_KINDS:
+        if kind not in EventKind.__members__.values():
             # An event kind the session format does not know yet (a newer loop): leave
             # it out of the file rather than fail on every one; say so once per kind.
             self.skipped_events += 1
             if kind not in self._unknown_kinds:
                 self._unknown_kinds.add(kind)
                 log.warning("recording leaves out %r events: not a session event kind "
-                            "(sessions.schemas EVENT_KINDS)", kind)
+                            "(controller.events EventKind)", kind)
             return
         recorder = self._recorder
         if recorder is None:

@@ -20,23 +20,22 @@ import threading
 import time
 from array import array
 from collections import deque
-from collections.abc import Iterable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
-import pinocchio as pin
 from mcap.writer import CompressionType, Writer
 
+from controller.events import EventKind
 from controller.metrics import column_metrics, first_event_end_s
 from controller.params import ControllerParams
 from controller.sample_buffer import SampleBuffer
 from controller.scenario import Scenario, build_scenario
 from controller.simulation import Sample, Simulation
+from sessions.foxglove_scene import SceneGeometry
 from sessions.schemas import (
     CHANNELS,
-    EVENT_KINDS,
     EVENT_TOPIC,
     SAMPLE_TOPIC,
     SCENE_TOPIC,
@@ -50,9 +49,6 @@ from sessions.snapshot import capture_state
 REQUIRED_METADATA = ("scenario", "scenario_raw", "seed", "strategy", "params", "step_s",
                      "software_version")
 
-MM_TO_M = 1e-3
-# Force arrow in the 3D scene: this many mm of arrow per mN of trocar force.
-FORCE_ARROW_MM_PER_MN = 0.01
 # 3D channels are written at most this often (session time); samples always.
 DEFAULT_SCENE_PERIOD_S = 1.0 / 30.0
 # Smaller chunks seek faster when scrubbing a replay; 256 KiB holds about 100 samples.
@@ -108,127 +104,6 @@ def _check_metadata(metadata: dict[str, Any]) -> dict[str, str]:
         return {key: json.dumps(value, allow_nan=False) for key, value in metadata.items()}
     except (TypeError, ValueError, KeyError) as exc:
         raise RecordingError(f"invalid session metadata: {exc}") from exc
-
-
-def _timestamp(log_time_ns: int) -> dict[str, int]:
-    return {"sec": log_time_ns // 1_000_000_000, "nsec": log_time_ns % 1_000_000_000}
-
-
-def _vector3(v_mm: Iterable[float]) -> dict[str, float]:
-    x, y, z = (float(c) * MM_TO_M for c in v_mm)
-    return {"x": x, "y": y, "z": z}
-
-
-def _quaternion(rotation: np.ndarray) -> dict[str, float]:
-    x, y, z, w = pin.Quaternion(np.asarray(rotation, dtype=float)).coeffs()
-    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
-
-
-def _rotation_from(unit_from: np.ndarray, unit_to: np.ndarray) -> dict[str, float]:
-    q = pin.Quaternion.FromTwoVectors(unit_from, unit_to)
-    x, y, z, w = q.coeffs()
-    return {"x": float(x), "y": float(y), "z": float(z), "w": float(w)}
-
-
-_IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
-
-
-def _colour(r: float, g: float, b: float, a: float = 1.0) -> dict[str, float]:
-    return {"r": r, "g": g, "b": b, "a": a}
-
-
-def _sphere(centre_mm: Iterable[float], diameter_mm: float,
-            colour: dict[str, float]) -> dict[str, Any]:
-    d = diameter_mm * MM_TO_M
-    return {"pose": {"position": _vector3(centre_mm), "orientation": _IDENTITY},
-            "size": {"x": d, "y": d, "z": d}, "color": colour}
-
-
-def _entity(entity_id: str, stamp: dict[str, int], frame_id: str = "base",
-            **primitives: list[dict[str, Any]]) -> dict[str, Any]:
-    entity: dict[str, Any] = {
-        "timestamp": stamp, "frame_id": frame_id, "id": entity_id,
-        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": frame_id != "base",
-        "metadata": [],
-    }
-    for kind in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts",
-                 "models"):
-        entity[kind] = primitives.get(kind, [])
-    return entity
-
-
-class SceneGeometry:
-    """Turns a sample into Foxglove 3D messages (metres, frame `base` = robot base).
-
-    Frames: `tool` sits at the lower gimbal A with its z axis along the tool axis;
-    `eye` sits at the eye centre, turned with the eye.
-    """
-
-    def __init__(self, scenario_raw: dict[str, Any]) -> None:
-        eye = build_scenario(scenario_raw).plant.eye
-        self.eye_centre_mm = np.asarray(eye.centre_mm, dtype=float)
-        self.eye_radius_mm = float(eye.radius_mm)
-        self.trocar_rest_mm = np.asarray(eye.trocar_mm, dtype=float)
-
-    def transforms(self, sample: dict[str, Any], log_time_ns: int) -> list[dict[str, Any]]:
-        stamp = _timestamp(log_time_ns)
-        axis = np.asarray(sample["tool_axis"], dtype=float)
-        return [
-            {"timestamp": stamp, "parent_frame_id": "base", "child_frame_id": "tool",
-             "translation": _vector3(sample["gimbal_a_mm"]),
-             "rotation": _rotation_from(np.array([0.0, 0.0, 1.0]), axis)},
-            {"timestamp": stamp, "parent_frame_id": "base", "child_frame_id": "eye",
-             "translation": _vector3(self.eye_centre_mm),
-             "rotation": _quaternion(np.eye(3) if sample["eye_rotation"] is None  # robot
-                                     else np.asarray(sample["eye_rotation"]))},
-        ]
-
-    def scene(self, sample: dict[str, Any], log_time_ns: int) -> dict[str, Any]:
-        stamp = _timestamp(log_time_ns)
-        force = sample["force_mN"]
-        # A robot's samples do not know the trocar (None): draw it at rest.
-        trocar = self.trocar_rest_mm if sample["trocar_mm"] is None else sample["trocar_mm"]
-        force_xyz = np.array([force["x"], force["y"], force["z"]], dtype=float)
-        force_norm = float(np.linalg.norm(force_xyz))
-        # Trocar colour: green when relaxed, red at 1 N and above.
-        level = min(1.0, force["norm"] / 1000.0)
-        arrows = []
-        if force_norm > 1e-9:
-            arrows.append({
-                "pose": {"position": _vector3(trocar),
-                         "orientation": _rotation_from(np.array([1.0, 0.0, 0.0]),
-                                                       force_xyz / force_norm)},
-                "shaft_length": force_norm * FORCE_ARROW_MM_PER_MN * MM_TO_M,
-                "shaft_diameter": 0.2 * MM_TO_M, "head_length": 0.8 * MM_TO_M,
-                "head_diameter": 0.5 * MM_TO_M, "color": _colour(0.9, 0.2, 0.1)})
-        radius_line_end = (self.trocar_rest_mm - self.eye_centre_mm)
-        pivot = sample["pivot_mm"]
-        return {"deletions": [], "entities": [
-            _entity("eye", stamp, "eye", spheres=[
-                _sphere((0.0, 0.0, 0.0), 2 * self.eye_radius_mm, _colour(0.95, 0.9, 0.85, 0.35))
-            ], lines=[{
-                "type": 0, "pose": {"position": _vector3((0, 0, 0)), "orientation": _IDENTITY},
-                "thickness": 0.15 * MM_TO_M, "scale_invariant": False,
-                "points": [_vector3((0, 0, 0)), _vector3(radius_line_end)],
-                "color": _colour(0.5, 0.4, 0.3, 0.8), "colors": [], "indices": []}]),
-            _entity("needle", stamp, lines=[{
-                "type": 0, "pose": {"position": _vector3((0, 0, 0)), "orientation": _IDENTITY},
-                "thickness": 0.31 * MM_TO_M, "scale_invariant": False,
-                "points": [_vector3(sample["gimbal_a_mm"]), _vector3(sample["tip_mm"])],
-                "color": _colour(0.75, 0.75, 0.8), "colors": [], "indices": []}]),
-            _entity("trocar", stamp, spheres=[
-                _sphere(trocar, 1.0, _colour(level, 1.0 - 0.7 * level, 0.2, 0.8))]),
-            _entity("rcm_point", stamp, spheres=[
-                _sphere(sample["rcm_point_mm"], 0.6, _colour(0.2, 0.4, 1.0))]),
-            _entity("pivot", stamp, spheres=[] if pivot is None else [
-                _sphere(pivot, 0.5, _colour(1.0, 0.6, 0.1))]),
-            _entity("force", stamp, arrows=arrows, texts=[{
-                "pose": {"position": _vector3(np.add(trocar, (0.0, 0.0, 2.0))),
-                         "orientation": _IDENTITY},
-                "billboard": True, "font_size": 14.0, "scale_invariant": True,
-                "color": _colour(1.0, 1.0, 1.0),
-                "text": f"|tau| {force['norm']:.0f} mN  {sample['module']}"}]),
-        ]}
 
 
 class SummaryStats:
@@ -330,7 +205,9 @@ class SessionWriter:
                  scene_period_s: float = DEFAULT_SCENE_PERIOD_S) -> None:
         self.path = Path(path)
         encoded = _check_metadata(metadata)
-        self.geometry = SceneGeometry(metadata["scenario_raw"])
+        params = metadata["params"]
+        self.geometry = SceneGeometry(metadata["scenario_raw"], float(params["beta_mN"]),
+                                      float(params["c_mN"]))
         self.stats = SummaryStats(float(metadata["step_s"]),
                                   first_event_end_s(build_scenario(metadata["scenario_raw"])))
         self.scene_period_ns = int(scene_period_s * 1e9)
@@ -387,6 +264,10 @@ class SessionWriter:
         log_time_ns = self._next_time(log_time_ns)
         self._add(EVENT_TOPIC, event, log_time_ns)
         self.stats.add_event(str(event["kind"]), log_time_ns)
+        if event["kind"] == EventKind.PARAMS:  # the arrow's colour follows beta and c
+            after = (event.get("data") or {}).get("params") or {}
+            self.geometry.beta_mN = float(after.get("beta_mN", self.geometry.beta_mN))
+            self.geometry.c_mN = float(after.get("c_mN", self.geometry.c_mN))
         return log_time_ns
 
     def flush(self) -> None:
@@ -428,8 +309,11 @@ class SessionWriter:
 
 def make_event(kind: str, step: int, t_s: float, data: dict[str, Any] | None) -> dict[str, Any]:
     """Validate an event; raises ValueError naming the problem."""
-    if kind not in EVENT_KINDS:
-        raise ValueError(f"unknown event kind {kind!r}; choose one of {', '.join(EVENT_KINDS)}")
+    try:
+        kind = EventKind(kind).value
+    except ValueError:
+        raise ValueError(f"unknown event kind {kind!r}; choose one of "
+                         f"{', '.join(EventKind)}") from None
     if isinstance(step, bool) or not isinstance(step, int | np.integer) or step < 0:
         raise ValueError(f"event step must be a non-negative integer, got {step!r}")
     if not isinstance(t_s, int | float) or not math.isfinite(t_s):
@@ -551,7 +435,7 @@ class Recorder:
 
     def event(self, kind: str, step: int, t_s: float, data: dict[str, Any] | None = None,
               log_time_ns: int | None = None) -> None:
-        """Queue an event (kinds in sessions.schemas.EVENT_KINDS; raises ValueError on a
+        """Queue an event (kinds: controller.events EventKind; raises ValueError on a
         bad kind or data, before anything is queued). log_time_ns: as for `sample`."""
         event = make_event(kind, step, t_s, data)
         if self._closed:

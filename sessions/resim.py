@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 from controller.cycle import twin_cycle
+from controller.events import EventKind
 from controller.metrics import summary_metrics
 from controller.params import ControllerParams
 from controller.safety import SafetyLimits
@@ -212,136 +214,190 @@ def resimulate(session: Session | str | Path, strategy: str | None = None,
                      "twin state snapshot: the re-run starts from the scenario's initial state")
         sim.step_index = session.samples[0]["step"]
 
-    pinned = set(setup.controller_changes)
-    rerun: list[Sample] = []
-    rerun_for_original: list[int] = []
-    applied: list[dict[str, Any]] = []
-    skipped: list[dict[str, Any]] = []
-    # The events as they took effect in the re-run, by index into session.events (what a
-    # recording of the re-run holds): scripted ones kept, pinned changes left out.
-    rerun_events: dict[int, dict[str, Any]] = {}
-    held_command = OperatorCommand.zero()
     # A console recording says whether the emergency stop or the supervisor's trips held
     # the plant when it started (its "held" metadata).
     held_at_start = meta.get("held") or {}
     if not isinstance(held_at_start, dict):
         raise SessionError(f"{session.path}: session metadata 'held' is not an object")
-    estopped = bool(held_at_start.get("estop"))
-    tripped = bool(held_at_start.get("trips"))  # the console's supervisor held the plant
-    filled = 0
-
-    # The console's control cycle on the re-run's twin. Its supervisor only clamps (the
-    # trips come from the recording) and holds the twin, as the console's did, while the
-    # recording says it was held. A headless run ("run") had no supervisor: its steps
-    # are the Simulation's own.
-    cycle = twin_cycle(sim, trips=False)
-    clamped = meta.get("source") != "run"
-
-    def hold(held: bool) -> None:
-        if held:
-            cycle.supervisor.latch_estop()
-        else:
-            cycle.supervisor.release_estop()
-
-    hold(estopped or tripped)
-
-    def take_step(command: OperatorCommand) -> Sample:
-        if not clamped and cycle.supervisor.motion_allowed:
-            return sim.step(command)
-        sample = cycle.step(command).sample
-        assert sample is not None  # the twin gives a reading every step
-        return sample
-
-    def advance_to(step: int) -> None:
-        nonlocal filled
-        while sim.step_index < step:
-            rerun.append(take_step(held_command))
-            filled += 1
-
+    rerun = _Rerun(sim, set(setup.controller_changes), clamped=meta.get("source") != "run",
+                   estopped=bool(held_at_start.get("estop")),
+                   tripped=bool(held_at_start.get("trips")))
     for kind, index in session.order:
         if kind == "event":
-            event = session.events[index]
-            advance_to(int(event["step"]))
-            data = event.get("data") or {}
-            event_kind = event["kind"]
-            if event_kind == "params":
-                recorded_changes = _param_changes(data)
-                changes = {k: v for k, v in recorded_changes.items() if k not in pinned}
-                if len(changes) < len(recorded_changes):
-                    skipped.append(event)
-                if not changes:
-                    continue
-                try:
-                    sim.set_params(**changes)
-                except (ValueError, TypeError) as exc:
-                    raise ResimError(f"recorded parameter change at step {event['step']} "
-                                     f"does not apply: {exc}") from exc
-                event = {**event, "data": {**data, "changes": changes,
-                                           "params": sim.params.to_dict()}}
-            elif event_kind == "strategy":
-                if "strategy" in pinned:
-                    skipped.append(event)
-                    continue
-                sim.set_params(strategy=data["strategy"])
-            elif event_kind == "eye-rotation":
-                if data.get("scripted"):
-                    skipped.append(event)  # part of the scenario already
-                    rerun_events[index] = event
-                    continue
-                sim.rotate_eye(float(data["angle_rad"]),
-                               tuple(float(v) for v in data["axis"]),  # type: ignore[arg-type]
-                               float(data["duration_s"]))
-            elif event_kind == "master":
-                held_command = master_command(data)
-            elif event_kind == "estop":
-                estopped = True
-            elif event_kind == "estop-reset":  # the operator's reset clears trips too
-                estopped = tripped = False
-            elif event_kind == "safety-trip":
-                tripped = True
-            elif event_kind == "safety-reset":
-                tripped = False
-            elif event_kind == "safety-clamp":
-                pass  # the re-run's cycle clamps where the console's did
-            elif event_kind == "plant-link":
-                pass  # a robot adapter's link: nothing to re-run on the twin
-            elif event_kind == "reset":
-                sim.reset()
-            elif event_kind == "reset-learning":
-                sim.reset_learning()
-            elif event_kind == "pause":
-                pass  # no step is taken while paused; nothing to re-run
-            else:
-                skipped.append(event)
-                continue
-            hold(estopped or tripped)
-            applied.append(event)
-            rerun_events[index] = event
+            rerun.event(index, session.events[index])
         else:
             recorded = session.samples[index]
             step = int(recorded["step"])
             if step < sim.step_index:
                 raise SessionError(f"{session.path}: sample of step {step} arrives after "
                                    f"step {sim.step_index - 1}; the recording is out of order")
-            advance_to(step)
-            held_command = master_command(recorded["master"])
-            rerun_for_original.append(len(rerun))
-            rerun.append(take_step(held_command))
+            rerun.sample(step, master_command(recorded["master"]))
 
     result = ResimResult(scenario, seed, setup.original_params, params, setup.changes,
-                         session.samples, rerun, rerun_for_original, session.sample_times_s,
-                         filled, applied, skipped, rerun_events, notes=notes)
+                         session.samples, rerun.samples, rerun.for_original,
+                         session.sample_times_s, rerun.filled, rerun.applied, rerun.skipped,
+                         rerun.events, notes=notes)
     result.identical = True
-    for i, j in enumerate(rerun_for_original):
-        key = first_difference(session.samples[i], rerun[j].to_dict())
+    for i, j in enumerate(rerun.for_original):
+        key = first_difference(session.samples[i], rerun.samples[j].to_dict())
         if key is not None:
             result.identical = False
             result.first_difference = (i, key)
             break
-    if filled:
-        notes.append(f"{filled} steps the recording had dropped were driven by the last "
+    if rerun.filled:
+        notes.append(f"{rerun.filled} steps the recording had dropped were driven by the last "
                      "known master command")
     return result
+
+
+class _Rerun:
+    """The re-run's twin and what the recording says holds it: each recorded event is
+    re-applied by its kind's handler (HANDLERS), each recorded sample re-made."""
+
+    def __init__(self, sim: Simulation, pinned: set[str], clamped: bool, estopped: bool,
+                 tripped: bool) -> None:
+        self.sim = sim
+        self.pinned = pinned  # controller keys the request holds for the whole re-run
+        # The console's control cycle on the re-run's twin. Its supervisor only clamps
+        # (the trips come from the recording) and holds the twin, as the console's did,
+        # while the recording says it was held. A headless run ("run") had no
+        # supervisor: its steps are the Simulation's own (clamped False).
+        self.cycle = twin_cycle(sim, trips=False)
+        self.clamped = clamped
+        self.estopped = estopped
+        self.tripped = tripped  # the console's supervisor held the plant
+        self.held_command = OperatorCommand.zero()
+        self.samples: list[Sample] = []
+        self.for_original: list[int] = []  # index into samples of each recorded one
+        self.filled = 0  # steps the recording had dropped
+        self.applied: list[dict[str, Any]] = []
+        self.skipped: list[dict[str, Any]] = []
+        # The events as they took effect in the re-run, by index into the session's
+        # events (what a recording of the re-run holds): scripted ones kept, pinned
+        # changes left out.
+        self.events: dict[int, dict[str, Any]] = {}
+        self._hold()
+
+    def _hold(self) -> None:
+        if self.estopped or self.tripped:
+            self.cycle.supervisor.latch_estop()
+        else:
+            self.cycle.supervisor.release_estop()
+
+    def _step(self, command: OperatorCommand) -> Sample:
+        if not self.clamped and self.cycle.supervisor.motion_allowed:
+            return self.sim.step(command)
+        sample = self.cycle.step(command).sample
+        assert sample is not None  # the twin gives a reading every step
+        return sample
+
+    def _advance_to(self, step: int) -> None:
+        while self.sim.step_index < step:
+            self.samples.append(self._step(self.held_command))
+            self.filled += 1
+
+    def sample(self, step: int, command: OperatorCommand) -> None:
+        """Re-make a recorded sample of `step`, given `command`."""
+        self._advance_to(step)
+        self.held_command = command
+        self.for_original.append(len(self.samples))
+        self.samples.append(self._step(command))
+
+    def event(self, index: int, event: dict[str, Any]) -> None:
+        """Re-apply recorded event number `index` at its step."""
+        self._advance_to(int(event["step"]))
+        handler = self.HANDLERS.get(event["kind"])
+        data = event.get("data") or {}
+        if handler is None:  # a kind this version does not know
+            self.skipped.append(event)
+            return
+        if data.get("scripted"):  # a scenario's own: in the scenario already
+            self.skipped.append(event)
+            self.events[index] = event
+            return
+        applied = handler(self, event, data)
+        if applied is None:
+            return
+        self._hold()
+        self.applied.append(applied)
+        self.events[index] = applied
+
+    # The handlers, one an event kind: each returns the event as applied, or None when
+    # it was not (and then says why in `skipped`).
+
+    def _params(self, event: dict[str, Any], data: dict[str, Any]) -> dict[str, Any] | None:
+        recorded = _param_changes(data)
+        changes = {k: v for k, v in recorded.items() if k not in self.pinned}
+        if len(changes) < len(recorded):
+            self.skipped.append(event)
+        if not changes:
+            return None
+        try:
+            self.sim.set_params(**changes)
+        except (ValueError, TypeError) as exc:
+            raise ResimError(f"recorded parameter change at step {event['step']} does "
+                             f"not apply: {exc}") from exc
+        return {**event, "data": {**data, "changes": changes,
+                                  "params": self.sim.params.to_dict()}}
+
+    def _strategy(self, event: dict[str, Any], data: dict[str, Any]) -> dict[str, Any] | None:
+        if "strategy" in self.pinned:
+            self.skipped.append(event)
+            return None
+        self.sim.set_params(strategy=data["strategy"])
+        return event
+
+    def _eye_rotation(self, event: dict[str, Any], data: dict[str, Any]
+                      ) -> dict[str, Any] | None:
+        self.sim.rotate_eye(float(data["angle_rad"]),
+                            tuple(float(v) for v in data["axis"]),  # type: ignore[arg-type]
+                            float(data["duration_s"]))
+        return event
+
+    def _master(self, event: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+        self.held_command = master_command(data)
+        return event
+
+    def _estop(self, event: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+        self.estopped = True
+        return event
+
+    def _estop_reset(self, event: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+        self.estopped = self.tripped = False  # the operator's reset clears trips too
+        return event
+
+    def _safety_trip(self, event: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+        self.tripped = True
+        return event
+
+    def _safety_reset(self, event: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+        self.tripped = False
+        return event
+
+    def _reset(self, event: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+        self.sim.reset()
+        return event
+
+    def _reset_learning(self, event: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+        self.sim.reset_learning()
+        return event
+
+    def _noted(self, event: dict[str, Any], data: dict[str, Any]) -> dict[str, Any]:
+        """Kept, nothing to re-run: the re-run's cycle clamps where the console's did
+        (safety-clamp), a robot's link is not the twin's (plant-link), and no step is
+        taken while paused (pause)."""
+        return event
+
+    HANDLERS: ClassVar[dict[str, Callable[[_Rerun, dict[str, Any], dict[str, Any]],
+                                          dict[str, Any] | None]]] = {
+        EventKind.PARAMS: _params, EventKind.STRATEGY: _strategy,
+        EventKind.EYE_ROTATION: _eye_rotation, EventKind.MASTER: _master,
+        EventKind.ESTOP: _estop, EventKind.ESTOP_RESET: _estop_reset,
+        EventKind.SAFETY_TRIP: _safety_trip, EventKind.SAFETY_RESET: _safety_reset,
+        EventKind.RESET: _reset, EventKind.RESET_LEARNING: _reset_learning,
+        EventKind.SAFETY_CLAMP: _noted, EventKind.PLANT_LINK: _noted,
+        EventKind.PAUSE: _noted,
+    }
 
 
 def metrics(result: ResimResult) -> dict[str, Any]:

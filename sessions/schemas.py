@@ -5,10 +5,10 @@ Every message is JSON (`message_encoding = "json"`) with a JSON schema
 
 - `/rcm/sample` (`rcm.Sample`): one loop sample, exactly `Sample.to_dict()`
   (controller units: mm, mN, rad, s; base frame unless named abc = sensor frame).
-- `/rcm/event` (`rcm.Event`): an operator action or a scenario event (see EVENT_KINDS).
+- `/rcm/event` (`rcm.Event`): an operator action or a scenario event (controller.events EventKind).
 - `/tf` (`foxglove.FrameTransform`): frames `tool` and `eye` in `base`, in metres.
-- `/scene` (`foxglove.SceneUpdate`): eye, trocar, needle, RCM point, pivot, force
-  arrow, in metres (Foxglove's 3D panel works in metres; the controller in mm).
+- `/scene` (`foxglove.SceneUpdate`): the twin's markers as the console draws them
+  (sessions.foxglove_scene), in metres (Foxglove's 3D panel works in metres).
 
 The two Foxglove schemas are the official text (sessions.foxglove_schemas).
 """
@@ -19,6 +19,7 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+from controller.events import EventKind
 from sessions.foxglove_schemas import (
     FRAME_TRANSFORM_NAME,
     FRAME_TRANSFORM_SCHEMA_TEXT,
@@ -30,34 +31,6 @@ SAMPLE_TOPIC = "/rcm/sample"
 EVENT_TOPIC = "/rcm/event"
 TF_TOPIC = "/tf"
 SCENE_TOPIC = "/scene"
-
-# What an event's `data` holds, by kind (an event with step k took effect before the
-# sample of step k). These are the events of the console's control loop
-# (server.runtime.loop); any kind may also carry "source" (who asked) and other notes.
-#   params        {"changes": {key: value, ...}, "params": {all after}}: a change passed
-#                 to Simulation.set_params (a bare {key: value, ...} is read the same)
-#   eye-rotation  {angle_rad, axis [3], duration_s}: Simulation.rotate_eye, starting at
-#                 the twin time of step k; "scripted": true marks a scenario's own event
-#                 (already in the scenario; re-simulation does not apply it again)
-#   master        {theta1_rad_s, theta2_rad_s, insertion_mm_s}: the operator's command
-#                 from step k on (every sample also carries the command it was given)
-#   estop         {}: emergency stop latched: from step k the twin is held (zero command,
-#                 no learning; controller.cycle ControlCycle)
-#   estop-reset   {}: the stop is released
-#   reset         {}: Simulation.reset() (step numbers and twin time restart at 0)
-#   reset-learning {}: Simulation.reset_learning()
-#   strategy      {strategy}: a strategy switch (Simulation.set_params(strategy=...))
-#   pause         {paused}: the loop stopped or resumed stepping (no effect on the twin)
-# The console loop's safety supervisor (server.runtime.loop, controller.safety) adds:
-#   safety-trip   {reason, detail, what}: a latched trip; from step k the plant is held as
-#                 for an emergency stop, until the operator's reset ("estop-reset" clears
-#                 the trips too; "safety-reset" says which were cleared)
-#   safety-clamp  {reasons, detail}: a clamp of the command started acting
-#   safety-reset  {cleared}: trips cleared
-#   plant-link    {connected, robot_session, detail}: a robot adapter's link changed
-EVENT_KINDS = ("params", "eye-rotation", "master", "estop", "estop-reset", "reset",
-               "reset-learning", "strategy", "pause", "safety-trip", "safety-clamp",
-               "safety-reset", "plant-link")
 
 SESSION_METADATA_NAME = "rcm.session"
 SUMMARY_METADATA_NAME = "rcm.session.summary"
@@ -136,12 +109,12 @@ SAMPLE_SCHEMA: dict[str, Any] = {
 EVENT_SCHEMA: dict[str, Any] = {
     "title": "rcm.Event",
     **_object({
-        "kind": {"type": "string", "enum": list(EVENT_KINDS)},
+        "kind": {"type": "string", "enum": [kind.value for kind in EventKind]},
         "step": {"type": "integer", "minimum": 0,
                  "description": "the event took effect before the sample of this step"},
         "t_s": _number("twin time when the event took effect, s"),
         "data": {"type": "object", "description": "kind-specific values (see "
-                 "sessions.schemas EVENT_KINDS)"},
+                 "controller.events EventKind)"},
     }, "An operator action or scenario event during a session."),
 }
 

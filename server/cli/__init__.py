@@ -20,6 +20,7 @@ from server.cli.common import ArgumentParser
 COMMAND_MODULES = (
     "server.cli.serve",
     "server.cli.run",
+    "server.cli.params",
     "server.cli.reproduce",
     "server.cli.sessions",
     "server.cli.bench",

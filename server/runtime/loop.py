@@ -2,9 +2,9 @@
 
 `ControlLoop` runs one control cycle (controller.cycle) per period on the twin or a
 robot's plant, and is the only code that touches the plant, the controller's state and
-the supervisor. Requests (`set_params`, `set_master`, `rotate_eye`, `estop`,
-`estop_reset`, ...) return a `Future` and apply between two steps; each `Sample` goes to
-the sinks (`SampleSink`), each applied change to the event listeners (EVENT_KINDS).
+the supervisor. Requests (controller.requests, through `request`) return a `Future`
+and apply between two steps; each `Sample` goes to the sinks (`SampleSink`), each
+applied change to the event listeners (controller.events EventKind).
 `LoopSpec` is what a console's loop is built from; `paper_presets` the paper's master
 presets. Why and how: docs/modules.md.
 """
@@ -19,37 +19,42 @@ import time
 from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
 from controller.cycle import ControlCycle
-from controller.master import Feedback, MasterScript, Segment, SweepOperator
+from controller.events import EventKind
 from controller.params import ControllerParams
 from controller.plant import Plant, PlantFactory, TwinPlant
+from controller.requests import (
+    EStop,
+    EStopReset,
+    Pause,
+    PlayPreset,
+    Request,
+    Reset,
+    ResetLearning,
+    Resume,
+    RotateEye,
+    SetMaster,
+    SetParams,
+)
 from controller.runtime import ControllerRuntime, SimulationRuntime
 from controller.safety import ResetRefusedError, SafetyLimits, Supervisor, Trip
 from controller.sample_buffer import SampleBuffer
-from controller.scenario import Scenario, load_scenario
+from controller.scenario import Scenario
 from controller.simulation import Sample, Simulation
 from controller.step import OperatorCommand
-from controller.twin.plant import EyeRotation
+from server.runtime.presets import Preset, PresetRun
 from sessions.snapshot import copy_state
 
 log = logging.getLogger(__name__)
-
-EVENT_KINDS = ("params", "strategy", "master", "eye-rotation", "estop", "estop-reset",
-               "reset", "reset-learning", "pause", "safety-trip", "safety-clamp",
-               "safety-reset", "plant-link")
 
 # The loop counts every period's error |period - nominal| in bins of this width (us), the
 # last bin holding everything beyond (20 ms): exact percentiles over any run length.
 PERIOD_ERROR_BIN_US = 10.0
 PERIOD_ERROR_BINS = 2001
-
-# The virtual master's bounds: a browser slider or a script must not command more.
-MASTER_MAX_THETA_RAD_S = 0.5
-MASTER_MAX_INSERTION_MM_S = 5.0
 
 EventListener = Callable[[str, int, float, dict[str, Any]], None]
 
@@ -62,110 +67,6 @@ class SampleSink(Protocol):
 
 class CommandRejectedError(Exception):
     """A request that is valid but not allowed in the loop's current state."""
-
-
-# ---- master presets ---------------------------------------------------------------
-
-@dataclass(frozen=True)
-class ScriptPreset:
-    """A piecewise-constant master signal, its segments counted in steps of
-    segment_step_s (the scenario's own step), played by twin time whatever the loop's
-    period. events: eye rotations, start_s relative to the start of the preset."""
-
-    name: str
-    description: str
-    segments: tuple[Segment, ...]
-    segment_step_s: float
-    events: tuple[EyeRotation, ...] = ()
-
-    def start(self, t0_s: float) -> _ScriptRun:
-        return _ScriptRun(self, t0_s)
-
-
-@dataclass(frozen=True)
-class SweepPreset:
-    """Back and forth at theta_rad_s, reversing at a joint bound or a stall (Fig. 6-7),
-    for `legs` legs or max_duration_s of twin time."""
-
-    name: str
-    description: str
-    theta_rad_s: tuple[float, float]
-    legs: int
-    max_duration_s: float
-
-    def start(self, t0_s: float) -> _SweepRun:
-        return _SweepRun(self, t0_s)
-
-
-class _ScriptRun:
-    def __init__(self, preset: ScriptPreset, t0_s: float) -> None:
-        self.preset = preset
-        self.t0_s = t0_s
-        self.script = MasterScript(list(preset.segments))
-        self.pending_events = list(preset.events)
-
-    def _script_step(self, t_s: float) -> int:
-        # The small epsilon keeps t = k * step from landing in segment k - 1.
-        return math.floor((t_s - self.t0_s) / self.preset.segment_step_s + 1e-6)
-
-    def command(self, t_s: float) -> OperatorCommand:
-        return self.script.command(self._script_step(t_s))
-
-    def due_events(self, t_s: float) -> list[EyeRotation]:
-        due = [e for e in self.pending_events if t_s - self.t0_s >= e.start_s - 1e-9]
-        self.pending_events = [e for e in self.pending_events if e not in due]
-        return due
-
-    def observe(self, sample: Sample) -> None:
-        pass
-
-    def done(self, t_s: float) -> bool:
-        return self.script.done(self._script_step(t_s)) and not self.pending_events
-
-
-class _SweepRun:
-    def __init__(self, preset: SweepPreset, t0_s: float) -> None:
-        self.preset = preset
-        self.t0_s = t0_s
-        self.sweep = SweepOperator(preset.theta_rad_s, preset.legs)
-
-    def command(self, t_s: float) -> OperatorCommand:
-        return self.sweep.command()
-
-    def due_events(self, t_s: float) -> list[EyeRotation]:
-        return []
-
-    def observe(self, sample: Sample) -> None:
-        self.sweep.observe(Feedback(sample.at_limit, sample.theta_rate_rad_s))
-
-    def done(self, t_s: float) -> bool:
-        return self.sweep.done() or t_s - self.t0_s >= self.preset.max_duration_s
-
-
-Preset = ScriptPreset | SweepPreset
-
-
-def paper_presets(scenario: Scenario) -> dict[str, Preset]:
-    """The paper's master signal set (Fig. 4-5) and sweep (Fig. 6-7) as presets.
-
-    Each comes from the served scenario when its master is of that kind (so an edited
-    scenario file plays its own script), else from the built-in phantom scenario.
-    """
-    script_source = scenario if scenario.master.kind == "script" else \
-        load_scenario("phantom-master-slave")
-    sweep_source = scenario if scenario.master.kind == "sweep" else \
-        load_scenario("phantom-sweep")
-    signal_set = ScriptPreset(
-        name="signal-set",
-        description=f"master signal set of {script_source.name}, with its eye rotations",
-        segments=script_source.master.segments, segment_step_s=script_source.step_s,
-        events=script_source.events)
-    sweep_master = sweep_source.master
-    sweep = SweepPreset(
-        name="sweep", description=f"back-and-forth sweep of {sweep_source.name}",
-        theta_rad_s=sweep_master.theta_rad_s, legs=sweep_master.legs,
-        max_duration_s=sweep_master.max_steps * sweep_source.step_s)
-    return {signal_set.name: signal_set, sweep.name: sweep}
 
 
 # ---- status and statistics --------------------------------------------------------
@@ -272,7 +173,7 @@ class ControlLoop:
         self._sinks: tuple[SampleSink, ...] = ()
         self._listeners: tuple[EventListener, ...] = ()
         self._master = OperatorCommand.zero()
-        self._preset_run: _ScriptRun | _SweepRun | None = None
+        self._preset_run: PresetRun | None = None
         self._preset_name: str | None = None
         self._paused = False
         self.status = self._make_status()
@@ -394,8 +295,8 @@ class ControlLoop:
         t_s = self.plant.t_s
         for event in run.due_events(t_s):
             if self.sim is not None:  # a robot's eye is real: a preset cannot turn it
-                self._do_rotate_eye(event.angle_rad, event.axis, event.duration_s,
-                                    f"preset:{self._preset_name}")
+                self._rotate_eye(RotateEye(event.angle_rad, event.axis, event.duration_s,
+                                           source=f"preset:{self._preset_name}"))
         command = run.command(t_s)
         if command_dict(command) != command_dict(self._master):
             self._master = command
@@ -408,12 +309,12 @@ class ControlLoop:
         sample goes out)."""
         for trip in trips:
             described = trip.to_dict()
-            self._emit("safety-trip", {"reason": trip.reason, "detail": trip.detail,
+            self._emit(EventKind.SAFETY_TRIP, {"reason": trip.reason, "detail": trip.detail,
                                        "what": described["what"],
                                        "values": described["values"],
                                        "source": "supervisor"}, where=(trip.step, trip.t_s))
         if clamps_started and sample is not None:
-            self._emit("safety-clamp", {"reasons": list(clamps_started),
+            self._emit(EventKind.SAFETY_CLAMP, {"reasons": list(clamps_started),
                                         "detail": clamp_detail, "source": "supervisor"},
                        where=(sample.step, sample.t_s))
 
@@ -433,7 +334,7 @@ class ControlLoop:
         link = (health.connected, health.robot_session)
         if link != self._link:
             self._link = link
-            self._emit("plant-link", {"connected": health.connected,
+            self._emit(EventKind.PLANT_LINK, {"connected": health.connected,
                                       "detail": health.detail, "source": "plant"})
         if trips:
             self.status = self._make_status()
@@ -498,7 +399,7 @@ class ControlLoop:
         """(index, time) of the next step: where a change applied now takes effect."""
         return self.plant.step_index, float(self.plant.t_s)
 
-    def _emit(self, kind: str, data: dict[str, Any],
+    def _emit(self, kind: EventKind, data: dict[str, Any],
               where: tuple[int, float] | None = None) -> dict[str, Any]:
         step, t_s = self._where() if where is None else where
         for listener in self._listeners:
@@ -525,62 +426,55 @@ class ControlLoop:
                                        f"({self.plant.kind}), not the twin")
         return self.sim
 
-    # Each public request below returns a Future; its `_do_*` body runs on the loop.
+    def request(self, request: Request) -> Future[Any]:
+        """Apply an operator request before the next step (its handler in HANDLERS);
+        a bad value (ValueError) or a refusal (CommandRejectedError) changes nothing."""
+        handler = self.HANDLERS.get(type(request))
+        if handler is None:
+            future: Future[Any] = Future()
+            future.set_exception(ValueError(f"unknown loop request {request!r}"))
+            return future
 
-    def set_params(self, changes: dict[str, Any], source: str = "api") -> Future[Any]:
-        """Partial controller parameter change (validated; nothing changes on error)."""
-        return self.submit(lambda: self._do_set_params(dict(changes), source))
+        def apply() -> dict[str, Any]:
+            request.check()
+            return handler(self, request)
 
-    def _do_set_params(self, changes: dict[str, Any], source: str) -> dict[str, Any]:
+        return self.submit(apply)
+
+    # The handlers, one a request: each runs on the loop thread, between two steps.
+
+    def _set_params(self, request: SetParams) -> dict[str, Any]:
         # No changes: nothing changes and no event is sent; the answer is as for any.
+        changes, source = dict(request.changes), request.source
         old = self.runtime.params
         new = self.runtime.set_params(self._last_q_mm, **changes)
         if new.strategy != old.strategy:
-            self._emit("strategy", {"strategy": new.strategy, "previous": old.strategy,
-                                    "source": source})
+            self._emit(EventKind.STRATEGY, {"strategy": new.strategy,
+                                            "previous": old.strategy, "source": source})
         others = {k: v for k, v in changes.items() if k != "strategy"}
         result = {"params": new.to_dict()}
         if others:
-            result = self._emit("params", {"changes": others, "params": new.to_dict(),
-                                           "source": source})
+            result = self._emit(EventKind.PARAMS, {"changes": others,
+                                                   "params": new.to_dict(),
+                                                   "source": source})
         step, t_s = self._where()
         return {**result, "step": step, "t_s": t_s}
 
-    def set_master(self, theta1_rad_s: float, theta2_rad_s: float, insertion_mm_s: float,
-                   source: str = "api") -> Future[Any]:
+    def _set_master(self, request: SetMaster) -> dict[str, Any]:
         """Hold a virtual-master command (rad/s, rad/s, mm/s); ends any preset."""
-        return self.submit(lambda: self._do_set_master(
-            theta1_rad_s, theta2_rad_s, insertion_mm_s, source))
-
-    def _do_set_master(self, theta1: float, theta2: float, insertion: float,
-                       source: str) -> dict[str, Any]:
-        values = {"theta1_rad_s": theta1, "theta2_rad_s": theta2,
-                  "insertion_mm_s": insertion}
-        for name, value in values.items():
-            if isinstance(value, bool) or not isinstance(value, int | float) \
-                    or not math.isfinite(value):
-                raise ValueError(f"{name} must be a finite number, got {value!r}")
-        for name in ("theta1_rad_s", "theta2_rad_s"):
-            if abs(values[name]) > MASTER_MAX_THETA_RAD_S:
-                raise ValueError(f"{name} must be within +-{MASTER_MAX_THETA_RAD_S} rad/s, "
-                                 f"got {values[name]!r}")
-        if abs(insertion) > MASTER_MAX_INSERTION_MM_S:
-            raise ValueError(f"insertion_mm_s must be within +-{MASTER_MAX_INSERTION_MM_S} "
-                             f"mm/s, got {insertion!r}")
-        moving = any(v != 0 for v in values.values())
-        if moving:
+        if request.moves():
             self._require_motion_allowed()
         if self._preset_run is not None:
             self._end_preset("replaced")
-        self._master = OperatorCommand(np.array([float(theta1), float(theta2)]),
-                                       float(insertion))
-        return self._emit("master", {**command_dict(self._master), "source": source})
+        self._master = OperatorCommand(
+            np.array([float(request.theta1_rad_s), float(request.theta2_rad_s)]),
+            float(request.insertion_mm_s))
+        return self._emit(EventKind.MASTER, {**command_dict(self._master),
+                                             "source": request.source})
 
-    def play_preset(self, name: str, source: str = "api") -> Future[Any]:
+    def _play_preset(self, request: PlayPreset) -> dict[str, Any]:
         """Start a named master preset now (replacing the held command)."""
-        return self.submit(lambda: self._do_play_preset(name, source))
-
-    def _do_play_preset(self, name: str, source: str) -> dict[str, Any]:
+        name = request.name
         if name not in self.presets:
             raise ValueError(f"unknown preset {name!r}; choose one of "
                              f"{', '.join(sorted(self.presets)) or '(none)'}")
@@ -589,108 +483,93 @@ class ControlLoop:
             self._end_preset("replaced")
         self._preset_run = self.presets[name].start(float(self.plant.t_s))
         self._preset_name = name
-        return self._emit("master", {**command_dict(self._master), "preset": name,
-                                     "source": source})
+        return self._emit(EventKind.MASTER, {**command_dict(self._master), "preset": name,
+                                             "source": request.source})
 
     def _end_preset(self, why: str) -> None:
         name = self._preset_name
         self._preset_run = None
         self._preset_name = None
         self._master = OperatorCommand.zero()
-        self._emit("master", {**command_dict(self._master), "preset_ended": name,
-                              "reason": why, "source": "loop"})
+        self._emit(EventKind.MASTER, {**command_dict(self._master), "preset_ended": name,
+                                      "reason": why, "source": "loop"})
         self.status = self._make_status()
 
-    def rotate_eye(self, angle_rad: float, axis: tuple[float, float, float],
-                   duration_s: float, source: str = "api") -> Future[Any]:
+    def _rotate_eye(self, request: RotateEye) -> dict[str, Any]:
         """Turn the eye by angle_rad about axis (base frame) over duration_s, from now."""
-        return self.submit(lambda: self._do_rotate_eye(angle_rad, axis, duration_s, source))
-
-    def _do_rotate_eye(self, angle_rad: float, axis: tuple[float, float, float],
-                       duration_s: float, source: str) -> dict[str, Any]:
         sim = self._require_twin("rotate the eye")
-        axis = tuple(float(v) for v in axis)  # type: ignore[assignment]
-        if len(axis) != 3:
-            raise ValueError("eye rotation axis must have 3 components")
-        event = sim.rotate_eye(float(angle_rad), axis, float(duration_s))
-        return self._emit("eye-rotation", {"angle_rad": event.angle_rad,
-                                           "axis": list(event.axis),
-                                           "duration_s": event.duration_s,
-                                           "source": source})
+        event = sim.rotate_eye(float(request.angle_rad),
+                               tuple(float(v) for v in request.axis),  # type: ignore[arg-type]
+                               float(request.duration_s))
+        return self._emit(EventKind.EYE_ROTATION, {"angle_rad": event.angle_rad,
+                                                   "axis": list(event.axis),
+                                                   "duration_s": event.duration_s,
+                                                   "source": request.source})
 
-    def estop(self, source: str = "api") -> Future[Any]:
+    def _estop(self, request: EStop) -> dict[str, Any]:
         """Latch the emergency stop: zero joint velocity, no learning, master zeroed."""
-        return self.submit(lambda: self._do_estop(source))
-
-    def _do_estop(self, source: str) -> dict[str, Any]:
         if self._preset_run is not None:
             self._end_preset("emergency stop")
         self._master = OperatorCommand.zero()
         if not self.supervisor.latch_estop():
-            step, t_s = self._where()
-            return {"kind": "estop", "step": step, "t_s": t_s, "already": True}
-        return self._emit("estop", {"source": source})
+            return self._unchanged(EventKind.ESTOP)
+        return self._emit(EventKind.ESTOP, {"source": request.source})
 
-    def estop_reset(self, source: str = "api") -> Future[Any]:
+    def _estop_reset(self, request: EStopReset) -> dict[str, Any]:
         """The operator's reset: release the emergency stop and clear the supervisor's
-        latched trips. All or nothing: refused (CommandRejectedError) while a trip's
-        cause persists."""
-        return self.submit(lambda: self._do_estop_reset(source))
-
-    def _do_estop_reset(self, source: str) -> dict[str, Any]:
+        latched trips. All or nothing: refused while a trip's cause persists."""
         try:
             cleared = self.supervisor.reset()
         except ResetRefusedError as exc:
             raise CommandRejectedError(str(exc)) from exc
         result: dict[str, Any] | None = None
         if cleared:
-            result = self._emit("safety-reset", {"cleared": cleared, "source": source})
+            result = self._emit(EventKind.SAFETY_RESET, {"cleared": cleared,
+                                                         "source": request.source})
         if self.supervisor.release_estop():
-            result = self._emit("estop-reset", {"source": source})
+            result = self._emit(EventKind.ESTOP_RESET, {"source": request.source})
         if result is None:
-            step, t_s = self._where()
-            return {"kind": "estop-reset", "step": step, "t_s": t_s, "already": True}
+            return self._unchanged(EventKind.ESTOP_RESET)
         return {**result, "cleared": cleared}
 
-    def reset(self, source: str = "api") -> Future[Any]:
-        """Back to the scenario's initial state (learning cleared, master zeroed).
-
-        The emergency stop, if latched, stays latched.
-        """
-        return self.submit(lambda: self._do_reset(source))
-
-    def _do_reset(self, source: str) -> dict[str, Any]:
+    def _reset(self, request: Reset) -> dict[str, Any]:
+        """Back to the scenario's initial state (learning cleared, master zeroed); a
+        latched emergency stop stays latched."""
         sim = self._require_twin("reset the twin (reset-learning clears W and b)")
         from_step, from_t = self._where()
         if self._preset_run is not None:
             self._end_preset("reset")
         self._master = OperatorCommand.zero()
         sim.reset()
-        return self._emit("reset", {"from_step": from_step, "from_t_s": from_t,
-                                    "source": source})
+        return self._emit(EventKind.RESET, {"from_step": from_step, "from_t_s": from_t,
+                                            "source": request.source})
 
-    def reset_learning(self, source: str = "api") -> Future[Any]:
+    def _reset_learning(self, request: ResetLearning) -> dict[str, Any]:
         """W and b back to zero."""
-        return self.submit(lambda: self._do_reset_learning(source))
-
-    def _do_reset_learning(self, source: str) -> dict[str, Any]:
         self.runtime.reset_learning()
-        return self._emit("reset-learning", {"source": source})
+        return self._emit(EventKind.RESET_LEARNING, {"source": request.source})
 
-    def set_paused(self, paused: bool, source: str = "api") -> Future[Any]:
+    def _pause(self, request: Pause | Resume) -> dict[str, Any]:
         """Pause (the twin stops stepping; changes are still applied) or resume."""
-        return self.submit(lambda: self._do_set_paused(bool(paused), source))
-
-    def _do_set_paused(self, paused: bool, source: str) -> dict[str, Any]:
+        paused = isinstance(request, Pause)
         if paused == self._paused:
-            step, t_s = self._where()
-            return {"kind": "pause", "step": step, "t_s": t_s, "paused": paused,
-                    "already": True}
+            return {**self._unchanged(EventKind.PAUSE), "paused": paused}
         if paused:
             self._require_twin("pause (a robot's time does not stop; use the emergency "
                                "stop)")
         self._paused = paused
-        return self._emit("pause", {"paused": paused, "source": source})
+        return self._emit(EventKind.PAUSE, {"paused": paused, "source": request.source})
+
+    def _unchanged(self, kind: EventKind) -> dict[str, Any]:
+        """The answer to a request that found its change already made (no event)."""
+        step, t_s = self._where()
+        return {"kind": kind.value, "step": step, "t_s": t_s, "already": True}
+
+    HANDLERS: ClassVar[dict[type[Request], Callable[[ControlLoop, Any], dict[str, Any]]]] = {
+        SetParams: _set_params, SetMaster: _set_master, PlayPreset: _play_preset,
+        RotateEye: _rotate_eye, EStop: _estop, EStopReset: _estop_reset, Reset: _reset,
+        ResetLearning: _reset_learning, Pause: _pause, Resume: _pause,
+    }
 
     # ---- sinks and listeners (copy-on-write: the loop iterates without a lock) -------
 
@@ -791,18 +670,23 @@ class ControlLoop:
         return console_state(sample, self.status, self.stats(), self.safety_state)
 
 
-def console_state(sample: Sample, status: LoopStatus, stats: dict[str, Any],
-                  safety: dict[str, Any]) -> dict[str, Any]:
-    """The console's state: the sample as `Sample.to_dict()` plus estop, paused, params,
-    the held master command, the preset, loop stats and `safety` (the supervisor's
-    state, `Supervisor.state_dict()`, with the plant's health under "plant")."""
+def console_state(sample: Sample | dict[str, Any], status: LoopStatus,
+                  stats: dict[str, Any], safety: dict[str, Any],
+                  replayed_params: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The console's state, as the stream sends it: the sample as `Sample.to_dict()`
+    plus estop, paused, params, the held master command, the preset, loop stats and
+    `safety` (the supervisor's state, `Supervisor.state_dict()`, with the plant's health
+    under "plant"). For a replayed sample (a dict, with the parameters recorded with
+    it) the parameters and command are the recording's, the rest is live."""
+    replayed = replayed_params is not None
+    values = sample if isinstance(sample, dict) else sample.to_dict()
     return {
-        **sample.to_dict(),
+        **values,
         "estop": status.estop,
         "paused": status.paused,
-        "params": status.params.to_dict(),
-        "master_command": command_dict(status.master),
-        "preset": status.preset,
+        "params": replayed_params if replayed else status.params.to_dict(),
+        "master_command": values["master"] if replayed else command_dict(status.master),
+        "preset": None if replayed else status.preset,
         "loop": stats,
         "safety": safety,
     }

@@ -1,41 +1,33 @@
 """The console's control loop in a child process of its own.
 
 `LoopProcess` offers the parent the same requests and readings as `ControlLoop`
-(server.runtime.loop), which it runs, unchanged, in the child (`child_entry`): requests
-(one of CALLS) go over a socket pair, samples, events and the state come back over a
-one-way pipe. `dedicated_cpu` and `pin_process` give the child a CPU of its own. If the
-child dies, motion stops with it and requests fail with `CommandRejectedError`.
+(server.runtime.loop), which it runs, unchanged, in a child (server.runtime.loop_child):
+requests (controller.requests, pickled) go over a socket pair, samples, events and the
+state come back over a one-way pipe, on a CPU of the child's own when there are two
+(server.runtime.cpus). If the child dies, motion stops with it and requests fail with
+`CommandRejectedError`.
 Why and how: docs/modules.md.
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import fcntl
-import gc
 import itertools
 import logging
 import multiprocessing.connection
 import os
 import pickle
-import queue
 import selectors
-import signal
 import socket
-import struct
 import subprocess
 import sys
 import threading
-import time
 from collections import deque
 from collections.abc import Callable
 from concurrent.futures import Future
-from functools import partial
 from typing import Any
 
-import numpy as np
-
+from controller.requests import Request
 from controller.sample_buffer import SampleBuffer
 from controller.simulation import Sample
 from server.runtime.loop import (
@@ -44,256 +36,26 @@ from server.runtime.loop import (
     EventListener,
     LoopSpec,
     LoopStatus,
-    Preset,
     SampleSink,
     console_state,
 )
-from server.runtime.sample_rows import ROW_FLOATS, decode_sample, encode_sample
+from server.runtime.loop_child import (
+    FRAME_HEADER,
+    PIPE_SIZE_BYTES,
+    SAMPLE_FRAME,
+    START_TIMEOUT_S,
+    STATE_FRAME,
+    STOP_TIMEOUT_S,
+)
+from server.runtime.presets import Preset
+from server.runtime.sample_rows import decode_sample
 
 log = logging.getLogger(__name__)
 
-# The ControlLoop requests the parent may call by name.
-CALLS = ("set_params", "set_master", "play_preset", "rotate_eye", "estop", "estop_reset",
-         "reset", "reset_learning", "set_paused", "capture", "mark", "timing")
-STATE_PERIOD_S = 0.1
-START_TIMEOUT_S = 60.0
-STOP_TIMEOUT_S = 5.0
-# The child's interpreter hands the GIL to its helper threads within this (s).
-CHILD_SWITCH_INTERVAL_S = 0.0002
-
-# Samples wait at most this long (s) or this many bytes to be sent together.
-BATCH_S = 0.004
-BATCH_BYTES = 4096
-# What the child holds for a parent that has stopped reading before it drops frames.
-BACKLOG_BYTES = 1 << 20
-
-_HEADER = struct.Struct("<IBQ")
-_SAMPLE, _EVENT, _STATE = 1, 2, 3
-_PIPE_SIZE_BYTES = 1 << 20
-_F_SETPIPE_SZ = 1031  # fcntl's F_SETPIPE_SZ (Linux): a 1 MiB pipe, about 1.9 s at 1 kHz
+# Frames the parent keeps to hand to a sink attached late.
 _HISTORY_FRAMES = 4096
 _EXITED = "the control loop process has exited"
 
-
-# ---- the child ----------------------------------------------------------------------
-
-class _DataWriter:
-    """The child's sink, event listener and after-tick hook: frames onto the data pipe,
-    never blocking, all on the loop's thread (the pipe's only writer, so a write that
-    the pipe takes only in part just leaves the rest for the next).
-
-    Samples go out in batches: when BATCH_BYTES are waiting, or when the next tick would
-    make the oldest BATCH_S old (at a 10 ms period, every tick). One write, and one
-    wake-up of the parent, per batch instead of per step. An event goes out at once, with
-    the samples before it. Every STATE_PERIOD_S the loop's state (status, safety,
-    statistics) follows, also when no sample is made (paused, or a robot that sends
-    nothing): sent from here it costs the loop no hand-over of the interpreter lock to
-    another thread of its own. If the parent falls behind by BACKLOG_BYTES, new frames
-    are dropped and counted; the loop never waits.
-    """
-
-    name = "pipe"
-
-    def __init__(self, fd: int, period_s: float, state: Callable[[], Any]) -> None:
-        self.fd = fd
-        self.period_s = period_s
-        self.state = state
-        self.row = np.empty(ROW_FLOATS)
-        self.next_seq = 0
-        self.dropped = 0
-        self._unsent = bytearray()
-        self._oldest_s: float | None = None  # when the oldest unsent sample was made
-        self._next_state_s = 0.0
-
-    def sample(self, sample: Sample) -> None:
-        if self._queue(_SAMPLE, encode_sample(sample, self.row)) and self._oldest_s is None:
-            self._oldest_s = time.monotonic()
-        if len(self._unsent) >= BATCH_BYTES:
-            self.flush()
-
-    def event(self, kind: str, step: int, t_s: float, data: dict[str, Any]) -> None:
-        self._queue(_EVENT, pickle.dumps((kind, step, t_s, data)))
-        self.flush()
-
-    def after_tick(self) -> None:
-        now = time.monotonic()
-        if now >= self._next_state_s:
-            self._next_state_s = now + STATE_PERIOD_S
-            self._queue(_STATE, pickle.dumps(self.state()))
-            self.flush()
-        elif self._oldest_s is not None and now + self.period_s - self._oldest_s >= BATCH_S:
-            self.flush()
-
-    def flush(self) -> None:
-        """Write what the pipe takes now; keep the rest (never wait)."""
-        if not self._unsent:
-            return
-        try:
-            written = os.write(self.fd, self._unsent)
-        except BlockingIOError:
-            return  # the parent is behind: the frames wait here (up to BACKLOG_BYTES)
-        except OSError:  # the parent is gone; the request loop ends this process
-            written = len(self._unsent)
-        del self._unsent[:written]
-        if not self._unsent:
-            self._oldest_s = None
-
-    def _queue(self, kind: int, payload: bytes) -> bool:
-        """Append one frame (False: dropped, the backlog is full)."""
-        seq = self.next_seq
-        self.next_seq += 1
-        if len(self._unsent) >= BACKLOG_BYTES:
-            self.dropped += 1
-            return False
-        self._unsent += _HEADER.pack(len(payload), kind, seq)
-        self._unsent += payload
-        return True
-
-
-def allowed_cpus() -> set[int]:
-    """The CPUs this process may run on (empty where the system does not say)."""
-    return os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
-
-
-def dedicated_cpu() -> int | None:
-    """A CPU for the loop's process alone: the last one this process may use, if it may
-    use two or more (Linux; None elsewhere or on one CPU)."""
-    allowed = sorted(allowed_cpus())
-    return allowed[-1] if len(allowed) >= 2 else None
-
-
-def pin_process(cpus: set[int]) -> None:
-    """Run every thread of this process, and those it starts later, on `cpus` only
-    (best effort: Linux; refused or elsewhere, nothing changes)."""
-    if not hasattr(os, "sched_setaffinity") or not os.path.isdir("/proc/self/task"):
-        return
-    for thread_id in os.listdir("/proc/self/task"):  # one thread's affinity each
-        with contextlib.suppress(OSError):  # refused, or the thread has just ended
-            os.sched_setaffinity(int(thread_id), cpus)
-
-
-def _tighten_timing(cpu: int | None) -> None:
-    """Best effort: the CPU `cpu` for every thread of this process, a higher priority
-    and a 1 us timer slack (Linux's default slack of 50 us shows in every period). None
-    of these is needed; each may be refused."""
-    if cpu is not None:
-        pin_process({cpu})
-    with contextlib.suppress(OSError):
-        os.setpriority(os.PRIO_PROCESS, 0, -10)
-    with contextlib.suppress(OSError, AttributeError):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, in ns
-
-
-def child_entry() -> None:
-    """The child process's entry (`python -c`, so that no user script is re-run): the
-    request socket's and the data pipe's descriptors are its two arguments, and the
-    first request is the `LoopSpec`."""
-    requests = multiprocessing.connection.Connection(int(sys.argv[1]))
-    data_fd = int(sys.argv[2])
-    _, spec, cpu = requests.recv()
-    _child_main(spec, cpu, requests, data_fd)
-
-
-def _child_main(spec: LoopSpec, cpu: int | None,
-                requests: multiprocessing.connection.Connection, data_fd: int) -> None:
-    """Build the loop, run it, serve requests until told to stop (or the parent goes)."""
-    # Ctrl-C (or a SIGTERM to the whole group) stops the parent, which stops us in order.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    sys.setswitchinterval(CHILD_SWITCH_INTERVAL_S)
-    _tighten_timing(cpu)
-    try:
-        loop = spec.build()
-    except Exception as exc:
-        requests.send(("failed", f"{type(exc).__name__}: {exc}"))
-        return
-    # What exists now lives as long as the process: keep the collector from walking it
-    # (a full collection of the imported modules' objects takes milliseconds).
-    gc.freeze()
-    os.set_blocking(data_fd, False)
-    with contextlib.suppress(OSError):
-        fcntl.fcntl(data_fd, _F_SETPIPE_SZ, _PIPE_SIZE_BYTES)
-    versions = itertools.count(1)
-
-    def state() -> tuple[int, LoopStatus, dict[str, Any], dict[str, Any]]:
-        version = next(versions)  # taken before reading, so a newer status wins
-        return version, loop.status, loop.safety_state, loop.stats()
-
-    # Replies are pickled where they are made, on the loop's thread between two steps:
-    # the sender thread then only writes, and never holds the GIL the loop is waiting for.
-    outbox: queue.SimpleQueue[bytes | None] = queue.SimpleQueue()
-    writer = _DataWriter(data_fd, loop.period_s, state)
-    loop.add_sink(writer)
-    loop.add_event_listener(writer.event)
-    loop.after_tick = writer.after_tick
-    sender = threading.Thread(target=_send_forever, args=(requests, outbox),
-                              name="loop-sender", daemon=True)
-    loop.start()
-    outbox.put(pickle.dumps(("ready", state())))
-    sender.start()
-    try:
-        while True:
-            try:
-                message = requests.recv()
-            except (EOFError, OSError):
-                break  # the parent is gone
-            if message[0] == "stop":
-                break
-            _, call_id, name, kwargs = message
-            future: Future[Any] = Future()
-            with_state: Callable[[], Any] | None = state  # read on the loop's thread only
-            try:
-                if name not in CALLS:
-                    raise ValueError(f"unknown loop request {name!r}")
-                if name == "capture":
-                    future = loop.submit(lambda: (loop.capture(), writer.next_seq))
-                elif name == "mark":  # what has been sent so far, for a detach
-                    future = loop.submit(lambda: (writer.flush(), writer.next_seq)[1])
-                elif name == "timing":  # counters only: read them now, not between steps
-                    with_state = None
-                    future.set_result(loop.timing())
-                else:
-                    future = getattr(loop, name)(**kwargs)
-            except Exception as exc:  # a malformed request: answer it, keep serving
-                with_state = None
-                future = Future()
-                future.set_exception(exc)
-            future.add_done_callback(partial(_reply, outbox, call_id, with_state))
-    finally:
-        loop.stop()
-        writer.flush()  # the last batch, on this thread now that the loop's has ended
-        outbox.put(None)
-        sender.join(STOP_TIMEOUT_S)
-
-
-def _reply(outbox: queue.SimpleQueue, call_id: int, state: Callable[[], Any] | None,
-           future: Future[Any]) -> None:
-    """Answer one request, whatever happens (the parent waits on it)."""
-    error = future.exception()
-    try:
-        now = None if state is None else state()
-        if error is None:
-            outbox.put(pickle.dumps(("reply", call_id, True, future.result(), now)))
-            return
-    except Exception as exc:  # the answer itself failed (e.g. did not pickle)
-        error, now = exc, None
-    if not isinstance(error, ValueError | CommandRejectedError):
-        error = RuntimeError(f"{type(error).__name__}: {error}")
-    outbox.put(pickle.dumps(("reply", call_id, False, error, now)))
-
-
-def _send_forever(requests: multiprocessing.connection.Connection,
-                  outbox: queue.SimpleQueue) -> None:
-    """The child's sender thread: the replies, as they come."""
-    try:
-        while (message := outbox.get()) is not None:
-            requests.send_bytes(message)
-    except (BrokenPipeError, EOFError, OSError):
-        return  # the parent is gone
-
-
-# ---- the parent ---------------------------------------------------------------------
 
 class _Registered:
     """A parent-side sink or listener, fed the frames numbered from_seq on (and, once
@@ -359,7 +121,7 @@ class LoopProcess:
         data_read, data_write = os.pipe()
         try:
             self._process = subprocess.Popen(
-                [sys.executable, "-c", "from server.runtime.loop_process import child_entry; "
+                [sys.executable, "-c", "from server.runtime.loop_child import child_entry; "
                  "child_entry()", str(child_socket.fileno()), str(data_write)],
                 pass_fds=(child_socket.fileno(), data_write), stdin=subprocess.DEVNULL,
                 # numpy's BLAS must not start helper threads that compete with the loop.
@@ -445,37 +207,9 @@ class LoopProcess:
             future.set_exception(ValueError(f"cannot send {call}: {exc}"))
         return future
 
-    def set_params(self, changes: dict[str, Any], source: str = "api") -> Future[Any]:
-        return self._call("set_params", changes=dict(changes), source=source)
-
-    def set_master(self, theta1_rad_s: float, theta2_rad_s: float, insertion_mm_s: float,
-                   source: str = "api") -> Future[Any]:
-        return self._call("set_master", theta1_rad_s=theta1_rad_s,
-                          theta2_rad_s=theta2_rad_s, insertion_mm_s=insertion_mm_s,
-                          source=source)
-
-    def play_preset(self, name: str, source: str = "api") -> Future[Any]:
-        return self._call("play_preset", name=name, source=source)
-
-    def rotate_eye(self, angle_rad: float, axis: tuple[float, float, float],
-                   duration_s: float, source: str = "api") -> Future[Any]:
-        return self._call("rotate_eye", angle_rad=angle_rad, axis=tuple(axis),
-                          duration_s=duration_s, source=source)
-
-    def estop(self, source: str = "api") -> Future[Any]:
-        return self._call("estop", source=source)
-
-    def estop_reset(self, source: str = "api") -> Future[Any]:
-        return self._call("estop_reset", source=source)
-
-    def reset(self, source: str = "api") -> Future[Any]:
-        return self._call("reset", source=source)
-
-    def reset_learning(self, source: str = "api") -> Future[Any]:
-        return self._call("reset_learning", source=source)
-
-    def set_paused(self, paused: bool, source: str = "api") -> Future[Any]:
-        return self._call("set_paused", paused=bool(paused), source=source)
+    def request(self, request: Request) -> Future[Any]:
+        """An operator request (controller.requests), sent to the loop as it is."""
+        return self._call("request", request=request)
 
     def timing(self) -> dict[str, Any]:
         """As `ControlLoop.timing`, read in the child (a round trip of about a period)."""
@@ -617,7 +351,7 @@ class LoopProcess:
             while True:
                 for key, _ in selector.select(timeout=1.0):
                     if key.data == "data":
-                        chunk = os.read(self._data_fd, _PIPE_SIZE_BYTES)
+                        chunk = os.read(self._data_fd, PIPE_SIZE_BYTES)
                         if not chunk:
                             selector.unregister(key.fileobj)
                             continue
@@ -675,19 +409,19 @@ class LoopProcess:
 
     def _take_frames(self, pending: bytearray) -> None:
         offset = 0
-        while len(pending) - offset >= _HEADER.size:
-            length, kind, seq = _HEADER.unpack_from(pending, offset)
-            end = offset + _HEADER.size + length
+        while len(pending) - offset >= FRAME_HEADER.size:
+            length, kind, seq = FRAME_HEADER.unpack_from(pending, offset)
+            end = offset + FRAME_HEADER.size + length
             if len(pending) < end:
                 break
-            payload = bytes(pending[offset + _HEADER.size:end])
+            payload = bytes(pending[offset + FRAME_HEADER.size:end])
             offset = end
             self._next_seq = seq + 1
-            if kind == _STATE:
+            if kind == STATE_FRAME:
                 self._take_state(pickle.loads(payload))
                 continue
-            item = decode_sample(payload) if kind == _SAMPLE else pickle.loads(payload)
-            if kind == _SAMPLE:
+            item = decode_sample(payload) if kind == SAMPLE_FRAME else pickle.loads(payload)
+            if kind == SAMPLE_FRAME:
                 self.latest = item
             self._history.append((seq, kind, item))
             self._deliver(kind, item, self._sinks, self._listeners, seq)
@@ -699,12 +433,12 @@ class LoopProcess:
     def _deliver(self, kind: int, item: Any, sinks: tuple[_Registered, ...],
                  listeners: tuple[_Registered, ...], seq: int | None = None) -> None:
         """Hand one frame to the sinks (a sample) or listeners (an event) due it."""
-        for entry in (sinks if kind == _SAMPLE else listeners):
+        for entry in (sinks if kind == SAMPLE_FRAME else listeners):
             if seq is not None and (seq < entry.from_seq or (
                     entry.until_seq is not None and seq >= entry.until_seq)):
                 continue
             try:
-                if kind == _SAMPLE:
+                if kind == SAMPLE_FRAME:
                     entry.target.sample(item)
                 else:
                     entry.target(*item)

@@ -40,12 +40,10 @@ from starlette.routing import Match
 from controller.kinematics import HpsmKinematics
 from controller.plant import PlantFactory
 from controller.scenario import Scenario, build_scenario
-from server.runtime.loop import (
-    LoopSpec,
-    Preset,
-    paper_presets,
-)
-from server.runtime.loop_process import LoopProcess, allowed_cpus, pin_process
+from server.runtime.cpus import allowed_cpus, pin_process
+from server.runtime.loop import LoopSpec, console_state
+from server.runtime.loop_process import LoopProcess
+from server.runtime.presets import Preset, paper_presets
 from server.web.auth import (
     OPEN_ACCESS,
     OperatorAccess,
@@ -179,7 +177,7 @@ class Console:
 
     def encode_message(self, item: Any) -> str:
         """A stream message: the live state of `item` (a loop sample), or for a replay
-        tick, the replayed state (same keys, plus the live e-stop, pause and loop)."""
+        tick, the replayed state (`console_state` of the replayed sample)."""
         replayed = self.player.current() if isinstance(item, ReplayTick) else None
         if replayed is None:
             sample = None if isinstance(item, ReplayTick) else item
@@ -188,13 +186,10 @@ class Console:
                 return encode_json({"replay": None, "recording": self.recording_summary()})
             return encode_json({**state, "replay": None,
                                 "recording": self.recording_summary()})
-        status = self.loop.status
         latest = self.loop.latest
-        sample = replayed["sample"]
         return encode_json({
-            **sample, "params": replayed["params"], "estop": status.estop,
-            "paused": status.paused, "master_command": sample["master"], "preset": None,
-            "loop": self.loop.stats(),
+            **console_state(replayed["sample"], self.loop.status, self.loop.stats(),
+                            self.loop.safety_state, replayed_params=replayed["params"]),
             "replay": {**replayed["replay"], "rerun_force_mN": replayed["rerun_force_mN"]},
             "live": None if latest is None else {"step": latest.step, "t_s": latest.t_s},
             "recording": self.recording_summary()})

@@ -1,20 +1,21 @@
 """`/api/...`: the control loop's routes (health, info, state, stats, parameters,
 master, presets, eye rotation, e-stop, reset, pause) and `WS /api/stream`.
 
-Every body (`server.web.bodies`) forbids unknown keys, non-finite numbers and booleans
-for numbers, and states each value's unit and range in the OpenAPI schema; a body
-outside them gets 422 and changes nothing. The ranges are wide bounds of sense: the
-twin's own checks (`controller.params`, the loop) still apply within them.
+One route per operator request (controller.requests REQUESTS: its path, method and
+summary), with the body `server.web.bodies.body_for` makes from its definition: unknown
+keys, non-finite numbers and booleans for numbers are refused, each value's unit and
+range are in the OpenAPI schema, and a body outside them gets 422 and changes nothing.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import inspect
 import logging
-import math
+from collections.abc import Awaitable, Callable
 from concurrent.futures import Future
-from typing import Annotated, Any, Literal, Protocol
+from typing import Any, Protocol
 
 from fastapi import (
     APIRouter,
@@ -24,19 +25,17 @@ from fastapi import (
     WebSocketDisconnect,
 )
 from fastapi.responses import JSONResponse, Response
-from pydantic import Field, model_validator
 
-from controller.params import AIRS_VARIANTS, STRATEGIES
+from controller.params import STRATEGIES
+from controller.requests import REQUESTS, Request
 from controller.scenario import Scenario
 from server.runtime.loop import (
-    MASTER_MAX_INSERTION_MM_S,
-    MASTER_MAX_THETA_RAD_S,
     CommandRejectedError,
     command_dict,
 )
 from server.runtime.loop_process import LoopProcess
 from server.web.auth import OperatorAccess
-from server.web.bodies import Number, RequestBody
+from server.web.bodies import RequestBody, body_for, to_request
 from server.web.browser_messages import stream_message_refusal
 from server.web.close_codes import CLOSE_TRY_AGAIN_LATER
 from server.web.responses import amend_openapi, errors
@@ -66,86 +65,6 @@ class LiveConsole(Protocol):
 APPLY_TIMEOUT_S = 3.0
 
 
-class ParamsUpdate(RequestBody):
-    """A partial change of controller parameters (units in the names); keys left out or
-    null keep their value."""
-
-    strategy: Literal[STRATEGIES] | None = Field(  # type: ignore[valid-type]
-        None, description="fixed (kappa = 0), adaptive (the paper's), airs (Eq. 26-27)")
-    beta_mN: Number | None = Field(None, ge=0.0, le=10_000.0,
-                                   description="robot-caused threshold on |tau| (mN)")
-    c_mN: Number | None = Field(None, ge=0.0, le=10_000.0,
-                                description="human-caused margin above beta (mN)")
-    l_r: Number | None = Field(None, ge=0.0, le=100.0,
-                               description="learning rate (the paper's units, dimensionless)")
-    airs_C: Number | None = Field(None, ge=0.0, le=10.0,
-                                  description="AIRS deceleration proportion (1 = 100 %)")
-    thetadot_max_rad_s: Number | None = Field(
-        None, ge=0.0, le=1.0,
-        description="human-caused module's maximum rate per axis (rad/s)")
-    rcm_depth_mm: Number | None = Field(
-        None, gt=0.0, lt=100.0,
-        description="RCM in use, this far below gimbal A on the tool axis (mm)")
-    airs_variant: Literal[AIRS_VARIANTS] | None = Field(  # type: ignore[valid-type]
-        None, description="stall (motion into force stops) or literal (Eq. 27 as printed)")
-    lr_unit_mm_per_mN_rad2: Number | None = Field(
-        None, ge=0.0, le=1.0, description="the twin's value of one unit of l_r "
-                                          "(mm / (mN rad^2))")
-    rotation_deadband_rad_s: Number | None = Field(
-        None, ge=0.0, le=0.1,
-        description="|thetadot_hat| above this counts as a rotation command (rad/s)")
-    max_kappa_step_mm_per_rad: Number | None = Field(
-        None, ge=0.0, le=1000.0,
-        description="bound on the change of |kappa| per step (mm/rad); 0 = no bound")
-
-
-class MasterCommandBody(RequestBody):
-    """The virtual master's command, held until changed; keys left out are 0."""
-
-    theta1_rad_s: Number = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
-                                 description="rotation rate about the RCM, theta1 (rad/s)")
-    theta2_rad_s: Number = Field(0.0, ge=-MASTER_MAX_THETA_RAD_S, le=MASTER_MAX_THETA_RAD_S,
-                                 description="rotation rate about the RCM, theta2 (rad/s)")
-    insertion_mm_s: Number = Field(0.0, ge=-MASTER_MAX_INSERTION_MM_S,
-                                   le=MASTER_MAX_INSERTION_MM_S,
-                                   description="insertion speed along the tool (mm/s), "
-                                               "positive inwards")
-
-
-class PresetBody(RequestBody):
-    name: str = Field(min_length=1, max_length=64,
-                      description="a preset name from GET /api/master")
-
-
-AxisComponent = Annotated[Number, Field(ge=-1000.0, le=1000.0)]
-
-
-# An axis is a direction: one component at least this large (the schema says so too).
-MIN_AXIS_COMPONENT = 1e-6
-
-
-class EyeRotationBody(RequestBody):
-    """Turn the eye about its centre, from now (base frame, z up)."""
-
-    angle_rad: Number = Field(ge=-math.pi / 2, le=math.pi / 2,
-                              description="rotation angle (rad), within +-pi/2")
-    axis: tuple[AxisComponent, AxisComponent, AxisComponent] = Field(
-        (0.0, 1.0, 0.0), description="rotation axis through the eye centre (base frame; "
-                                     f"any length, components within +-1000, one of them "
-                                     f"at least {MIN_AXIS_COMPONENT:g} in magnitude)",
-        json_schema_extra={"contains": {"anyOf": [{"minimum": MIN_AXIS_COMPONENT},
-                                                  {"maximum": -MIN_AXIS_COMPONENT}]}})
-    duration_s: Number = Field(0.5, ge=0.0, le=60.0,
-                               description="ramp duration (s), 0 for a step")
-
-    @model_validator(mode="after")
-    def _axis_not_zero(self) -> EyeRotationBody:
-        if max(abs(v) for v in self.axis) < MIN_AXIS_COMPONENT:
-            raise ValueError(f"axis must have a component of at least "
-                             f"{MIN_AXIS_COMPONENT:g} in magnitude")
-        return self
-
-
 async def applied(future: Future[Any]) -> dict[str, Any]:
     """Wait for the loop to apply a request; map its refusal to an HTTP error."""
     try:
@@ -165,14 +84,34 @@ LOOP_ERRORS = errors(409, 422, 503)
 
 
 def document_presets(app: FastAPI, names: tuple[str, ...]) -> None:
-    """Name, in the app's OpenAPI schema, the presets `PresetBody` takes (this console's;
+    """Name, in the app's OpenAPI schema, the presets `PlayPresetBody` takes (this console's;
     any other name is answered 422)."""
     def amend(schema: dict[str, Any]) -> None:
-        preset = schema.get("components", {}).get("schemas", {}).get("PresetBody")
+        preset = schema.get("components", {}).get("schemas", {}).get("PlayPresetBody")
         if preset is not None:
             preset["properties"]["name"]["enum"] = list(names)
 
     amend_openapi(app, amend)
+
+
+def request_route(request: type[Request], loop: LoopProcess,
+                  refuse_motion_during_replay: Callable[[], None]
+                  ) -> Callable[..., Awaitable[dict[str, Any]]]:
+    """The route of one operator request: its body (`body_for`), if any, in; the loop's
+    answer out."""
+    body_model = body_for(request)
+
+    async def route(body: RequestBody | None = None) -> dict[str, Any]:
+        made = to_request(request, body)
+        if made.moves():
+            refuse_motion_during_replay()
+        return await applied(loop.request(made))
+
+    parameters = [] if body_model is None else [
+        inspect.Parameter("body", inspect.Parameter.KEYWORD_ONLY, annotation=body_model)]
+    route.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+        parameters, return_annotation=dict[str, Any])
+    return route
 
 
 def api_router(console: LiveConsole) -> APIRouter:
@@ -230,69 +169,17 @@ def api_router(console: LiveConsole) -> APIRouter:
     def get_params() -> dict[str, Any]:
         return loop.status.params.to_dict()
 
-    @router.put("/params", summary="change some controller parameters (422 on bad input)",
-                 responses=LOOP_ERRORS)
-    async def put_params(body: ParamsUpdate) -> dict[str, Any]:
-        return await applied(loop.set_params(body.model_dump(exclude_none=True),
-                                             source="api"))
-
     @router.get("/master", summary="the held master command, the preset playing, presets")
     def get_master() -> dict[str, Any]:
         status = loop.status
         return {**command_dict(status.master), "preset": status.preset,
                 "presets": {name: p.description for name, p in loop.presets.items()}}
 
-    @router.post("/master", summary="hold a virtual-master command (ends a preset)",
-                 responses=LOOP_ERRORS)
-    async def post_master(body: MasterCommandBody) -> dict[str, Any]:
-        if body.theta1_rad_s or body.theta2_rad_s or body.insertion_mm_s:
-            refuse_motion_during_replay()
-        return await applied(loop.set_master(body.theta1_rad_s, body.theta2_rad_s,
-                                             body.insertion_mm_s, source="api"))
-
-    @router.post("/master/preset", summary="play a master preset from now",
-                 responses=LOOP_ERRORS)
-    async def post_preset(body: PresetBody) -> dict[str, Any]:
-        refuse_motion_during_replay()
-        return await applied(loop.play_preset(body.name, source="api"))
-
-    @router.post("/eye-rotation", summary="rotate the eye about its centre from now",
-                 responses=LOOP_ERRORS)
-    async def post_eye_rotation(body: EyeRotationBody) -> dict[str, Any]:
-        refuse_motion_during_replay()
-        return await applied(loop.rotate_eye(body.angle_rad, body.axis, body.duration_s,
-                                             source="api"))
-
-    @router.post("/estop", summary="latch the emergency stop",
-                 responses=LOOP_ERRORS)
-    async def post_estop() -> dict[str, Any]:
-        return await applied(loop.estop(source="api"))
-
-    @router.post("/estop/reset", summary="release the emergency stop",
-                 responses=LOOP_ERRORS)
-    async def post_estop_reset() -> dict[str, Any]:
-        return await applied(loop.estop_reset(source="api"))
-
-    @router.post("/reset", summary="reset the twin to the scenario's initial state",
-                 responses=LOOP_ERRORS)
-    async def post_reset() -> dict[str, Any]:
-        refuse_motion_during_replay()
-        return await applied(loop.reset(source="api"))
-
-    @router.post("/reset-learning", summary="set the approximator's W and b to zero",
-                 responses=LOOP_ERRORS)
-    async def post_reset_learning() -> dict[str, Any]:
-        return await applied(loop.reset_learning(source="api"))
-
-    @router.post("/pause", summary="stop stepping the twin (changes still apply)",
-                 responses=LOOP_ERRORS)
-    async def post_pause() -> dict[str, Any]:
-        return await applied(loop.set_paused(True, source="api"))
-
-    @router.post("/resume", summary="step the twin again",
-                 responses=LOOP_ERRORS)
-    async def post_resume() -> dict[str, Any]:
-        return await applied(loop.set_paused(False, source="api"))
+    for request in REQUESTS:
+        router.add_api_route(request.path, request_route(request, loop,
+                                                         refuse_motion_during_replay),
+                             methods=[request.method], summary=request.summary(),
+                             responses=LOOP_ERRORS, name=request.__name__)
 
     @router.websocket("/stream")
     async def stream(websocket: WebSocket) -> None:

@@ -19,17 +19,31 @@ from typing import Any
 
 import viser
 
-from controller.params import STRATEGIES
+from controller.params import PARAMS, STRATEGIES
+from controller.requests import (
+    MASTER_MAX_INSERTION_MM_S,
+    EStop,
+    EStopReset,
+    Pause,
+    PlayPreset,
+    Request,
+    Reset,
+    ResetLearning,
+    Resume,
+    RotateEye,
+    SetMaster,
+    SetParams,
+)
 from controller.simulation import Sample
-from server.runtime.loop import MASTER_MAX_INSERTION_MM_S, LoopStatus
+from server.runtime.loop import LoopStatus
 from server.runtime.loop_process import LoopProcess
 from server.web.auth import OPEN_ACCESS, OperatorAccess
 from server.web.panel_access import PanelAccess
 from server.web.sessions_panel import OPERATOR_HOLD_S, SessionsPanel, SessionsView
-from server.web.twin_view import LEGEND
 from server.web.viser_loop import ViserLoop
 from sessions.live import LiveRecording
 from sessions.player import ConsolePlayer
+from sessions.scene import LEGEND
 
 
 @dataclass(frozen=True)
@@ -48,6 +62,10 @@ class _Binding:
     handle: Any
     read: Callable[[LoopStatus], Any]
     pending: Future[Any] | None = field(default=None)
+
+
+KEYBOARD = ("**Keyboard** (console page): arrows: theta1 / theta2; W / S: insert / retract; "
+            "release to stop; Esc: emergency stop.")
 
 
 class ConsolePanel:
@@ -92,23 +110,20 @@ class ConsolePanel:
         self.estop_reset_button = gui.add_button("Reset E-stop", disabled=True)
         self.status_md = gui.add_markdown("waiting for the first sample")
         self.notice_md = gui.add_markdown("", visible=False)
-        self.estop_button.on_click(self._clicked(lambda: self.loop.estop(source="panel")))
+        self.estop_button.on_click(self._clicked(lambda: EStop(source="panel")))
         self.estop_reset_button.on_click(
-            self._clicked(lambda: self.loop.estop_reset(source="panel")))
+            self._clicked(lambda: EStopReset(source="panel")))
 
         with gui.add_folder("Strategy and parameters"):
             strategy = gui.add_dropdown("strategy", STRATEGIES, initial_value=params.strategy)
             self._bind_param(strategy, "strategy", str)
-            sliders = (
-                ("beta (mN)", "beta_mN", 0.0, 500.0, 5.0),
-                ("c (mN)", "c_mN", 0.0, 500.0, 5.0),
-                ("l_r", "l_r", 0.0, 5.0, 0.1),
-                ("C (1 = 100 %)", "airs_C", 0.0, 2.0, 0.05),
-                ("thetadot_max (rad/s)", "thetadot_max_rad_s", 0.0, 0.5, 0.005),
-            )
-            for label, name, low, high, step in sliders:
+            for name, bounds in PARAMS.items():  # those with a slider, in their order
+                if bounds.slider is None or bounds.step is None:
+                    continue
+                low, high = bounds.slider
                 value = float(getattr(params, name))
-                handle = gui.add_slider(label, low, max(high, value), step, value)
+                handle = gui.add_slider(bounds.label, low, max(high, value), bounds.step,
+                                        value)
                 self._bind_param(handle, name, float)
 
         with gui.add_folder("Virtual master"):
@@ -125,14 +140,14 @@ class ConsolePanel:
                 self._bindings.append(binding)
                 handle.on_update(self._master_changed(binding))
             stop = gui.add_button("Stop master")
-            stop.on_click(self._clicked(lambda: self.loop.set_master(0.0, 0.0, 0.0, "panel")))
+            stop.on_click(self._clicked(lambda: SetMaster(source="panel")))
             names = sorted(self.loop.presets)
             if names:
                 labels = {"signal-set": "Paper signal set", "sweep": "Sweep"}
                 group = gui.add_button_group("presets", [labels.get(n, n) for n in names])
                 by_label = {labels.get(n, n): n for n in names}
                 group.on_click(lambda event: self._report(
-                    self.loop.play_preset(by_label[event.target.value], "panel")))
+                    self.loop.request(PlayPreset(by_label[event.target.value], source="panel"))))
                 self._motion_groups.append(group)  # button groups cannot be disabled
             self._motion_controls.extend(self.master_sliders)
 
@@ -142,7 +157,7 @@ class ConsolePanel:
             self.eye_duration = gui.add_number("duration (s)", 0.5, min=0.0, max=30.0,
                                                step=0.1)
             rotate = gui.add_button("Rotate eye")
-            rotate.on_click(self._clicked(lambda: self.loop.rotate_eye(
+            rotate.on_click(self._clicked(lambda: RotateEye(
                 math.radians(float(self.eye_angle.value)),
                 tuple(float(v) for v in self.eye_axis.value),
                 float(self.eye_duration.value), source="panel")))
@@ -150,13 +165,13 @@ class ConsolePanel:
 
         with gui.add_folder("Run"):
             self.pause_button = gui.add_button("Pause")
-            self.pause_button.on_click(self._clicked(lambda: self.loop.set_paused(
-                not self.loop.status.paused, source="panel")))
+            self.pause_button.on_click(self._clicked(lambda: (
+                Resume if self.loop.status.paused else Pause)(source="panel")))
             reset = gui.add_button("Reset twin")
-            reset.on_click(self._clicked(lambda: self.loop.reset(source="panel")))
+            reset.on_click(self._clicked(lambda: Reset(source="panel")))
             self._motion_controls.append(reset)
             gui.add_button("Reset learning").on_click(
-                self._clicked(lambda: self.loop.reset_learning(source="panel")))
+                self._clicked(lambda: ResetLearning(source="panel")))
 
         self.sessions: SessionsPanel | None = None
         if self.recording is not None and self.player is not None:
@@ -165,7 +180,7 @@ class ConsolePanel:
                                           self._motion_groups, self._show_notice)
 
         with gui.add_folder("Legend", expand_by_default=False):
-            gui.add_markdown(LEGEND)
+            gui.add_markdown(LEGEND + "\n\n" + KEYBOARD)
 
     def _show_notice(self, text: str) -> None:
         """On viser's loop: a notice shown for a few seconds."""
@@ -182,7 +197,7 @@ class ConsolePanel:
             if event.client is None:  # our own re-synchronisation, not the operator
                 return
             binding.pending = self._report(
-                self.loop.set_params({name: kind(handle.value)}, source="panel"))
+                self.loop.request(SetParams({name: kind(handle.value)}, source="panel")))
 
         handle.on_update(changed)
 
@@ -194,12 +209,13 @@ class ConsolePanel:
             insertion = max(-MASTER_MAX_INSERTION_MM_S, min(MASTER_MAX_INSERTION_MM_S,
                                                             insertion))
             binding.pending = self._report(
-                self.loop.set_master(theta1, theta2, insertion, source="panel"))
+                self.loop.request(SetMaster(theta1, theta2, insertion, source="panel")))
         return changed
 
-    def _clicked(self, request: Callable[[], Future[Any]]) -> Callable[[Any], None]:
+    def _clicked(self, request: Callable[[], Request]) -> Callable[[Any], None]:
+        """A button's handler: send the request it makes, show a refusal."""
         def on_click(event: Any) -> None:
-            self._report(request())
+            self._report(self.loop.request(request()))
         return on_click
 
     def _report(self, future: Future[Any]) -> Future[Any]:
@@ -207,7 +223,8 @@ class ConsolePanel:
         def done(f: Future[Any]) -> None:
             exc = f.exception()
             if exc is not None:
-                self.viser.run(self._show_notice, f"**Rejected:** {exc}")
+                # The loop process's reply thread calls this: it must not wait on viser.
+                self.viser.post(self._show_notice, f"**Rejected:** {exc}")
         future.add_done_callback(done)
         return future
 

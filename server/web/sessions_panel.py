@@ -12,7 +12,8 @@ from typing import Any
 
 import viser
 
-from controller.params import STRATEGIES
+from controller.params import PARAMS, STRATEGIES
+from controller.requests import SetMaster
 from server.runtime.loop import command_dict
 from server.runtime.loop_process import LoopProcess
 from server.web.viser_loop import ViserLoop
@@ -27,6 +28,15 @@ NO_SESSIONS = "(no sessions yet)"
 AS_RECORDED = "as recorded"
 # How often the panel re-reads the sessions directory for its list (s).
 SESSION_LIST_PERIOD_S = 5.0
+# The parameters the panel's re-simulation offers to change.
+RESIM_PARAMS = ("beta_mN", "c_mN", "l_r")
+
+
+def resim_label(name: str) -> str:
+    """A re-simulation input's label: "beta (re-run, mN)" (not "beta (mN)" again: labels
+    name the panel's inputs, and tests find them by it)."""
+    bounds = PARAMS[name]
+    return f"{bounds.symbol} (re-run{', ' + bounds.unit if bounds.unit else ''})"
 
 
 def speed_label(speed: float) -> str:
@@ -38,7 +48,7 @@ def hold_still_for_replay(loop: LoopProcess) -> None:
     operator no longer sees the live twin, so it must not keep moving."""
     status = loop.status
     if status.preset is not None or any(command_dict(status.master).values()):
-        loop.set_master(0.0, 0.0, 0.0, source="replay")
+        loop.request(SetMaster(0.0, 0.0, 0.0, source="replay"))
 
 
 def resim_text(resim: dict[str, Any]) -> str:
@@ -147,12 +157,11 @@ class SessionsPanel:
             self.resim_strategy = gui.add_dropdown("strategy (re-run)",
                                                    (AS_RECORDED, *STRATEGIES),
                                                    initial_value=AS_RECORDED)
-            # Not "beta (mN)" again: labels name the panel's inputs (and tests find them).
-            labels = {"beta_mN": "beta (re-run, mN)", "c_mN": "c (re-run, mN)",
-                      "l_r": "l_r (re-run)"}
-            self.resim_inputs = {key: gui.add_number(label, 0.0, min=0.0,
-                                                     step=0.1 if key == "l_r" else 5.0)
-                                 for key, label in labels.items()}
+            self.resim_inputs = {key: gui.add_number(resim_label(key), 0.0,
+                                                     min=PARAMS[key].low,
+                                                     max=PARAMS[key].high,
+                                                     step=PARAMS[key].step)
+                                 for key in RESIM_PARAMS}
             self.resim_button = gui.add_button("Re-simulate")
             self.resim_button.on_click(lambda event: self._session_action(self._resimulate))
             self.resim_md = gui.add_markdown("")

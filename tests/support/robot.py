@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from controller.requests import EStopReset, SetMaster
 from controller.safety import SafetyLimits
 from controller.scenario import Scenario, build_scenario, load_scenario
 from controller.simulation import Sample, Simulation
@@ -102,7 +103,7 @@ class Rig:
         return [s for s in (self.period() for _ in range(n)) if s is not None]
 
     def reset(self) -> dict[str, Any]:
-        future = self.loop.estop_reset()
+        future = self.loop.request(EStopReset())
         self.period()
         return future.result(timeout=0)
 
@@ -114,7 +115,7 @@ class Rig:
                 break
         self.periods(3)  # acks of our commands come back: the readings are fresh
         self.reset()
-        master = self.loop.set_master(0.05, 0.0, 0.1)
+        master = self.loop.request(SetMaster(0.05, 0.0, 0.1))
         moving = self.periods(10)
         master.result(timeout=0)
         assert all(np.any(s.qdot_cmd_mm_s != 0.0) for s in moving[1:])

@@ -49,7 +49,7 @@ def test_set_changes_the_run(capsys: pytest.CaptureFixture[str]) -> None:
     (["--scenario", "phantom-sweep", "--strategy", "magic"], "invalid choice"),
     (["--scenario", "phantom-sweep", "--set", "no_such_key=1"], "unknown key"),
     (["--scenario", "phantom-sweep", "--set", "beta_mN=abc"], "invalid value for beta_mN"),
-    (["--scenario", "phantom-sweep", "--set", "beta_mN=-5"], "beta_mN must be >= 0"),
+    (["--scenario", "phantom-sweep", "--set", "beta_mN=-5"], "beta_mN must be in [0, 10000] mN"),
     (["--scenario", "phantom-sweep", "--set", "strategy=\"magic\""], "unknown strategy"),
     (["--scenario", "phantom-sweep", "--set", "run.step_s=0"], "step_s"),
     (["--scenario", "phantom-sweep", "--set", "beta_mN"], "key=value"),

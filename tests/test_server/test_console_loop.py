@@ -11,16 +11,25 @@ import numpy as np
 import pytest
 from support.loop import FakeRecorder
 
+from controller.events import EventKind
+from controller.requests import (
+    EStop,
+    EStopReset,
+    Pause,
+    PlayPreset,
+    Reset,
+    ResetLearning,
+    Resume,
+    RotateEye,
+    SetMaster,
+    SetParams,
+)
 from controller.safety import SafetyLimits
 from controller.sample_buffer import SampleBuffer
 from controller.scenario import load_scenario
 from controller.simulation import Sample, Simulation
-from server.runtime.loop import (
-    EVENT_KINDS,
-    CommandRejectedError,
-    ControlLoop,
-    paper_presets,
-)
+from server.runtime.loop import CommandRejectedError, ControlLoop
+from server.runtime.presets import paper_presets
 
 PERIOD_S = 0.01
 
@@ -41,7 +50,7 @@ def test_a_change_takes_effect_at_the_step_its_event_names() -> None:
     loop.add_sink(recorder)
     loop.add_event_listener(recorder.event)
     run(loop, 5)
-    future = loop.set_params({"strategy": "fixed", "beta_mN": 42.0})
+    future = loop.request(SetParams({"strategy": "fixed", "beta_mN": 42.0}))
     assert not future.done()  # applied by the loop, between steps
     sample = loop.tick()
     result = future.result(timeout=0)
@@ -64,7 +73,7 @@ def test_an_invalid_change_is_refused_and_changes_nothing(changes: dict[str, Any
     events: list[str] = []
     loop.add_event_listener(lambda kind, *_: events.append(kind))
     before = loop.sim.params
-    future = loop.set_params(changes)
+    future = loop.request(SetParams(changes))
     loop.tick()
     with pytest.raises(ValueError):
         future.result(timeout=0)
@@ -77,7 +86,7 @@ def test_an_empty_change_changes_nothing_and_sends_no_event() -> None:
     events: list[str] = []
     loop.add_event_listener(lambda kind, *_: events.append(kind))
     before = loop.sim.params
-    future = loop.set_params({})
+    future = loop.request(SetParams({}))
     loop.tick()
     assert future.result(timeout=0)["params"] == before.to_dict()
     assert loop.sim.params == before and events == []
@@ -86,12 +95,12 @@ def test_an_empty_change_changes_nothing_and_sends_no_event() -> None:
 def test_master_command_moves_the_twin_and_bad_values_are_refused() -> None:
     loop = make_loop("fixed")
     run(loop, 3)
-    loop.set_master(0.05, 0.0, 0.0, source="test")
+    loop.request(SetMaster(0.05, 0.0, 0.0, source="test"))
     samples = run(loop, 20)
     assert samples[0].master.theta_rad_s[0] == 0.05
     assert samples[-1].theta_rad[0] > samples[0].theta_rad[0]
     for bad in ((float("inf"), 0.0, 0.0), (0.0, 10.0, 0.0), (0.0, 0.0, -100.0)):
-        future = loop.set_master(*bad)
+        future = loop.request(SetMaster(*bad))
         loop.tick()
         with pytest.raises(ValueError):
             future.result(timeout=0)
@@ -100,11 +109,11 @@ def test_master_command_moves_the_twin_and_bad_values_are_refused() -> None:
 
 def test_emergency_stop_latches_zero_velocity_and_no_learning() -> None:
     loop = make_loop("adaptive")
-    loop.set_master(0.05, 0.0, 0.2)
+    loop.request(SetMaster(0.05, 0.0, 0.2))
     run(loop, 50)
     weights = loop.sim.learning.weights.copy()
-    loop.estop(source="test")
-    loop.rotate_eye(np.pi / 18, (0.0, 1.0, 0.0), 0.2)  # a disturbance is still allowed
+    loop.request(EStop(source="test"))
+    loop.request(RotateEye(np.pi / 18, (0.0, 1.0, 0.0), 0.2))  # a disturbance is still allowed
     held = run(loop, 80)
     assert all(np.all(s.qdot_cmd_mm_s == 0.0) and not s.learning for s in held)
     assert held[-1].step == held[0].step + 79  # the twin keeps stepping
@@ -113,11 +122,11 @@ def test_emergency_stop_latches_zero_velocity_and_no_learning() -> None:
     np.testing.assert_array_equal(loop.sim.learning.weights, weights)
     assert loop.status.estop and loop.status.master.theta_rad_s[0] == 0.0
 
-    for request in (loop.set_master(0.05, 0.0, 0.0), loop.play_preset("sweep")):
+    for request in (loop.request(SetMaster(0.05, 0.0, 0.0)), loop.request(PlayPreset("sweep"))):
         loop.tick()
         with pytest.raises(CommandRejectedError):
             request.result(timeout=0)
-    loop.estop_reset()
+    loop.request(EStopReset())
     loop.tick()
     assert not loop.status.estop
     # Released, the adaptive strategy reacts to the force again (human-caused module).
@@ -128,14 +137,14 @@ def test_emergency_stop_latches_zero_velocity_and_no_learning() -> None:
 def test_pause_stops_stepping_but_still_applies_changes() -> None:
     loop = make_loop()
     run(loop, 4)
-    loop.set_paused(True)
+    loop.request(Pause())
     assert loop.tick() is None
     step = loop.sim.step_index
-    future = loop.set_params({"c_mN": 55.0})
+    future = loop.request(SetParams({"c_mN": 55.0}))
     assert loop.tick() is None
     assert future.result(timeout=0)["params"]["c_mN"] == 55.0
     assert loop.sim.step_index == step
-    loop.set_paused(False)
+    loop.request(Resume())
     assert loop.tick().step == step
 
 
@@ -143,18 +152,18 @@ def test_reset_and_reset_learning() -> None:
     loop = make_loop("adaptive")
     recorder = FakeRecorder()
     loop.add_event_listener(recorder.event)
-    loop.set_master(0.05, 0.0, 0.0)
+    loop.request(SetMaster(0.05, 0.0, 0.0))
     run(loop, 40)
-    loop.rotate_eye(np.pi / 18, (0.0, 1.0, 0.0), 0.1)
+    loop.request(RotateEye(np.pi / 18, (0.0, 1.0, 0.0), 0.1))
     run(loop, 60)
     assert np.any(loop.sim.learning.weights != 0.0)
-    loop.set_paused(True)
-    loop.reset_learning()
+    loop.request(Pause())
+    loop.request(ResetLearning())
     loop.tick()
     assert np.all(loop.sim.learning.weights == 0.0) and np.all(loop.sim.learning.bias == 0.0)
-    loop.set_paused(False)
+    loop.request(Resume())
     at_reset = loop.sim.step_index
-    loop.reset()
+    loop.request(Reset())
     first = loop.tick()
     assert first.step == 0 and first.t_s == 0.0
     assert np.all(first.q_mm == loop.sim.scenario.initial_q_mm)
@@ -163,7 +172,7 @@ def test_reset_and_reset_learning() -> None:
     assert (kind, step, t_s) == ("reset", 0, 0.0)
     assert data["from_step"] == at_reset
     assert {"reset", "reset-learning", "eye-rotation", "master"} <= \
-        {k for k, *_ in recorder.events} <= set(EVENT_KINDS)
+        {k for k, *_ in recorder.events} <= set(EventKind)
 
 
 def test_signal_set_preset_plays_the_script_by_twin_time() -> None:
@@ -172,7 +181,7 @@ def test_signal_set_preset_plays_the_script_by_twin_time() -> None:
     recorder = FakeRecorder()
     loop.add_event_listener(recorder.event)
     run(loop, 7)
-    loop.play_preset("signal-set")
+    loop.request(PlayPreset("signal-set"))
     first_segment = base.master.segments[0]
     samples = run(loop, 3)
     assert samples[0].master.theta_rad_s[0] == first_segment.theta1_rad_s
@@ -225,7 +234,7 @@ def test_a_preset_that_plays_out_ends_after_its_last_sample() -> None:
     loop.add_sink(recorder)
     loop.add_event_listener(recorder.event)
     run(loop, 3)
-    loop.play_preset("signal-set")
+    loop.request(PlayPreset("signal-set"))
     while loop.tick() is not None and loop.status.preset is not None:
         pass
     run(loop, 2)
@@ -242,7 +251,7 @@ def test_a_trip_during_a_preset_ends_it_after_the_held_sample() -> None:
     recorder = InterleavedRecorder()
     loop.add_sink(recorder)
     loop.add_event_listener(recorder.event)
-    loop.play_preset("signal-set")
+    loop.request(PlayPreset("signal-set"))
     while not loop.status.tripped:
         assert loop.tick() is not None
     run(loop, 2)
@@ -253,14 +262,14 @@ def test_a_trip_during_a_preset_ends_it_after_the_held_sample() -> None:
 
 def test_sweep_preset_reverses_and_a_master_command_replaces_it() -> None:
     loop = make_loop("fixed")
-    loop.play_preset("sweep")
+    loop.request(PlayPreset("sweep"))
     samples = run(loop, 1500)
     rates = {float(np.sign(s.master.theta_rad_s[0])) for s in samples}
     assert rates == {-1.0, 1.0}
-    loop.set_master(0.0, 0.0, 0.0)
+    loop.request(SetMaster(0.0, 0.0, 0.0))
     loop.tick()
     assert loop.status.preset is None
-    unknown = loop.play_preset("nope")
+    unknown = loop.request(PlayPreset("nope"))
     loop.tick()
     with pytest.raises(ValueError, match="unknown preset"):
         unknown.result(timeout=0)
@@ -304,7 +313,7 @@ def test_the_thread_keeps_absolute_deadlines_and_stops_cleanly() -> None:
     loop.start()
     try:
         time.sleep(0.5)
-        future = loop.set_params({"beta_mN": 60.0})
+        future = loop.request(SetParams({"beta_mN": 60.0}))
         assert future.result(timeout=2)["params"]["beta_mN"] == 60.0
     finally:
         loop.stop()
@@ -313,7 +322,7 @@ def test_the_thread_keeps_absolute_deadlines_and_stops_cleanly() -> None:
     assert steps > 10
     stats = loop.stats()
     assert stats["period_p50_ms"] == pytest.approx(PERIOD_S * 1000, rel=0.5)
-    late = loop.set_params({"beta_mN": 70.0})
+    late = loop.request(SetParams({"beta_mN": 70.0}))
     with pytest.raises(CommandRejectedError):
         late.result(timeout=1)
 

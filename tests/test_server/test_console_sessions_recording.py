@@ -11,10 +11,12 @@ import numpy as np
 import pytest
 from support import polling
 
+from controller.requests import RotateEye, SetMaster, SetParams
 from controller.scenario import load_scenario
 from controller.simulation import Simulation
 from controller.step import OperatorCommand
-from server.runtime.loop import Attachment, ControlLoop, paper_presets
+from server.runtime.loop import Attachment, ControlLoop
+from server.runtime.presets import paper_presets
 from sessions.live import LiveRecording, RecordingStateError, _Tap
 from sessions.reader import load_session
 from sessions.recording import RecordingError
@@ -32,7 +34,7 @@ def run(loop: ControlLoop, ticks: int) -> list:
 
 def test_a_live_recording_holds_every_step_from_its_start(tmp_path: Path) -> None:
     loop = make_loop()
-    loop.set_master(0.05, 0.0, 0.1)
+    loop.request(SetMaster(0.05, 0.0, 0.1))
     run(loop, 30)  # the twin is already moving when the recording starts
     recording = LiveRecording(loop, tmp_path / "sessions")
     state = recording.start("by hand")
@@ -40,8 +42,8 @@ def test_a_live_recording_holds_every_step_from_its_start(tmp_path: Path) -> Non
     path = tmp_path / "sessions" / state["file"]
     assert recording.active_paths() == {path}
     samples = run(loop, 20)
-    loop.rotate_eye(0.1, (0.0, 1.0, 0.0), 0.2)
-    loop.set_params({"beta_mN": 60.0, "strategy": "airs"})
+    loop.request(RotateEye(0.1, (0.0, 1.0, 0.0), 0.2))
+    loop.request(SetParams({"beta_mN": 60.0, "strategy": "airs"}))
     samples += run(loop, 30)
     with pytest.raises(RecordingStateError, match="already recording"):
         recording.start()

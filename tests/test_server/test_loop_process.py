@@ -20,9 +20,21 @@ from support import polling
 from support.console import served_console
 from support.loop import FakeRecorder
 
+from controller.requests import (
+    EStop,
+    EStopReset,
+    Pause,
+    PlayPreset,
+    Resume,
+    RotateEye,
+    SetMaster,
+    SetParams,
+)
 from controller.scenario import load_scenario
-from server.runtime.loop import CommandRejectedError, LoopSpec, paper_presets
-from server.runtime.loop_process import LoopProcess, dedicated_cpu
+from server.runtime.cpus import dedicated_cpu
+from server.runtime.loop import CommandRejectedError, LoopSpec
+from server.runtime.loop_process import LoopProcess
+from server.runtime.presets import paper_presets
 from server.web.app import live_scenario
 
 PERIOD_S = 0.005
@@ -48,21 +60,21 @@ def loop() -> Iterator[LoopProcess]:
 
 def test_requests_answer_as_in_process_and_the_status_follows(loop: LoopProcess) -> None:
     assert loop.running and loop.plant_kind == "twin"
-    result = loop.set_params({"beta_mN": 80.0}).result(5)
+    result = loop.request(SetParams({"beta_mN": 80.0})).result(5)
     assert result["params"]["beta_mN"] == 80.0 and result["step"] >= 0
     assert loop.status.params.beta_mN == 80.0  # current once the future is done
     with pytest.raises(ValueError, match="beta"):
-        loop.set_params({"beta_mN": -1.0}).result(5)
+        loop.request(SetParams({"beta_mN": -1.0})).result(5)
     assert loop.status.params.beta_mN == 80.0  # nothing changed
     with pytest.raises(ValueError, match="unknown preset"):
-        loop.play_preset("no-such-preset").result(5)
+        loop.request(PlayPreset("no-such-preset")).result(5)
     with pytest.raises(ValueError, match="unknown loop request"):
         loop._call("stop").result(5)
-    loop.estop().result(5)
+    loop.request(EStop()).result(5)
     assert loop.status.estop
     with pytest.raises(CommandRejectedError, match="emergency stop"):
-        loop.set_master(0.1, 0.0, 0.0).result(5)
-    loop.estop_reset().result(5)
+        loop.request(SetMaster(0.1, 0.0, 0.0)).result(5)
+    loop.request(EStopReset()).result(5)
     assert not loop.status.estop
 
 
@@ -84,13 +96,13 @@ def test_samples_are_the_in_process_loop_samples_bit_for_bit(loop: LoopProcess) 
 
 
 def test_an_attached_sink_starts_exactly_at_the_captured_state(loop: LoopProcess) -> None:
-    loop.play_preset("signal-set").result(5)
+    loop.request(PlayPreset("signal-set")).result(5)
     time.sleep(0.1)
     collector = FakeRecorder()
     attachment = loop.attach(collector, collector.event).result(5)
     assert attachment.twin_state.step_index == attachment.step
     assert attachment.params == loop.status.params
-    loop.rotate_eye(0.05, (0.0, -1.0, 0.0), 0.1, source="test").result(5)
+    loop.request(RotateEye(0.05, (0.0, -1.0, 0.0), 0.1, source="test")).result(5)
     wait_for(lambda: len(collector.samples) >= 30)
     steps = [s.step for s in collector.samples]
     assert steps[0] == attachment.step
@@ -108,7 +120,7 @@ def test_a_detached_recorder_has_everything_before_the_detach_and_nothing_after(
     collector = FakeRecorder()
     loop.attach(collector, collector.event).result(5)
     time.sleep(0.05)
-    rotated = loop.rotate_eye(0.05, (0.0, -1.0, 0.0), 0.1, source="test").result(5)
+    rotated = loop.request(RotateEye(0.05, (0.0, -1.0, 0.0), 0.1, source="test")).result(5)
     loop.detach(collector, collector.event).result(5)  # at once after the change
     assert [e[1] for e in collector.events if e[0] == "eye-rotation"] == [rotated["step"]]
     steps = [s.step for s in collector.samples]
@@ -121,20 +133,24 @@ def test_a_detached_recorder_has_everything_before_the_detach_and_nothing_after(
 def test_a_malformed_request_is_answered_and_the_loop_keeps_serving(
         loop: LoopProcess) -> None:
     with pytest.raises(RuntimeError, match="TypeError"):
-        loop._call("set_master", no_such_argument=1.0).result(5)
-    assert loop.set_params({"c_mN": 90.0}).result(5)["params"]["c_mN"] == 90.0
+        loop._call("request", no_such_argument=1.0).result(5)
+    with pytest.raises(ValueError, match="unknown loop request 'set_master'"):
+        loop._call("request", request="set_master").result(5)
+    with pytest.raises(ValueError, match="unknown loop request"):
+        loop._call("set_master", theta1_rad_s=0.1).result(5)
+    assert loop.request(SetParams({"c_mN": 90.0})).result(5)["params"]["c_mN"] == 90.0
     assert loop.running
 
 
 def test_the_state_keeps_coming_while_no_sample_is_made(loop: LoopProcess) -> None:
-    loop.set_paused(True).result(5)
+    loop.request(Pause()).result(5)
     assert loop.status.paused
     before = loop.stats()
     time.sleep(0.5)
     after = loop.stats()
     assert after["ticks"] > before["ticks"] + 0.2 / PERIOD_S  # the loop ticks, paused
     assert after["steps"] == before["steps"]
-    loop.set_paused(False).result(5)
+    loop.request(Resume()).result(5)
 
 
 def test_timing_counts_every_period(loop: LoopProcess) -> None:
@@ -154,7 +170,7 @@ def test_a_dead_child_stops_the_loop_not_the_parent(loop: LoopProcess) -> None:
     os.kill(pending, signal.SIGKILL)
     wait_for(lambda: not loop.running)
     with pytest.raises(CommandRejectedError, match="exited"):
-        loop.set_master(0.0, 0.0, 0.0).result(5)
+        loop.request(SetMaster(0.0, 0.0, 0.0)).result(5)
     assert loop.state_dict() is not None  # the last state stays readable
     loop.stop()  # and stopping it again is harmless
 
@@ -174,7 +190,7 @@ def test_the_child_exits_when_its_parent_is_killed() -> None:
         from controller.scenario import load_scenario
         from server.web.app import live_scenario
         from server.runtime.loop import LoopSpec
-        from server.runtime.loop_process import LoopProcess, dedicated_cpu
+        from server.runtime.loop_process import LoopProcess
         loop = LoopProcess(LoopSpec(live_scenario(load_scenario("phantom-master-slave"),
                                                   0.005), {}))
         loop.start()

@@ -20,6 +20,7 @@ import pytest
 from mcap.reader import make_reader
 from support.robot import PERIOD_S, STALE, Rig
 
+from controller.requests import EStopReset, SetMaster
 from controller.safety import SafetyLimits
 from controller.simulation import Sample
 from server.robot import protocol as rp
@@ -203,7 +204,7 @@ def test_a_force_spike_above_the_limit_stops_motion_within_one_period(rig: Rig) 
     assert periods == 1  # the first reading above the limit already commands zero
     assert samples[-1].tau_norm_mN > limit and not samples[-1].learning
     assert rig.trips()[-1][:2] == (samples[-1].step, "force-limit")
-    assert rig.loop.estop_reset() is not None
+    assert rig.loop.request(EStopReset()) is not None
     rig.period()
     assert rig.loop.status.tripped == ("force-limit",)  # refused while the force is high
     rig.robot.clear("spike")
@@ -230,7 +231,7 @@ def test_a_disconnect_mid_motion_stops_it_and_the_reconnect_waits_for_a_reset(
     assert periods == (1 if rig.transport == "tcp" else STALE)
     rig.periods(int(0.6 / PERIOD_S))  # longer than the disconnect timeout
     assert "disconnected" in rig.loop.status.tripped
-    refused = rig.loop.estop_reset()
+    refused = rig.loop.request(EStopReset())
     rig.period()
     assert refused.exception() is not None  # not while the robot is away
     rig.robot.clear("silent")  # the cable is back
@@ -239,7 +240,7 @@ def test_a_disconnect_mid_motion_stops_it_and_the_reconnect_waits_for_a_reset(
     held = rig.periods(20)
     assert all(np.all(s.qdot_cmd_mm_s == 0.0) for s in held)  # connected, still held
     assert set(rig.reset()["cleared"]) >= {"disconnected"}
-    master = rig.loop.set_master(0.05, 0.0, 0.0)
+    master = rig.loop.request(SetMaster(0.05, 0.0, 0.0))
     moving = rig.periods(5)
     master.result(timeout=0)
     assert any(np.any(s.qdot_cmd_mm_s != 0.0) for s in moving)
@@ -263,7 +264,7 @@ def test_a_robot_killed_and_restarted_needs_a_reset_before_it_moves(rig: Rig) ->
     assert "robot-restarted" in state["tripped"]
     assert not rig.robot.moving  # the new robot got only disabled commands
     rig.reset()
-    master = rig.loop.set_master(0.05, 0.0, 0.0)
+    master = rig.loop.request(SetMaster(0.05, 0.0, 0.0))
     rig.periods(5)
     master.result(timeout=0)
     assert rig.robot.moving

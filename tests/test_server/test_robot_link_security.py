@@ -23,6 +23,7 @@ import pytest
 from support import polling
 from support.robot import KEY, PERIOD_S, STALE, Rig
 
+from controller.requests import EStop, EStopReset, SetMaster
 from controller.scenario import load_scenario
 from server.robot import protocol as rp
 from server.robot.fake_robot import FakeRobot
@@ -111,7 +112,7 @@ def test_a_third_party_process_cannot_command_the_driver(udp_rig: Rig,
                                                          with_key: bool) -> None:
     rig = udp_rig
     rig.start_moving()
-    rig.loop.estop()
+    rig.loop.request(EStop())
     rig.periods(5)
     still = robot_q(rig)
     attacker = attack(rig.robot.port, 1.0, KEY if with_key else b"")
@@ -303,7 +304,7 @@ def test_a_wrong_key_never_connects_and_never_moves(tmp_path: Path) -> None:
     rig.periods(100)
     assert not rig.plant.connected and rig.plant.pairings == 0
     assert rig.robot.rejected["authentication"] > 0 and rig.robot.pairings == 0
-    refused = rig.loop.estop_reset()
+    refused = rig.loop.request(EStopReset())
     rig.period()
     assert refused.exception() is not None
     np.testing.assert_array_equal(robot_q(rig), q)
@@ -326,7 +327,7 @@ def test_shared_key_motion_estop_acknowledged_by_the_robots_latch(udp_rig: Rig) 
     assert rig.robot.moving and np.any(moving[-1].q_mm != moving[0].q_mm)
     health = rig.loop.safety_state["plant"]
     assert health["authenticated"] and health["robot_stop_latched"] is False
-    rig.loop.estop()
+    rig.loop.request(EStop())
     rig.periods(3)
     assert rig.robot.stop_latched and not rig.robot.moving
     health = rig.loop.safety_state["plant"]
@@ -335,7 +336,7 @@ def test_shared_key_motion_estop_acknowledged_by_the_robots_latch(udp_rig: Rig) 
     rig.periods(10)
     np.testing.assert_array_equal(robot_q(rig), q)  # the robot's latch holds it
     rig.reset()  # the operator's reset releases the robot's latch too
-    master = rig.loop.set_master(0.05, 0.0, 0.1)
+    master = rig.loop.request(SetMaster(0.05, 0.0, 0.1))
     rig.periods(5)
     master.result(timeout=0)
     assert not rig.robot.stop_latched and rig.robot.moving
@@ -391,7 +392,7 @@ def test_the_panel_says_whether_the_robot_acknowledged_the_estop(tmp_path: Path)
         console.start()
         wait_for(lambda: console.loop.safety_state["plant"]["connected"], what="the robot")
         assert "stop latch" not in console.scene.panel.status_md.content
-        console.loop.estop().result(timeout=10)
+        console.loop.request(EStop()).result(timeout=10)
         wait_for(lambda: "the robot's own stop latch: **acknowledged**" in
                  console.scene.panel.status_md.content, what="the panel's acknowledgement")
         assert robot.stop_latched

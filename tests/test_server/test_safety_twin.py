@@ -16,11 +16,13 @@ import pytest
 
 from controller.cycle import twin_cycle
 from controller.master import MasterScript
+from controller.requests import EStop, EStopReset, Pause, Reset, RotateEye, SetMaster, SetParams
 from controller.safety import with_safety_overrides
 from controller.scenario import Scenario, build_scenario, load_scenario
 from controller.simulation import Sample, Simulation, run_scenario
 from server.robot.network_plant import NetworkPlant
-from server.runtime.loop import CommandRejectedError, ControlLoop, paper_presets
+from server.runtime.loop import CommandRejectedError, ControlLoop
+from server.runtime.presets import paper_presets
 from sessions.live import LiveRecording
 from sessions.reader import load_session
 from sessions.recording import Recorder, start_recording
@@ -87,14 +89,14 @@ def test_held_steps_re_simulate_bit_for_bit_also_from_a_recording_started_held(
     recording that starts while the emergency stop holds the twin re-runs held: with
     the eye turned, an adaptive twin let go would turn itself (human-caused module)."""
     loop = ControlLoop(Simulation.from_scenario(live(load_scenario("phantom-master-slave"))))
-    loop.estop()
-    loop.rotate_eye(np.pi / 18, (1.0, 0.0, 0.0), 0.2)
+    loop.request(EStop())
+    loop.request(RotateEye(np.pi / 18, (1.0, 0.0, 0.0), 0.2))
     run(loop, 40)
     assert loop.latest.tau_norm_mN > 200.0  # above beta + c
     recording = LiveRecording(loop, tmp_path)
     state = recording.start("held")
     run(loop, 20)
-    loop.estop_reset()
+    loop.request(EStopReset())
     run(loop, 20)
     recording.stop()
     session = load_session(tmp_path / state["file"])
@@ -116,9 +118,9 @@ def test_the_hard_force_limit_stops_motion_within_one_period_and_freezes_learnin
     events = Events()
     loop.add_event_listener(events)
     recorder = record(loop, tmp_path / "trip.mcap")
-    loop.set_master(0.05, 0.0, 0.2)
+    loop.request(SetMaster(0.05, 0.0, 0.2))
     run(loop, 20)
-    loop.rotate_eye(np.pi / 18, (0.0, 1.0, 0.0), 0.5)  # the surgeon turns the eye
+    loop.request(RotateEye(np.pi / 18, (0.0, 1.0, 0.0), 0.5))  # the surgeon turns the eye
     samples = run(loop, 80)
     over = next(i for i, s in enumerate(samples) if s.tau_norm_mN > limit)
     assert all(s.tau_norm_mN <= limit for s in samples[:over])
@@ -137,21 +139,21 @@ def test_the_hard_force_limit_stops_motion_within_one_period_and_freezes_learnin
     assert state["safety"]["tripped"] == ["force-limit"]
     assert not state["safety"]["motion_enabled"]
     assert loop.status.tripped == ("force-limit",) and loop.status.master.insertion_mm_s == 0
-    refused = [loop.set_master(0.05, 0.0, 0.0), loop.estop_reset()]
+    refused = [loop.request(SetMaster(0.05, 0.0, 0.0)), loop.request(EStopReset())]
     loop.tick()
     for future in refused:
         with pytest.raises(CommandRejectedError):
             future.result(timeout=0)
     np.testing.assert_array_equal(loop.runtime.learning.weights, weights)  # frozen
     # Once the eye is turned back the force falls; the reset is then accepted.
-    loop.rotate_eye(-np.pi / 18, (0.0, 1.0, 0.0), 0.3)
+    loop.request(RotateEye(-np.pi / 18, (0.0, 1.0, 0.0), 0.3))
     run(loop, 60)
     assert loop.latest.tau_norm_mN < limit
-    reset = loop.estop_reset()
+    reset = loop.request(EStopReset())
     loop.tick()
     assert reset.result(timeout=0)["cleared"] == ["force-limit"]
     assert loop.supervisor.motion_allowed
-    loop.set_master(0.05, 0.0, 0.0)
+    loop.request(SetMaster(0.05, 0.0, 0.0))
     moving = run(loop, 5)
     assert any(np.any(s.qdot_cmd_mm_s != 0.0) for s in moving)
     stop = loop.submit(lambda: (loop.remove_sink(recorder),
@@ -172,7 +174,7 @@ def test_a_lower_limit_from_the_scenario_trips_at_a_lower_force() -> None:
     scenario = load_scenario("phantom-master-slave", ["controller.strategy=fixed"])
     loop = ControlLoop(Simulation.from_scenario(live(scenario, force_limit_mN=300.0)))
     assert loop.supervisor.limits.force_limit_mN == 300.0
-    loop.rotate_eye(np.pi / 18, (0.0, 1.0, 0.0), 0.5)
+    loop.request(RotateEye(np.pi / 18, (0.0, 1.0, 0.0), 0.5))
     samples = run(loop, 60)
     over = next(i for i, s in enumerate(samples) if s.tau_norm_mN > 300.0)
     assert loop.status.tripped == ("force-limit",)
@@ -188,7 +190,7 @@ def test_clamps_act_are_flagged_once_and_re_simulate_exactly(tmp_path: Path) -> 
     events = Events()
     loop.add_event_listener(events)
     recorder = record(loop, tmp_path / "clamps.mcap")
-    loop.set_master(-0.2, 0.05, 0.0)  # theta1 < 0 moves q1, q3 outward
+    loop.request(SetMaster(-0.2, 0.05, 0.0))  # theta1 < 0 moves q1, q3 outward
     samples = run(loop, 200)
     speeds = np.array([np.abs(s.qdot_cmd_mm_s).max() for s in samples])
     assert speeds.max() == pytest.approx(1.0)  # never faster than the limit
@@ -218,11 +220,12 @@ def test_twin_only_requests_are_refused_on_a_robot_and_nothing_moves_unconnected
     loop = ControlLoop(Simulation.from_scenario(live(scenario)), plant=plant)
     try:
         assert loop.sim is None
-        early = loop.set_master(0.05, 0.0, 0.0)  # before the first cycle, too
+        early = loop.request(SetMaster(0.05, 0.0, 0.0))  # before the first cycle, too
         assert run(loop, 5) == []  # no reading: no sample
-        requests = [early, loop.rotate_eye(0.1, (0.0, 1.0, 0.0), 0.5), loop.reset(),
-                    loop.set_paused(True), loop.set_master(0.05, 0.0, 0.0),
-                    loop.estop_reset()]
+        requests = [early, loop.request(RotateEye(0.1, (0.0, 1.0, 0.0), 0.5)),
+                    loop.request(Reset()),
+                    loop.request(Pause()), loop.request(SetMaster(0.05, 0.0, 0.0)),
+                    loop.request(EStopReset())]
         loop.tick()
         for future in requests:
             with pytest.raises(CommandRejectedError):
@@ -230,7 +233,7 @@ def test_twin_only_requests_are_refused_on_a_robot_and_nothing_moves_unconnected
         assert loop.state_dict() is None
         assert "disconnected" in loop.safety_state["tripped"]
         assert not loop.safety_state["plant"]["connected"]
-        changed = loop.set_params({"beta_mN": 80.0})  # the controller's own: allowed
+        changed = loop.request(SetParams({"beta_mN": 80.0}))  # the controller's own: allowed
         loop.tick()
         assert changed.result(timeout=0)["params"]["beta_mN"] == 80.0
     finally:

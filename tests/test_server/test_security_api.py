@@ -15,6 +15,7 @@ import pytest
 from starlette.requests import HTTPConnection
 from support.console import BEARER, TOKEN, Served, served_console
 
+from controller.requests import EStopReset
 from server.web.auth import (
     MAX_WRONG_TOKENS,
     OPEN_TO_EVERYONE,
@@ -44,7 +45,7 @@ def events(served: Served) -> Iterator[list[str]]:
     served.console.loop.add_event_listener(listener)
     yield seen
     served.console.loop.remove_event_listener(listener)
-    served.console.loop.estop_reset(source="test").result(5)
+    served.console.loop.request(EStopReset(source="test")).result(5)
 
 
 def routes(served: Served) -> list[tuple[str, str]]:

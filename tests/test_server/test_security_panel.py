@@ -21,6 +21,7 @@ from support.console import (
     wait_for,
 )
 
+from controller.requests import EStopReset, SetParams
 from server.web.auth import MAX_WRONG_TOKENS
 from server.web.panel_access import (
     OPERATOR_TEXT,
@@ -42,8 +43,9 @@ def events(served: Served) -> Iterator[list[tuple[str, dict[str, Any]]]]:
     yield seen
     served.console.loop.remove_event_listener(listener)
     loop = served.console.loop
-    loop.estop_reset(source="test").result(5)
-    loop.set_params({"beta_mN": served.console.scenario.controller.beta_mN}, "test").result(5)
+    loop.request(EStopReset(source="test")).result(5)
+    beta_mN = served.console.scenario.controller.beta_mN
+    loop.request(SetParams({"beta_mN": beta_mN}, source="test")).result(5)
 
 
 def handle_by_label(served: Served, label: str) -> Any:

@@ -22,6 +22,8 @@ import websockets.sync.client as ws_client
 from support.cli import run_console
 from support.console import BEARER, Served, served_console
 
+from controller.requests import SetParams
+from server.web.bodies import body_for
 from server.web.guard import (
     CHANGE_HEADER,
     MAX_BODY_BYTES,
@@ -32,7 +34,6 @@ from server.web.guard import (
     host_name,
     is_own_origin,
 )
-from server.web.loop_api import ParamsUpdate
 from server.web.viser_wire import SUBPROTOCOL
 
 EVIL = "http://evil.example"
@@ -356,6 +357,8 @@ def test_a_422_does_not_echo_the_input(served: Served) -> None:
 def test_validating_the_largest_body_is_quick(served: Served) -> None:
     """Many unknown keys up to the limit, the costliest body to validate (in the event
     loop): refused in about a millisecond, not after one error record per key."""
+    params_body = body_for(SetParams)
+    assert params_body is not None
     keys = {f"k{i}": i for i in range(5000)}
     body = httpx.Request("PUT", "/", json=keys).content
     assert len(body) <= MAX_BODY_BYTES
@@ -364,7 +367,7 @@ def test_validating_the_largest_body_is_quick(served: Served) -> None:
     for _ in range(5):
         started = time.perf_counter()
         with pytest.raises(pydantic.ValidationError) as refused:
-            ParamsUpdate.model_validate(parsed)
+            params_body.model_validate(parsed)
         validated_s.append(time.perf_counter() - started)
     assert "at most" in str(refused.value)
     assert min(validated_s) < 0.005, validated_s

@@ -1,6 +1,6 @@
 """Any recording of the console's control loop re-simulates exactly.
 
-Random operator scripts (seeded) drive the loop the console runs (server/runtime/loop.py, built
+Random operator scripts (seeded) drive the loop the console runs (server.runtime.loop, built
 from the console's LoopSpec, ticked by hand so faster than real time) while
 `sessions.live.LiveRecording` records it, starting and stopping at random moments;
 every recording is then re-run (sessions/resim.py) and compared, sample by sample and
@@ -17,8 +17,21 @@ from typing import Any
 
 import pytest
 
+from controller.requests import (
+    EStop,
+    EStopReset,
+    Pause,
+    PlayPreset,
+    Reset,
+    ResetLearning,
+    Resume,
+    RotateEye,
+    SetMaster,
+    SetParams,
+)
 from controller.scenario import load_scenario
-from server.runtime.loop import ControlLoop, LoopSpec, paper_presets
+from server.runtime.loop import ControlLoop, LoopSpec
+from server.runtime.presets import paper_presets
 from server.web.app import live_scenario
 from sessions.live import LiveRecording
 from sessions.reader import load_session
@@ -93,23 +106,24 @@ class OperatorScript:
     def master(self) -> None:
         fast = self.rng.random() < 0.2  # up to the virtual master's bounds
         theta, insertion = (0.5, 5.0) if fast else (0.08, 0.4)
-        self.loop.set_master(self.uniform(theta), self.uniform(theta), self.uniform(insertion))
+        self.loop.request(SetMaster(self.uniform(theta), self.uniform(theta),
+                                    self.uniform(insertion)))
 
     def stop_master(self) -> None:
-        self.loop.set_master(0.0, 0.0, 0.0)
+        self.loop.request(SetMaster(0.0, 0.0, 0.0))
 
     def signal_set(self) -> None:
-        self.loop.play_preset("signal-set")
+        self.loop.request(PlayPreset("signal-set"))
         if self.rng.random() < 0.5:
             self.tick(850)  # to its end (800 steps at 10 ms), often
 
     def sweep(self) -> None:
-        self.loop.play_preset("sweep")
+        self.loop.request(PlayPreset("sweep"))
 
     def rotate_eye(self) -> None:
         axis = (self.rng.uniform(-1, 1), self.rng.uniform(-1, 1), self.rng.uniform(-0.2, 0.2))
-        self.loop.rotate_eye(self.rng.uniform(-0.2, 0.2), axis,
-                             self.rng.choice((0.0, 0.05, 0.5, 1.3)))
+        self.loop.request(RotateEye(self.rng.uniform(-0.2, 0.2), axis,
+                             self.rng.choice((0.0, 0.05, 0.5, 1.3))))
 
     def params(self) -> None:
         choices = {"beta_mN": lambda: self.rng.uniform(0, 250),
@@ -119,34 +133,34 @@ class OperatorScript:
                    "thetadot_max_rad_s": lambda: self.rng.uniform(0.05, 0.4),
                    "strategy": lambda: self.rng.choice(("fixed", "adaptive", "airs"))}
         keys = self.rng.sample(sorted(choices), self.rng.randint(1, 3))
-        self.loop.set_params({key: choices[key]() for key in keys})
+        self.loop.request(SetParams({key: choices[key]() for key in keys}))
 
     def bad_params(self) -> None:
-        self.loop.set_params(self.rng.choice(({"beta_mN": -1.0}, {"strategy": "telepathy"},
-                                              {"no_such": 1.0}, {})))
+        self.loop.request(SetParams(self.rng.choice(({"beta_mN": -1.0}, {"strategy": "telepathy"},
+                                              {"no_such": 1.0}, {}))))
 
     def strategy(self) -> None:
-        self.loop.set_params({"strategy": self.rng.choice(("fixed", "adaptive", "airs"))})
+        self.loop.request(SetParams({"strategy": self.rng.choice(("fixed", "adaptive", "airs"))}))
 
     def reset_learning(self) -> None:
-        self.loop.reset_learning()
+        self.loop.request(ResetLearning())
 
     def reset(self) -> None:
-        self.loop.reset()
+        self.loop.request(Reset())
 
     def pause(self) -> None:
-        self.loop.set_paused(True)
+        self.loop.request(Pause())
         self.tick(self.rng.choice((1, 3, 10)))
         if self.rng.random() < 0.5:
             self.rng.choice(self.actions)()  # an action while paused
             self.tick(2)
-        self.loop.set_paused(False)
+        self.loop.request(Resume())
 
     def estop(self) -> None:
-        self.loop.estop()
+        self.loop.request(EStop())
 
     def estop_reset(self) -> None:
-        self.loop.estop_reset()
+        self.loop.request(EStopReset())
 
     def toggle_recording(self) -> None:
         if self.recording.recording:
@@ -182,7 +196,7 @@ def test_the_whole_signal_set_preset_resimulates_exactly(tmp_path: Path) -> None
     recording = LiveRecording(loop, tmp_path)
     state = recording.start("signal-set")
     loop.tick()
-    loop.play_preset("signal-set")
+    loop.request(PlayPreset("signal-set"))
     steps = 0
     while loop.tick() is not None and loop.status.preset is not None:
         steps += 1

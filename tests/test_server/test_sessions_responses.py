@@ -79,10 +79,10 @@ def test_what_the_schema_calls_valid_is_taken(served: Served, document: dict[str
                                              ) -> None:
     schemas = document["components"]["schemas"]
     # The presets this console has, by name.
-    names = schemas["PresetBody"]["properties"]["name"]["enum"]
+    names = schemas["PlayPresetBody"]["properties"]["name"]["enum"]
     assert names == list(served.console.loop.presets)
     # An axis: any with one component of at least 1e-6 in magnitude.
-    assert schemas["EyeRotationBody"]["properties"]["axis"]["contains"]
+    assert schemas["RotateEyeBody"]["properties"]["axis"]["contains"]
     small = served.http.post("/api/eye-rotation", headers=BEARER,
                              json={"angle_rad": 0.0, "axis": [0.0, -2e-6, 1e-9]})
     assert small.status_code == 200, small.text

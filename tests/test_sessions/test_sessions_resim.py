@@ -10,6 +10,15 @@ import numpy as np
 import pytest
 from support.sessions import hand_driven_session, scripted_session
 
+from controller.requests import (
+    EStop,
+    EStopReset,
+    Reset,
+    ResetLearning,
+    RotateEye,
+    SetMaster,
+    SetParams,
+)
 from controller.scenario import load_scenario
 from controller.simulation import Simulation
 from controller.step import OperatorCommand
@@ -187,9 +196,11 @@ def test_record_rerun_keeps_the_timeline(tmp_path):
 
 
 def test_console_loop_recording_reproduces_exactly(tmp_path):
-    """A recording of the console's control loop (server/runtime/loop.py), driven through its
-    public requests, re-simulates sample for sample."""
-    from server.runtime.loop import ControlLoop, paper_presets
+    """A recording of the console's control loop (server.runtime.loop), driven through its
+    requests, re-simulates sample for sample (the one test here that runs the server's
+    loop: imported here, so that the rest of this module needs sessions only)."""
+    from server.runtime.loop import ControlLoop
+    from server.runtime.presets import paper_presets
 
     scenario = load_scenario("phantom-master-slave")
     loop = ControlLoop(Simulation.from_scenario(scenario), paper_presets(scenario))
@@ -198,7 +209,7 @@ def test_console_loop_recording_reproduces_exactly(tmp_path):
         for _ in range(n):
             loop.tick()
 
-    loop.set_master(0.05, 0.0, 0.1)
+    loop.request(SetMaster(0.05, 0.0, 0.1))
     ticks(12)  # the recording starts mid-run, after some learning
 
     def begin() -> Recorder:
@@ -211,19 +222,19 @@ def test_console_loop_recording_reproduces_exactly(tmp_path):
     ticks(1)
     recorder = started.result()
     ticks(8)
-    loop.set_params({"beta_mN": 40.0, "strategy": "airs"})
+    loop.request(SetParams({"beta_mN": 40.0, "strategy": "airs"}))
     ticks(5)
-    loop.rotate_eye(0.1, (1.0, 0.0, 0.0), 0.5)
+    loop.request(RotateEye(0.1, (1.0, 0.0, 0.0), 0.5))
     ticks(8)
-    loop.estop()
+    loop.request(EStop())
     ticks(4)
-    loop.estop_reset()
-    loop.set_master(-0.03, 0.01, 0.0)
+    loop.request(EStopReset())
+    loop.request(SetMaster(-0.03, 0.01, 0.0))
     ticks(5)
-    loop.reset_learning()
-    loop.set_params({"strategy": "adaptive"})
+    loop.request(ResetLearning())
+    loop.request(SetParams({"strategy": "adaptive"}))
     ticks(5)
-    loop.reset()
+    loop.request(Reset())
     ticks(5)
     stopped = loop.submit(lambda: (loop.remove_sink(recorder),
                                    loop.remove_event_listener(recorder.event)))
