@@ -18,11 +18,16 @@ import os
 import signal
 import threading
 
+from controller.bounds import Bounds
 from controller.scenario import ScenarioError, load_scenario
-from server.cli.common import fail
+from server.cli.common import PERIOD_S, fail, out_of_bounds
 from server.robot.key import RobotKeyError, add_link_arguments, link_key_from_args
 
 DEFAULT_PERIOD_S = 0.01
+
+
+# The robot's port: the console connects to it, so it cannot be "any free one".
+ROBOT_PORT = Bounds("the port the robot listens on", "", 1, 65535)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -59,10 +64,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _fake_robot(args: argparse.Namespace) -> int:
     from server.robot.fake_robot import DEFAULT_MAX_JOINT_SPEED_MM_S, FakeRobot, parse_fault
 
-    if not 1 <= args.port <= 65535:
-        return fail(f"--port must be in 1..65535, got {args.port}")
-    if not 0.001 <= args.period <= 1.0:
-        return fail(f"--period must be in [0.001, 1] s, got {args.period}")
+    problem = out_of_bounds(args, port=ROBOT_PORT, period=PERIOD_S)
+    if problem is not None:
+        return fail(problem)
     try:
         scenario = load_scenario(args.scenario, args.overrides)
     except ScenarioError as exc:

@@ -16,9 +16,10 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+from controller.bounds import Bounds
 from controller.params import STRATEGIES
 from controller.scenario import ScenarioError, load_scenario
-from server.cli.common import fail
+from server.cli.common import PERIOD_S, SERVER_PORT, fail, out_of_bounds
 from server.robot.key import RobotKeyError, add_link_arguments, link_key_from_args
 
 DEFAULT_PERIOD_S = 0.01
@@ -84,12 +85,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    if not 0 <= args.port <= 65535:
-        return fail(f"--port must be in 0..65535, got {args.port}")
-    if not 0.001 <= args.period <= 1.0:
-        return fail(f"--period must be in [0.001, 1] s, got {args.period}")
-    if args.spin is not None and not 0.0 <= args.spin <= 1.0:
-        return fail(f"--spin must be in [0, 1] s, got {args.spin}")
+    problem = out_of_bounds(args, port=SERVER_PORT, period=PERIOD_S,
+                            spin=Bounds("how long the loop spins before a deadline", "s",
+                                        0.0, 1.0))
+    if problem is not None:
+        return fail(problem)
     try:
         loop_cpu = _loop_cpu(args.loop_cpu)
     except ValueError as exc:
@@ -204,7 +204,7 @@ def _serve(args: argparse.Namespace) -> int:
 
 def _loop_cpu(text: str) -> int | None:
     """--loop-cpu: a CPU this process may use, "auto" or "none"."""
-    from server.runtime.loop_process import allowed_cpus, dedicated_cpu
+    from server.runtime.cpus import allowed_cpus, dedicated_cpu
 
     if text == "auto":
         return dedicated_cpu()

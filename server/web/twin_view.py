@@ -26,43 +26,32 @@ from controller.simulation import Sample
 from controller.twin.eye import EyeParams
 from sessions.player import PlayerFrame
 from sessions.reader import sample_from_dict
-
-MM_PER_M = 1000.0
-# Force arrow length per unit force (mm per mN): 1 N draws a 15 mm arrow.
-ARROW_MM_PER_MN = 0.015
-MARKER_RADIUS_MM = 0.45
-TRAIL_POINTS = 600
-
-COLOUR_BELOW_BETA = (46, 160, 67)
-COLOUR_ABOVE_BETA = (230, 160, 20)
-COLOUR_ABOVE_BETA_C = (215, 40, 40)
-COLOUR_RCM = (255, 130, 0)
-COLOUR_TROCAR_CENTRE = (20, 170, 60)
-COLOUR_PIVOT = (200, 40, 200)
-COLOUR_TRAIL = (40, 90, 220)
-
-LEGEND = (
-    "**Scene** (mm): orange: RCM point in use; green: true trocar centre; magenta: "
-    "effective pivot; arrow: force on the tool at the trocar (green < beta < amber < "
-    "beta + c < red); blue: trail of the tool axis at the trocar.\n\n"
-    "**Keyboard** (console page): arrows: theta1 / theta2; W / S: insert / retract; "
-    "release to stop; Esc: emergency stop."
+from sessions.scene import (
+    ARROW_HEAD_LENGTH_MM,
+    ARROW_HEAD_RADIUS_MM,
+    ARROW_SHAFT_RADIUS_MM,
+    CANNULA_COLOUR,
+    CANNULA_LENGTH_MM,
+    CANNULA_OPACITY,
+    CANNULA_RADIUS_MM,
+    COLOUR_BELOW_BETA,
+    COLOUR_PIVOT,
+    COLOUR_RCM,
+    COLOUR_TRAIL,
+    COLOUR_TROCAR_CENTRE,
+    EYE_COLOUR,
+    EYE_LINE_COLOUR,
+    EYE_OPACITY,
+    MARKER_RADIUS_MM,
+    MM_PER_M,
+    PIVOT_RADIUS_MM,
+    axis_point_nearest,
+    circle_points,
+    twin_markers,
 )
 
-
-def force_colour(force_mN: float, beta_mN: float, c_mN: float) -> tuple[int, int, int]:
-    """The arrow's colour for |tau| against the thresholds beta and beta + c."""
-    if force_mN > beta_mN + c_mN:
-        return COLOUR_ABOVE_BETA_C
-    if force_mN > beta_mN:
-        return COLOUR_ABOVE_BETA
-    return COLOUR_BELOW_BETA
-
-
-def axis_point_nearest(gimbal_a_mm: np.ndarray, axis: np.ndarray,
-                       point_mm: np.ndarray) -> np.ndarray:
-    """The point of the tool axis (A, t) nearest to point_mm (mm, base frame)."""
-    return gimbal_a_mm + float((point_mm - gimbal_a_mm) @ axis) * axis
+# How many of the tool axis's recent passes at the trocar the trail shows.
+TRAIL_POINTS = 600
 
 
 def rotation_z_to(direction: np.ndarray) -> np.ndarray:
@@ -92,13 +81,9 @@ def load_urdf_for_display(path: Path) -> yourdfpy.URDF:
     return urdf
 
 
-def _circle(radius: float, normal_axis: int, n: int = 72) -> np.ndarray:
+def _circle(radius_mm: float, normal_axis: int) -> np.ndarray:
     """Line segments (n, 2, 3) of a circle about the origin, normal to a base axis."""
-    angles = np.linspace(0.0, 2.0 * np.pi, n + 1)
-    ring = np.zeros((n + 1, 3))
-    a, b = [i for i in range(3) if i != normal_axis]
-    ring[:, a] = radius * np.cos(angles)
-    ring[:, b] = radius * np.sin(angles)
+    ring = circle_points(radius_mm, normal_axis)
     return np.stack([ring[:-1], ring[1:]], axis=1)
 
 
@@ -137,15 +122,16 @@ class TwinView:
 
         r = self.eye.radius_mm
         self.eye_frame = scene.add_frame("/eye", show_axes=False, position=tuple(centre))
-        scene.add_icosphere("/eye/globe", radius=r, color=(235, 215, 205), opacity=0.35,
+        scene.add_icosphere("/eye/globe", radius=r, color=EYE_COLOUR, opacity=EYE_OPACITY,
                             subdivisions=4, cast_shadow=False, receive_shadow=False)
-        scene.add_line_segments("/eye/equator", _circle(r * 1.002, 2), (150, 110, 100),
+        scene.add_line_segments("/eye/equator", _circle(r * 1.002, 2), EYE_LINE_COLOUR,
                                 thickness=1.5, thickness_units="screen")
-        scene.add_line_segments("/eye/meridian", _circle(r * 1.002, 0), (150, 110, 100),
+        scene.add_line_segments("/eye/meridian", _circle(r * 1.002, 0), EYE_LINE_COLOUR,
                                 thickness=1.5, thickness_units="screen")
         outward = trocar - centre
         self.cannula = scene.add_cylinder(
-            "/trocar/cannula", radius=0.6, height=3.0, color=(120, 120, 130), opacity=0.6,
+            "/trocar/cannula", radius=CANNULA_RADIUS_MM, height=CANNULA_LENGTH_MM,
+            color=CANNULA_COLOUR, opacity=CANNULA_OPACITY,
             position=tuple(trocar), wxyz=rotation_z_to(outward))
         self.trocar_centre = scene.add_icosphere(
             "/markers/trocar_centre", radius=MARKER_RADIUS_MM, color=COLOUR_TROCAR_CENTRE,
@@ -154,11 +140,12 @@ class TwinView:
             "/markers/rcm_in_use", radius=MARKER_RADIUS_MM, color=COLOUR_RCM,
             position=tuple(trocar + np.array([0.0, 0.0, 1.0])))
         self.pivot_marker = scene.add_icosphere(
-            "/markers/effective_pivot", radius=0.8 * MARKER_RADIUS_MM, color=COLOUR_PIVOT,
+            "/markers/effective_pivot", radius=PIVOT_RADIUS_MM, color=COLOUR_PIVOT,
             visible=False)
         self.force_arrow = scene.add_arrows(
             "/markers/force", np.array([[trocar, trocar + np.array([1e-3, 0, 0])]]),
-            COLOUR_BELOW_BETA, shaft_radius=0.18, head_radius=0.45, head_length=0.9)
+            COLOUR_BELOW_BETA, shaft_radius=ARROW_SHAFT_RADIUS_MM,
+            head_radius=ARROW_HEAD_RADIUS_MM, head_length=ARROW_HEAD_LENGTH_MM)
         self.trail = scene.add_line_segments(
             "/markers/trail", np.zeros((1, 2, 3)) + trocar, COLOUR_TRAIL, thickness=3.0,
             thickness_units="screen")
@@ -208,15 +195,17 @@ class TwinView:
 
     def _draw(self, sample: Sample, beta_mN: float, c_mN: float) -> None:
         cfg = self.robot.urdf_configuration(sample.q_mm)[self._urdf_joint_order]
-        trocar = self._trocar_of(sample.trocar_mm)
-        centre = self.eye.centre_mm
-        at_trocar = axis_point_nearest(sample.gimbal_a_mm, sample.tool_axis, trocar)
-        force = np.asarray(sample.tau_xyz_mN, dtype=float)
-        arrow_end = at_trocar + ARROW_MM_PER_MN * force
-        if np.linalg.norm(arrow_end - at_trocar) < 1e-3:
-            arrow_end = at_trocar + np.array([1e-3, 0.0, 0.0])
-        colour = force_colour(sample.tau_norm_mN, beta_mN, c_mN)
-        trail = np.array(self._trail) if self._trail else at_trocar[None, :]
+        markers = twin_markers(
+            rcm_point_mm=sample.rcm_point_mm, pivot_mm=sample.pivot_mm,
+            trocar_mm=sample.trocar_mm, trocar_rest_mm=self.eye.trocar_mm,
+            eye_centre_mm=self.eye.centre_mm, gimbal_a_mm=sample.gimbal_a_mm,
+            tool_axis=sample.tool_axis, force_xyz_mN=sample.tau_xyz_mN,
+            force_norm_mN=sample.tau_norm_mN, beta_mN=beta_mN, c_mN=c_mN)
+        force = markers.force
+        start = force.start_mm
+        # viser cannot draw an arrow of no length: a thousandth of a mm stands for none.
+        end = force.end_mm if force.length_mm >= 1e-3 else start + np.array([1e-3, 0, 0])
+        trail = np.array(self._trail) if self._trail else start[None, :]
         segments = np.stack([trail[:-1], trail[1:]], axis=1) if len(trail) > 1 else \
             np.stack([trail, trail], axis=1)
 
@@ -224,16 +213,14 @@ class TwinView:
             self.urdf.update_cfg(cfg)
             self.eye_frame.wxyz = vtf.SO3.from_matrix(
                 np.eye(3) if sample.eye_rotation is None else sample.eye_rotation).wxyz
-            self.cannula.position = tuple(trocar)
-            self.cannula.wxyz = rotation_z_to(trocar - centre)
-            self.trocar_centre.position = tuple(trocar)
-            self.rcm_marker.position = tuple(sample.rcm_point_mm)
-            if sample.pivot_mm is not None and np.linalg.norm(sample.pivot_mm) < 200:
-                self.pivot_marker.position = tuple(sample.pivot_mm)
-                self.pivot_marker.visible = True
-            else:
-                self.pivot_marker.visible = False
-            self.force_arrow.points = np.array([[at_trocar, arrow_end]], dtype=np.float32)
-            self.force_arrow.colors = np.array(colour, dtype=np.uint8)
+            self.cannula.position = tuple(markers.trocar_mm)
+            self.cannula.wxyz = rotation_z_to(markers.cannula_axis)
+            self.trocar_centre.position = tuple(markers.trocar_centre.centre_mm)
+            self.rcm_marker.position = tuple(markers.rcm.centre_mm)
+            if markers.pivot is not None:
+                self.pivot_marker.position = tuple(markers.pivot.centre_mm)
+            self.pivot_marker.visible = markers.pivot is not None
+            self.force_arrow.points = np.array([[start, end]], dtype=np.float32)
+            self.force_arrow.colors = np.array(force.colour, dtype=np.uint8)
             self.trail.points = segments.astype(np.float32)
         self.displayed_q_mm = sample.q_mm

@@ -3,8 +3,9 @@
 viser's message buffer wakes its senders with an `asyncio.Event` and sets it from the
 calling thread as well as on its loop. From any other thread that races the loop's
 waiters ("deque mutated during iteration", seen in CI from the scene updater).
-`ViserLoop.run` hands a change to the loop and waits for it; code that may block (file
-reads, the player's lock) runs before, off the loop.
+`ViserLoop.run` hands a change to the loop and waits for it, `ViserLoop.post` hands it
+over without waiting (for threads that must not wait: the loop process's reply thread);
+code that may block (file reads, the player's lock) runs before, off the loop.
 """
 
 from __future__ import annotations
@@ -67,4 +68,19 @@ class ViserLoop:
                             RUN_TIMEOUT_S)
                 return False
             done.result()  # it started just now: wait for it
+        return True
+
+    def post(self, change: Callable[..., Any], *args: Any) -> bool:
+        """`change(*args)` on viser's loop, not waited for (its exception is logged).
+        False (and nothing run) if the loop is closed."""
+        def call() -> None:
+            try:
+                change(*args)
+            except Exception:  # nobody waits for it: say so in the log
+                log.exception("a posted scene change failed")
+
+        try:
+            self.loop.call_soon_threadsafe(call)
+        except RuntimeError:  # closed: the console is shutting down
+            return False
         return True

@@ -15,6 +15,7 @@ from support import polling
 from support.console import TOKEN, ViserTestClient, served_console
 from viser.infra._async_message_buffer import AsyncMessageBuffer
 
+from controller.requests import RotateEye, SetMaster
 from server.web.viser_loop import ViserLoop
 
 wait_for = polling.waiter(20.0)
@@ -73,11 +74,26 @@ def test_the_calls_exception_reaches_the_caller(loop_thread: Any) -> None:
         ViserLoop(_Server(loop)).run(fails)
 
 
+def test_a_posted_call_does_not_wait_for_a_busy_loop(loop_thread: Any,
+                                                   caplog: pytest.LogCaptureFixture) -> None:
+    loop, thread = loop_thread
+    viser_loop = ViserLoop(_Server(loop))
+    release = threading.Event()
+    loop.call_soon_threadsafe(release.wait, 5.0)  # the loop is busy until released
+    ran_on: list[threading.Thread] = []
+    assert viser_loop.post(lambda: ran_on.append(threading.current_thread()))
+    assert ran_on == []  # handed over, not waited for
+    assert viser_loop.post(lambda: 1 / 0)  # fails on the loop, logged, not raised here
+    release.set()
+    wait_for(lambda: ran_on == [thread] and "posted scene change failed" in caplog.text)
+
+
 def test_a_closed_loop_runs_nothing() -> None:
     loop = asyncio.new_event_loop()
     loop.close()
     ran: list[int] = []
     assert not ViserLoop(_Server(loop)).run(ran.append, 1)
+    assert not ViserLoop(_Server(loop)).post(ran.append, 2)
     assert ran == []
 
 
@@ -111,16 +127,16 @@ def test_the_console_changes_viser_only_on_its_loop(tmp_path: Path,
         unlock = widgets[next(iter(widgets))].button
         browser.set_value(unlock, True)  # no token entered: refused, the note says so
         loop = served.console.loop
-        loop.set_master(0.05, 0.0, 0.2, source="test").result(5)  # the scene moves
+        loop.request(SetMaster(0.05, 0.0, 0.2, source="test")).result(5)  # the scene moves
         start = pushes["count"]
         wait_for(lambda: pushes["count"] > start + 50, what="scene frames")
         # A refused request shows a notice (from the loop's reply thread).
-        rejected = loop.rotate_eye(0.1, (0.0, 0.0, 0.0), 1.0, source="test")
+        rejected = loop.request(RotateEye(0.1, (0.0, 0.0, 0.0), 1.0, source="test"))
         scene.panel._report(rejected)
         wait_for(lambda: scene.panel.notice_md.visible, what="the notice")
         # A sessions action (a viser callback thread in use): the list is re-read.
         scene.panel.sessions._session_action(scene.panel.sessions._refresh_sessions)
-        loop.set_master(0.0, 0.0, 0.0, source="test").result(5)
+        loop.request(SetMaster(0.0, 0.0, 0.0, source="test")).result(5)
         browser.close()
     assert pushes["count"] > start + 50
     assert off_loop == [], off_loop[:5]

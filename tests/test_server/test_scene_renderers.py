@@ -1,0 +1,117 @@
+"""One scene, two renderers: a recording of the paper signal set, opened as Foxglove's
+`SceneUpdate`, draws every marker where, as large and in the colour the console's viser
+view (server.web.twin_view `TwinView`) draws it for the same sample."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import viser
+
+from controller.kinematics import HpsmKinematics
+from controller.scenario import load_scenario
+from server.web.twin_view import TwinView
+from sessions.reader import SessionReader, sample_from_dict
+from sessions.scene import COLOUR_ABOVE_BETA, COLOUR_ABOVE_BETA_C, COLOUR_BELOW_BETA
+from sessions.schemas import SAMPLE_TOPIC, SCENE_TOPIC
+from tests.support.sessions import scripted_session
+
+MM_PER_M = 1000.0
+
+
+@pytest.fixture(scope="module")
+def view() -> Iterator[TwinView]:
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        scenario = load_scenario("phantom-master-slave")
+        yield TwinView(server, HpsmKinematics(None), scenario.plant.eye)
+    finally:
+        server.stop()
+
+
+def _mm(vector: dict[str, float]) -> np.ndarray:
+    return np.array([vector["x"], vector["y"], vector["z"]]) * MM_PER_M
+
+
+def _rgb(colour: dict[str, float]) -> tuple[int, int, int]:
+    return tuple(round(colour[k] * 255) for k in "rgb")  # type: ignore[return-value]
+
+
+def _frames(path: Path) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """(sample, scene) of every scene message, with the sample of its log time."""
+    pairs = []
+    latest: dict[int, dict[str, Any]] = {}
+    with SessionReader(path) as reader:
+        for topic, message in reader.messages((SAMPLE_TOPIC, SCENE_TOPIC)):
+            decoded = json.loads(message.data)
+            if topic == SAMPLE_TOPIC:
+                latest = {message.log_time: decoded}
+            elif message.log_time in latest:
+                pairs.append((latest[message.log_time], decoded))
+    return pairs
+
+
+def _entity(scene: dict[str, Any], entity_id: str) -> dict[str, Any]:
+    return next(e for e in scene["entities"] if e["id"] == entity_id)
+
+
+def test_a_recorded_signal_set_looks_in_foxglove_as_in_the_console(
+        tmp_path: Path, view: TwinView) -> None:
+    path = tmp_path / "signal-set.mcap"
+    scenario, _ = scripted_session(path)
+    beta, c = scenario.controller.beta_mN, scenario.controller.c_mN
+    frames = _frames(path)
+    assert len(frames) > 50
+    colours_seen = set()
+    for sample, scene in frames:
+        view._draw(sample_from_dict(sample), beta, c)
+        # The RCM point in use, the trocar centre and the pivot: same place, size, colour.
+        for entity_id, handle in (("rcm_point", view.rcm_marker),
+                                  ("trocar_centre", view.trocar_centre)):
+            (sphere,) = _entity(scene, entity_id)["spheres"]
+            np.testing.assert_allclose(_mm(sphere["pose"]["position"]), handle.position,
+                                       atol=1e-6)
+            assert sphere["size"]["x"] * MM_PER_M == pytest.approx(2 * handle.radius)
+            assert _rgb(sphere["color"]) == tuple(handle.color)
+        pivots = _entity(scene, "pivot")["spheres"]
+        assert bool(pivots) == view.pivot_marker.visible
+        if pivots:
+            np.testing.assert_allclose(_mm(pivots[0]["pose"]["position"]),
+                                       view.pivot_marker.position, atol=1e-6)
+            assert _rgb(pivots[0]["color"]) == tuple(view.pivot_marker.color)
+        # The force arrow: same start, end and colour (Foxglove's points along its x).
+        arrows = _entity(scene, "force")["arrows"]
+        (start, end), = view.force_arrow.points
+        if not arrows:
+            assert np.linalg.norm(end - start) <= 1.001e-3
+            continue
+        (arrow,) = arrows
+        pose = arrow["pose"]
+        q = pose["orientation"]
+        rotation = pin.Quaternion(q["w"], q["x"], q["y"], q["z"]).toRotationMatrix()
+        length_mm = (arrow["shaft_length"] + arrow["head_length"]) * MM_PER_M
+        np.testing.assert_allclose(_mm(pose["position"]), start, atol=1e-4)
+        np.testing.assert_allclose(_mm(pose["position"]) + rotation[:, 0] * length_mm, end,
+                                   atol=1e-4)
+        assert arrow["shaft_diameter"] * MM_PER_M == pytest.approx(
+            2 * view.force_arrow.shaft_radius)
+        assert arrow["head_diameter"] * MM_PER_M == pytest.approx(
+            2 * view.force_arrow.head_radius)
+        assert _rgb(arrow["color"]) == tuple(int(v) for v in view.force_arrow.colors)
+        colours_seen.add(_rgb(arrow["color"]))
+        # The cannula: at the trocar, as wide and as long.
+        (cylinder,) = _entity(scene, "cannula")["cylinders"]
+        np.testing.assert_allclose(_mm(cylinder["pose"]["position"]), view.cannula.position,
+                                   atol=1e-6)
+        assert cylinder["size"]["x"] * MM_PER_M == pytest.approx(2 * view.cannula.radius)
+        assert cylinder["size"]["z"] * MM_PER_M == pytest.approx(view.cannula.height)
+        assert _rgb(cylinder["color"]) == tuple(view.cannula.color)
+    # The paper's signal set crosses beta: the arrow's colour follows it in both.
+    assert COLOUR_BELOW_BETA in colours_seen
+    assert colours_seen & {COLOUR_ABOVE_BETA, COLOUR_ABOVE_BETA_C}
