@@ -94,6 +94,12 @@ def document_presets(app: FastAPI, names: tuple[str, ...]) -> None:
     amend_openapi(app, amend)
 
 
+def route_name(request: type[Request]) -> str:
+    """The route's name, and so its OpenAPI operation's: "post_estop_reset"."""
+    return f"{request.method.lower()}_{request.path.strip('/').replace('/', '_')}"\
+        .replace("-", "_")
+
+
 def request_route(request: type[Request], loop: LoopProcess,
                   refuse_motion_during_replay: Callable[[], None]
                   ) -> Callable[..., Awaitable[dict[str, Any]]]:
@@ -179,7 +185,7 @@ def api_router(console: LiveConsole) -> APIRouter:
         router.add_api_route(request.path, request_route(request, loop,
                                                          refuse_motion_during_replay),
                              methods=[request.method], summary=request.summary(),
-                             responses=LOOP_ERRORS, name=request.__name__)
+                             responses=LOOP_ERRORS, name=route_name(request))
 
     @router.websocket("/stream")
     async def stream(websocket: WebSocket) -> None:
