@@ -1,6 +1,7 @@
 """Scripted operators (the paper's "master signal set" and the back-and-forth sweep).
 
-A script turns the step index and what happened last step into an OperatorCommand.
+A script turns the twin time and what happened last step into an OperatorCommand; its
+segments last so many seconds, so one script is the same experiment at any step.
 The console's virtual master is a third kind of operator and lives in the server.
 """
 
@@ -15,12 +16,17 @@ from controller.step import OperatorCommand
 
 @dataclass(frozen=True)
 class Segment:
-    """Hold a command for `steps` steps."""
+    """Hold a command for `duration_s` seconds of twin time."""
 
-    steps: int
+    duration_s: float
     theta1_rad_s: float = 0.0
     theta2_rad_s: float = 0.0
     insertion_mm_s: float = 0.0
+
+
+# Twin times within this of a segment's end count as at its end: step times are sums of
+# floating-point steps (the smallest step a scenario may have is 1e-4 s).
+TIME_TOLERANCE_S = 1e-6
 
 
 @dataclass(frozen=True)
@@ -32,28 +38,28 @@ class Feedback:
 
 
 class MasterScript:
-    """Piecewise-constant master signal; zero after the last segment."""
+    """Piecewise-constant master signal over twin time; zero after the last segment."""
 
     def __init__(self, segments: list[Segment]) -> None:
         if not segments:
             raise ValueError("master script needs at least one segment")
         for s in segments:
-            if s.steps < 0:
-                raise ValueError(f"segment steps must be >= 0, got {s.steps}")
+            if not s.duration_s >= 0:
+                raise ValueError(f"segment duration_s must be >= 0, got {s.duration_s}")
         self.segments = segments
-        self.total_steps = sum(s.steps for s in segments)
+        self.ends_s = np.cumsum([s.duration_s for s in segments])
+        self.duration_s = float(self.ends_s[-1])
 
-    def command(self, step: int) -> OperatorCommand:
-        remaining = step
-        for s in self.segments:
-            if remaining < s.steps:
+    def command(self, t_s: float) -> OperatorCommand:
+        """The command at twin time t_s (from the script's start)."""
+        for s, end_s in zip(self.segments, self.ends_s, strict=True):
+            if t_s < end_s - TIME_TOLERANCE_S:
                 return OperatorCommand(np.array([s.theta1_rad_s, s.theta2_rad_s]),
                                        s.insertion_mm_s)
-            remaining -= s.steps
         return OperatorCommand.zero()
 
-    def done(self, step: int) -> bool:
-        return step >= self.total_steps
+    def done(self, t_s: float) -> bool:
+        return t_s >= self.duration_s - TIME_TOLERANCE_S
 
 
 class SweepOperator:

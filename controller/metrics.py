@@ -16,9 +16,10 @@ from controller.scenario import Scenario
 from controller.simulation import Sample
 
 
-def run_metrics(samples: Sequence[Sample], after_s: float | None = None) -> dict[str, Any]:
-    """Absolute metrics of one run. after_s: also report the peak force strictly after
-    that time (for example the end of an eye rotation)."""
+def run_metrics(samples: Sequence[Sample], after_s: float | None = None,
+                recover_below_mN: float | None = None) -> dict[str, Any]:
+    """Absolute metrics of one run. after_s: also report how the force recovers after
+    that time (the end of an eye rotation; `recovery_metrics`)."""
     if not samples:
         raise ValueError("a run with no samples has no metrics")
     # The RCM error is known only to the twin; a robot's samples leave it None.
@@ -29,16 +30,18 @@ def run_metrics(samples: Sequence[Sample], after_s: float | None = None) -> dict
         {"learning_steps": int(sum(s.learning for s in samples)),
          "robot_caused_steps": int(sum(s.module == "robot-caused" for s in samples)),
          "human_caused_steps": int(sum(s.module == "human-caused" for s in samples))},
-        after_s)
+        after_s, recover_below_mN)
 
 
 def column_metrics(force_mN: np.ndarray, theta_rad: np.ndarray, t_s: np.ndarray,
                    rcm_error_mm: np.ndarray, counts: dict[str, int],
-                   after_s: float | None = None) -> dict[str, Any]:
+                   after_s: float | None = None,
+                   recover_below_mN: float | None = None) -> dict[str, Any]:
     """`run_metrics` from a run's columns (a session's recorder keeps them, so that its
     metrics need no pass over the samples): |tau| (mN), theta (n x 2, rad) and t (s)
     of every sample, the known RCM errors (mm), and the counts of learning,
-    robot-caused and human-caused steps."""
+    robot-caused and human-caused steps. after_s and recover_below_mN: see
+    `recovery_metrics`."""
     out: dict[str, Any] = {
         "steps": len(force_mN),
         "duration_s": float(t_s[-1] + (t_s[1] - t_s[0] if len(t_s) > 1 else 0.0)),
@@ -51,8 +54,37 @@ def column_metrics(force_mN: np.ndarray, theta_rad: np.ndarray, t_s: np.ndarray,
         **counts,
     }
     if after_s is not None:
-        late = force_mN[t_s > after_s + 1e-9]
-        out["peak_force_after_mN"] = float(late.max()) if len(late) else 0.0
+        out.update(recovery_metrics(force_mN, t_s, after_s, recover_below_mN))
+    return out
+
+
+def recovery_metrics(force_mN: np.ndarray, t_s: np.ndarray, end_s: float,
+                     recover_below_mN: float | None = None) -> dict[str, Any]:
+    """How the force recovers after an eye rotation that ended at end_s: |tau| at the
+    first sample at or after the end and one and two steps later, the peak after the
+    end, and (given the threshold beta + c) the steps and seconds from the end's sample
+    until |tau| <= the threshold. A value the run does not reach is None, and
+    `recovery_note` says why: never a silent 0."""
+    at_end = np.flatnonzero(t_s >= end_s - 1e-9)
+    late = force_mN[t_s > end_s + 1e-9]
+    out: dict[str, Any] = {"peak_force_after_mN": float(late.max()) if len(late) else None}
+    e = int(at_end[0]) if len(at_end) else None
+    for name, offset in (("force_at_rotation_end_mN", 0), ("force_1_step_after_mN", 1),
+                         ("force_2_steps_after_mN", 2)):
+        out[name] = None if e is None or e + offset >= len(force_mN) else \
+            float(force_mN[e + offset])
+    if recover_below_mN is not None:
+        out["recovery_threshold_mN"] = float(recover_below_mN)
+        below = [] if e is None else np.flatnonzero(force_mN[e:] <= recover_below_mN)
+        n = int(below[0]) if len(below) else None
+        out["recovery_steps"] = n
+        out["recovery_s"] = None if n is None or e is None else float(t_s[e + n] - t_s[e])
+    if e is None:
+        out["recovery_note"] = (f"the run ends at {float(t_s[-1]):g} s, before the eye "
+                                f"rotation's end at {end_s:g} s")
+    elif recover_below_mN is not None and out["recovery_steps"] is None:
+        out["recovery_note"] = (f"|tau| stays above {recover_below_mN:g} mN to the end of "
+                                "the run")
     return out
 
 
@@ -67,9 +99,11 @@ def first_event_end_s(scenario: Scenario) -> float | None:
 def summary_metrics(scenario: Scenario, strategy: str, seed: int,
                     samples: Sequence[Sample]) -> dict[str, Any]:
     """A run's metrics as `rcm-console run` prints them: what ran, then `run_metrics`
-    with the peak force after the first eye rotation."""
+    with the recovery after the first eye rotation, to |tau| <= beta + c."""
+    params = scenario.controller
     return {"scenario": scenario.name, "strategy": strategy, "seed": seed,
-            **run_metrics(samples, first_event_end_s(scenario))}
+            **run_metrics(samples, first_event_end_s(scenario),
+                          params.beta_mN + params.c_mN)}
 
 
 def relative_metrics(strategy_metrics: dict[str, Any],

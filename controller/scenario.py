@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from controller.master import Segment
+from controller.master import TIME_TOLERANCE_S, Segment
 from controller.params import ControllerParams
 from controller.twin.eye import EyeParams
 from controller.twin.plant import EyeRotation, PlantParams
@@ -41,13 +41,14 @@ class RbfConfig:
 
 @dataclass(frozen=True)
 class MasterConfig:
-    """kind "script": segments; kind "sweep": theta_rad_s and legs, max_steps a cap."""
+    """kind "script": segments; kind "sweep": theta_rad_s and legs, max_duration_s (twin
+    time) a cap."""
 
     kind: str
     segments: tuple[Segment, ...] = ()
     theta_rad_s: tuple[float, float] = (0.0, 0.0)
     legs: int = 4
-    max_steps: int = 20000
+    max_duration_s: float = 2000.0
 
 
 @dataclass(frozen=True)
@@ -150,6 +151,12 @@ def load_scenario(name_or_path: str, overrides: list[str] | None = None) -> Scen
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{path}: invalid TOML: {exc}") from exc
+    # Old step counts become seconds at the file's own step, before an override of the
+    # step: `--set run.step_s=0.01` then plays the same script ten times as many steps.
+    try:
+        raw = in_seconds(raw)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ScenarioError(f"{path}: {exc}") from exc
     raw = apply_overrides(raw, [parse_override(o) for o in overrides or []])
     try:
         return build_scenario(raw)
@@ -173,7 +180,30 @@ def _construct(cls: type, section: dict[str, Any], name: str) -> Any:
         raise ScenarioError(f"[{name}]: {exc}") from exc
 
 
+def in_seconds(raw: dict[str, Any]) -> dict[str, Any]:
+    """A copy of raw whose master durations are in seconds: a script segment's `steps`
+    becomes `duration_s`, a sweep's `max_steps` `max_duration_s`, each at raw's own
+    `run.step_s` (the scenario files before the time base was seconds, and recordings
+    of them, count in steps)."""
+    master = raw.get("master")
+    if not isinstance(master, dict) or not ("max_steps" in master or any(
+            isinstance(s, dict) and "steps" in s for s in master.get("segments", []))):
+        return raw
+    step_s = float(raw["run"]["step_s"])
+    out = copy.deepcopy(raw)
+    master = out["master"]
+    for segment in master.get("segments", []):
+        if isinstance(segment, dict) and "steps" in segment:
+            if "duration_s" in segment:
+                raise ScenarioError("a master segment gives both steps and duration_s")
+            segment["duration_s"] = int(segment.pop("steps")) * step_s
+    if "max_steps" in master:
+        master["max_duration_s"] = int(master.pop("max_steps")) * step_s
+    return out
+
+
 def build_scenario(raw: dict[str, Any]) -> Scenario:
+    raw = in_seconds(raw)
     run = _section(raw, "run")
     robot = _section(raw, "robot")
     step_s = float(run["step_s"])
@@ -231,17 +261,24 @@ def build_scenario(raw: dict[str, Any]) -> Scenario:
                          for s in master_raw.get("segments", []))
         if not segments:
             raise ScenarioError("master.segments must list at least one segment")
+        for i, segment in enumerate(segments):
+            if isinstance(segment.duration_s, bool) or \
+                    not isinstance(segment.duration_s, int | float) or \
+                    not 0 <= segment.duration_s < float("inf"):
+                raise ScenarioError(f"master.segments[{i}].duration_s must be a finite "
+                                    f"number of seconds >= 0, got {segment.duration_s!r}")
         master = MasterConfig(kind="script", segments=segments)
     elif kind == "sweep":
         theta = tuple(float(v) for v in master_raw["theta_rad_s"])
         if len(theta) != 2:
             raise ScenarioError("master.theta_rad_s must be two numbers")
         legs = int(master_raw.get("legs", 4))
-        max_steps = int(master_raw.get("max_steps", 20000))
-        if legs < 1 or max_steps < 1:
-            raise ScenarioError("master.legs and master.max_steps must be >= 1")
+        max_duration_s = float(master_raw.get("max_duration_s", 2000.0))
+        if legs < 1 or not 0 < max_duration_s < float("inf"):
+            raise ScenarioError("master.legs must be >= 1 and master.max_duration_s a "
+                                "positive number of seconds")
         master = MasterConfig(kind="sweep", theta_rad_s=theta,  # type: ignore[arg-type]
-                              legs=legs, max_steps=max_steps)
+                              legs=legs, max_duration_s=max_duration_s)
     else:
         raise ScenarioError(f"master.kind must be 'script' or 'sweep', got {kind!r}")
 
@@ -253,6 +290,14 @@ def build_scenario(raw: dict[str, Any]) -> Scenario:
         if "axis" in ev:
             ev["axis"] = tuple(float(v) for v in ev["axis"])
         events.append(_construct(EyeRotation, ev, "events"))
+    run_ends_s = (sum(seg.duration_s for seg in master.segments) if kind == "script"
+                  else master.max_duration_s)
+    for i, event in enumerate(events):
+        if event.start_s >= run_ends_s - TIME_TOLERANCE_S:
+            raise ScenarioError(
+                f"events[{i}] starts at {event.start_s:g} s, when the run has ended (the "
+                f"master {'script' if kind == 'script' else 'sweep cap'} ends at "
+                f"{run_ends_s:g} s of twin time)")
 
     return Scenario(
         name=str(raw.get("name", "custom")), description=str(raw.get("description", "")),

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from controller.kinematics import HpsmKinematics, Pose
-from controller.master import Feedback, MasterScript, SweepOperator
+from controller.master import TIME_TOLERANCE_S, Feedback, MasterScript, SweepOperator
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator, bandwidth_eq25
 from controller.scenario import Scenario
@@ -273,11 +273,12 @@ def run_scenario(scenario: Scenario, strategy: str | None = None,
     master = scenario.master
     if master.kind == "script":
         script = MasterScript(list(master.segments))
-        while not script.done(sim.step_index):
-            samples.append(sim.step(script.command(sim.step_index)))
+        while not script.done(sim.plant_state.t_s):
+            samples.append(sim.step(script.command(sim.plant_state.t_s)))
     else:
         sweep = SweepOperator(master.theta_rad_s, master.legs)
-        while not sweep.done() and sim.step_index < master.max_steps:
+        while not sweep.done() and \
+                sim.plant_state.t_s < master.max_duration_s - TIME_TOLERANCE_S:
             sample = sim.step(sweep.command())
             samples.append(sample)
             sweep.observe(Feedback(sample.at_limit, sample.theta_rate_rad_s))

@@ -153,7 +153,7 @@ def mcap_us_per_sample(count: int) -> float:
     """Writer time per recorded sample (all channels), from a real run's samples."""
     from sessions.recording import record_run
 
-    scenario = load_scenario("phantom-sweep", ["run.step_s=0.001", "master.max_steps=100000"])
+    scenario = load_scenario("phantom-sweep", ["run.step_s=0.001", "master.max_duration_s=100.0"])
     samples = run_scenario(scenario, "adaptive")[:count]
     with tempfile.TemporaryDirectory() as folder:
         start = time.perf_counter()

@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "server.cli.run",
     "server.cli.params",
     "server.cli.reproduce",
+    "server.cli.sweep",
     "server.cli.sessions",
     "server.cli.bench",
     "server.cli.robot",

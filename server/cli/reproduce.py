@@ -50,8 +50,9 @@ class ProgressBar:
     """A plain-text progress bar on a stream: redrawn in place on a terminal, one line
     per tenth of the work otherwise (logs stay short)."""
 
-    def __init__(self, stream: TextIO, width: int = 30) -> None:
+    def __init__(self, stream: TextIO, width: int = 30, label: str = "reproduce") -> None:
         self.stream = stream
+        self.label = label
         self.width = width
         self.start = time.monotonic()
         self.interactive = stream.isatty()
@@ -60,7 +61,7 @@ class ProgressBar:
     def __call__(self, done: int, total: int) -> None:
         elapsed = time.monotonic() - self.start
         filled = self.width * done // total
-        text = (f"reproduce [{'#' * filled}{'.' * (self.width - filled)}] "
+        text = (f"{self.label} [{'#' * filled}{'.' * (self.width - filled)}] "
                 f"{done}/{total} runs, {elapsed:.0f} s")
         if self.interactive:
             self.stream.write("\r" + text + ("\n" if done == total else ""))

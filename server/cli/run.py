@@ -62,11 +62,30 @@ def _run(args: argparse.Namespace) -> int:
         except RecordingError as exc:
             return fail(str(exc))
         metrics["recording"] = args.record
+    if "recovery_note" in metrics:  # a metric about an event that did not happen
+        sys.stderr.write(f"rcm-console: warning: {metrics['recovery_note']}\n")
     if args.json:
         print(json.dumps(metrics))
     else:
         print(format_summary(metrics))
     return 0
+
+
+def _mN(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.1f} mN"
+
+
+def _recovery_lines(m: dict[str, Any]) -> list[str]:
+    """The recovery after the first eye rotation (`controller.metrics.recovery_metrics`)."""
+    lines = [f"  peak after event   {_mN(m['peak_force_after_mN'])}",
+             f"  |tau| at its end   {_mN(m['force_at_rotation_end_mN'])}, then "
+             f"{_mN(m['force_1_step_after_mN'])}, {_mN(m['force_2_steps_after_mN'])}"]
+    if "recovery_steps" in m:
+        steps = m["recovery_steps"]
+        lines.append(f"  back to <= {m['recovery_threshold_mN']:g} mN  " + (
+            "never" if steps is None else f"{steps} steps ({m['recovery_s']:.2f} s) after "
+                                          "its end"))
+    return lines
 
 
 def format_summary(m: dict[str, Any]) -> str:
@@ -79,7 +98,7 @@ def format_summary(m: dict[str, Any]) -> str:
     if "recording" in m:
         lines.append(f"  recorded to        {m['recording']}")
     if "peak_force_after_mN" in m:
-        lines.append(f"  peak after event   {m['peak_force_after_mN']:.1f} mN")
+        lines += _recovery_lines(m)
     lines += [
         f"  theta1 range       {m['theta1_range_rad']:.4f} rad",
         f"  theta2 range       {m['theta2_range_rad']:.4f} rad",

@@ -135,8 +135,10 @@ def execute(spec: RunSpec) -> RunOutcome:
 
 
 def run_all(specs: Sequence[RunSpec], jobs: int,
-            progress: ProgressCallback | None = None) -> list[RunOutcome]:
-    """Run every spec, on `jobs` processes (1: in this process); outcomes in spec order.
+            progress: ProgressCallback | None = None,
+            work: Callable[[RunSpec], RunOutcome] = execute) -> list[RunOutcome]:
+    """Run every spec through `work` (a module-level function: it goes to the workers),
+    on `jobs` processes (1: in this process); outcomes in spec order.
 
     progress(done, total) is called after each finished run.
     """
@@ -147,11 +149,11 @@ def run_all(specs: Sequence[RunSpec], jobs: int,
     report = progress or (lambda done, total: None)
     if jobs == 1:
         for index, spec in enumerate(specs):
-            outcomes[index] = execute(spec)
+            outcomes[index] = work(spec)
             report(index + 1, total)
     else:
         with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {pool.submit(execute, spec): index for index, spec in enumerate(specs)}
+            futures = {pool.submit(work, spec): index for index, spec in enumerate(specs)}
             try:
                 for done, future in enumerate(as_completed(futures), start=1):
                     outcomes[futures[future]] = future.result()

@@ -6,7 +6,6 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from controller.master import Feedback, MasterScript, Segment, SweepOperator
@@ -18,14 +17,13 @@ from controller.twin.plant import EyeRotation
 
 @dataclass(frozen=True)
 class ScriptPreset:
-    """A piecewise-constant master signal, its segments counted in steps of
-    segment_step_s (the scenario's own step), played by twin time whatever the loop's
-    period. events: eye rotations, start_s relative to the start of the preset."""
+    """A piecewise-constant master signal, its segments in seconds of twin time, the
+    same at any loop period. events: eye rotations, start_s relative to the start of the
+    preset."""
 
     name: str
     description: str
     segments: tuple[Segment, ...]
-    segment_step_s: float
     events: tuple[EyeRotation, ...] = ()
 
     def start(self, t0_s: float) -> _ScriptRun:
@@ -54,12 +52,8 @@ class _ScriptRun:
         self.script = MasterScript(list(preset.segments))
         self.pending_events = list(preset.events)
 
-    def _script_step(self, t_s: float) -> int:
-        # The small epsilon keeps t = k * step from landing in segment k - 1.
-        return math.floor((t_s - self.t0_s) / self.preset.segment_step_s + 1e-6)
-
     def command(self, t_s: float) -> OperatorCommand:
-        return self.script.command(self._script_step(t_s))
+        return self.script.command(t_s - self.t0_s)
 
     def due_events(self, t_s: float) -> list[EyeRotation]:
         due = [e for e in self.pending_events if t_s - self.t0_s >= e.start_s - 1e-9]
@@ -70,7 +64,7 @@ class _ScriptRun:
         pass
 
     def done(self, t_s: float) -> bool:
-        return self.script.done(self._script_step(t_s)) and not self.pending_events
+        return self.script.done(t_s - self.t0_s) and not self.pending_events
 
 
 class _SweepRun:
@@ -109,11 +103,10 @@ def paper_presets(scenario: Scenario) -> dict[str, Preset]:
     signal_set = ScriptPreset(
         name="signal-set",
         description=f"master signal set of {script_source.name}, with its eye rotations",
-        segments=script_source.master.segments, segment_step_s=script_source.step_s,
-        events=script_source.events)
+        segments=script_source.master.segments, events=script_source.events)
     sweep_master = sweep_source.master
     sweep = SweepPreset(
         name="sweep", description=f"back-and-forth sweep of {sweep_source.name}",
         theta_rad_s=sweep_master.theta_rad_s, legs=sweep_master.legs,
-        max_duration_s=sweep_master.max_steps * sweep_source.step_s)
+        max_duration_s=sweep_master.max_duration_s)
     return {signal_set.name: signal_set, sweep.name: sweep}

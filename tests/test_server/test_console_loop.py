@@ -196,7 +196,7 @@ def test_signal_set_preset_plays_the_script_by_twin_time() -> None:
     assert len(rotations) == 1
     assert rotations[0][2] - start_t == pytest.approx(event.start_s, abs=PERIOD_S)
     assert rotations[0][3]["source"] == "preset:signal-set"
-    total_s = sum(s.steps for s in base.master.segments) * base.step_s
+    total_s = sum(s.duration_s for s in base.master.segments)
     assert loop.latest.t_s - start_t == pytest.approx(total_s, abs=2 * PERIOD_S)
     assert loop.status.master.theta_rad_s[0] == 0.0
     assert recorder.events[-1][3]["preset_ended"] == "signal-set"

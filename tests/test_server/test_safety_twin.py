@@ -78,8 +78,8 @@ def test_the_cycle_on_the_twin_gives_the_simulations_samples_bit_for_bit(strateg
     cycle = twin_cycle(sim)
     script = MasterScript(list(scenario.master.segments))
     got = []
-    while not script.done(sim.step_index):
-        got.append(cycle.step(script.command(sim.step_index)).sample)
+    while not script.done(sim.plant_state.t_s):
+        got.append(cycle.step(script.command(sim.plant_state.t_s)).sample)
     assert [s.to_dict() for s in got] == [s.to_dict() for s in expected]
 
 

@@ -1,0 +1,94 @@
+"""`rcm-console sweep`: one scenario over a grid of scenario keys, seeds and strategies,
+on local worker processes; writes runs.csv, summary.json and heatmaps into --out."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from server.cli.common import fail
+from server.cli.reproduce import ProgressBar, _check_out_dir, default_jobs
+
+DEFAULT_OUT = "out/sweep"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "sweep", help="run a scenario over a grid of keys, seeds and strategies",
+        description="Run a scenario once for every combination of --grid values, seed and "
+                    "strategy; write runs.csv (one row a run: every swept value and every "
+                    "metric, the recovery after the eye rotation included), summary.json "
+                    "(mean, min, max over the seeds) and a heatmap per --plot.")
+    parser.add_argument("--scenario", required=True, help="built-in name or .toml path")
+    parser.add_argument("--grid", action="append", default=[], metavar="KEY=VALUES",
+                        help="a swept key, as --set names it: key=v1,v2,... or key=lo:hi:n "
+                             "(n values, both ends included); repeat for more keys")
+    parser.add_argument("--seeds", default="0", help="seeds: 0-4 or 0,3,7 (default: 0)")
+    parser.add_argument("--strategy", default="adaptive",
+                        help="strategies, comma-separated (default: adaptive)")
+    parser.add_argument("--plot", action="append", default=[], metavar="METRIC:KEY1,KEY2",
+                        help="a heatmap of METRIC (mean over seeds) over two swept keys")
+    parser.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
+                        help=f"output directory (default: {DEFAULT_OUT})")
+    parser.add_argument("--jobs", type=int, default=default_jobs(), metavar="N",
+                        help="worker processes (default: the number of cores)")
+    parser.set_defaults(handler=_sweep)
+
+
+def _plots(texts: list[str], keys: list[str]) -> list[tuple[str, str, str]]:
+    plots = []
+    for text in texts:
+        metric, _, pair = text.partition(":")
+        names = pair.split(",")
+        if not metric or len(names) != 2 or any(n not in keys for n in names):
+            raise ValueError(f"--plot {text!r} must be METRIC:KEY1,KEY2 with two swept keys "
+                             f"({', '.join(keys) or 'none swept'})")
+        plots.append((metric, names[0], names[1]))
+    return plots
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from server.reproduce.sweep import (
+        SweepError,
+        parse_grid,
+        parse_seeds,
+        parse_strategies,
+        run_sweep,
+        sweep_specs,
+        write_sweep,
+    )
+
+    if args.jobs < 1:
+        return fail(f"--jobs must be a positive integer, got {args.jobs}")
+    out = Path(args.out)
+    problem = _check_out_dir(out)
+    if problem:
+        return fail(problem)
+    try:
+        axes = [parse_grid(text) for text in args.grid]
+        seeds = parse_seeds(args.seeds)
+        strategies = parse_strategies(args.strategy)
+        plots = _plots(args.plot, [axis.key for axis in axes])
+        total = len(sweep_specs(args.scenario, axes, seeds, strategies))
+    except (SweepError, ValueError) as exc:
+        return fail(str(exc))
+    started = time.perf_counter()
+    table = run_sweep(args.scenario, axes, seeds, strategies, args.jobs,
+                      ProgressBar(sys.stderr, label="sweep"))
+    elapsed_s = time.perf_counter() - started
+    metrics = {name for row in table for name in row}
+    missing = [metric for metric, _, _ in plots if metric not in metrics]
+    if missing:
+        return fail(f"--plot: no metric {missing[0]!r}; the table has "
+                    f"{', '.join(sorted(metrics))}")
+    setup = {"scenario": args.scenario, "grid": {a.key: list(a.values) for a in axes},
+             "seeds": list(seeds), "strategies": list(strategies), "jobs": args.jobs}
+    try:
+        written = write_sweep(out, table, axes, setup, elapsed_s, plots)
+    except OSError as exc:
+        return fail(f"cannot write into --out {out}: {exc}")
+    print(f"{total} runs in {elapsed_s:.1f} s on {args.jobs} processes; wrote "
+          + ", ".join(str(p) for p in written))
+    return 0
