@@ -100,10 +100,15 @@ def summary_metrics(scenario: Scenario, strategy: str, seed: int,
                     samples: Sequence[Sample]) -> dict[str, Any]:
     """A run's metrics as `rcm-console run` prints them: what ran, then `run_metrics`
     with the recovery after the first eye rotation, to |tau| <= beta + c."""
-    params = scenario.controller
     return {"scenario": scenario.name, "strategy": strategy, "seed": seed,
             **run_metrics(samples, first_event_end_s(scenario),
-                          params.beta_mN + params.c_mN)}
+                          recovery_threshold_mN(scenario))}
+
+
+def recovery_threshold_mN(scenario: Scenario) -> float:
+    """What the force must come back to after the eye rotation: the scenario's beta + c
+    (above it the human-caused module acts)."""
+    return scenario.controller.beta_mN + scenario.controller.c_mN
 
 
 def relative_metrics(strategy_metrics: dict[str, Any],

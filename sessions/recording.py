@@ -28,7 +28,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from controller.events import EventKind
-from controller.metrics import column_metrics, first_event_end_s
+from controller.metrics import column_metrics, first_event_end_s, recovery_threshold_mN
 from controller.params import ControllerParams
 from controller.sample_buffer import SampleBuffer
 from controller.scenario import Scenario, build_scenario
@@ -106,15 +106,25 @@ def _check_metadata(metadata: dict[str, Any]) -> dict[str, str]:
         raise RecordingError(f"invalid session metadata: {exc}") from exc
 
 
+def summary_stats(metadata: dict[str, Any]) -> SummaryStats:
+    """The running totals for a session of this metadata (its step, its scenario's first
+    eye rotation and recovery threshold, as `summary_metrics` takes them)."""
+    scenario = build_scenario(metadata["scenario_raw"])
+    return SummaryStats(float(metadata["step_s"]), first_event_end_s(scenario),
+                        recovery_threshold_mN(scenario))
+
+
 class SummaryStats:
     """Running totals for the `rcm.session.summary` record, and the columns the run's
     metrics (`controller.metrics.column_metrics`) are computed from at the close, so
     that inspecting a session reads them instead of its samples (8 bytes a value: about
     10 MB for 200,000 samples)."""
 
-    def __init__(self, step_s: float, after_s: float | None = None) -> None:
+    def __init__(self, step_s: float, after_s: float | None = None,
+                 recover_below_mN: float | None = None) -> None:
         self.step_s = step_s
         self.after_s = after_s
+        self.recover_below_mN = recover_below_mN
         self.samples = 0
         self.events = 0
         self.event_kinds: dict[str, int] = {}
@@ -180,7 +190,7 @@ class SummaryStats:
         return column_metrics(np.frombuffer(self._force_mN),
                               np.frombuffer(self._theta_rad).reshape(-1, 2),
                               np.frombuffer(self._t_s), np.frombuffer(self._rcm_error_mm),
-                              dict(self._counts), self.after_s)
+                              dict(self._counts), self.after_s, self.recover_below_mN)
 
     def as_metadata(self, dropped: int) -> dict[str, str]:
         values = {
@@ -208,8 +218,7 @@ class SessionWriter:
         params = metadata["params"]
         self.geometry = SceneGeometry(metadata["scenario_raw"], float(params["beta_mN"]),
                                       float(params["c_mN"]))
-        self.stats = SummaryStats(float(metadata["step_s"]),
-                                  first_event_end_s(build_scenario(metadata["scenario_raw"])))
+        self.stats = summary_stats(metadata)
         self.scene_period_ns = int(scene_period_s * 1e9)
         self._last_scene_ns: int | None = None
         self._last_log_ns = 0

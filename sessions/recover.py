@@ -24,10 +24,8 @@ from mcap.records import Attachment, Channel, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
-from controller.metrics import first_event_end_s
-from controller.scenario import build_scenario
 from sessions.reader import SessionError
-from sessions.recording import DEFAULT_CHUNK_SIZE, SummaryStats
+from sessions.recording import DEFAULT_CHUNK_SIZE, SummaryStats, summary_stats
 from sessions.schemas import (
     EVENT_TOPIC,
     RECOVERY_METADATA_NAME,
@@ -114,8 +112,7 @@ class _Salvage:
                 with contextlib.suppress(KeyError, ValueError, TypeError):
                     meta = {key: json.loads(record.metadata[key])
                             for key in ("step_s", "scenario_raw")}
-                    self.stats = SummaryStats(float(meta["step_s"]), first_event_end_s(
-                        build_scenario(meta["scenario_raw"])))
+                    self.stats = summary_stats(meta)
         elif isinstance(record, Attachment):
             self.writer.add_attachment(record.create_time, record.log_time, record.name,
                                        record.media_type, record.data)

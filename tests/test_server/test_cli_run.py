@@ -63,6 +63,7 @@ def test_bad_input_exits_2_with_one_line(args: list[str], message: str) -> None:
     assert len(lines) == 1 and message in lines[0], result.stderr
 
 
+@pytest.mark.slow  # a subprocess of the command line: its imports take seconds
 def test_scenarios_list_and_show_round_trip(tmp_path) -> None:
     listing = run_cli("scenarios", "list")
     assert listing.returncode == 0

@@ -184,6 +184,7 @@ def test_a_loop_that_cannot_be_built_fails_to_start_with_the_reason() -> None:
     assert not process.running
 
 
+@pytest.mark.slow  # a subprocess of the command line: its imports take seconds
 def test_the_child_exits_when_its_parent_is_killed() -> None:
     script = textwrap.dedent("""
         import time

@@ -124,7 +124,7 @@ def server_close_code(sock: socket.socket) -> int | None:
     ("text that is not UTF-8", masked_frame(0x1, b"\xff\xfe\xfd")),
     ("an unknown opcode", masked_frame(0x3, b"???")),
     ("an unmasked frame", bytes([0x81, 3]) + b"abc"),
-])
+], ids=("not-utf-8", "unknown-opcode", "unmasked"))  # the masks are random: not in the ids
 def test_stream_survives_broken_frames(served: Served, what: str, frame: bytes) -> None:
     with stream_client(served) as bystander:
         sock = raw_websocket(served, "/api/stream")

@@ -224,6 +224,7 @@ def _rcm(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
                           text=True, env=env)
 
 
+@pytest.mark.slow  # a subprocess of the command line: its imports take seconds
 def test_sessions_list_and_inspect_on_the_command_line(sessions_dir):
     listed = _rcm("sessions", "list", "--dir", str(sessions_dir), "--json")
     assert listed.returncode == 0, listed.stderr

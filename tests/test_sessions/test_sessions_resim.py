@@ -149,6 +149,7 @@ def test_bad_overrides_are_refused(tmp_path):
             resimulate(path, overrides=[f"eye.radius_mm={radius}"])
 
 
+@pytest.mark.slow  # a subprocess of the command line: its imports take seconds
 def test_resim_command_line(tmp_path):
     path = tmp_path / "run.mcap"
     scripted_session(path)
