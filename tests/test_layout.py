@@ -24,3 +24,13 @@ def test_each_package_finds_its_data_in_its_own_folder(name: str) -> None:
     package = importlib.import_module(name)
     assert package.__file__ is not None, f"{name} is a namespace package here"
     assert Path(str(resources.files(name))).resolve() == Path(package.__file__).resolve().parent
+
+
+def test_tests_import_their_helpers_as_support() -> None:
+    """tests/ is on sys.path, the repository root is not on a fresh clone's: a helper is
+    `support.x`, never `tests.support.x` (it imported here, from the root, and not in CI)."""
+    wrong = [f"{path.relative_to(TESTS)}:{number}"
+             for path in TESTS.rglob("*.py")
+             for number, line in enumerate(path.read_text(encoding="utf-8").splitlines(), 1)
+             if line.startswith(("from tests.", "import tests."))]
+    assert not wrong, wrong

@@ -13,6 +13,7 @@ import numpy as np
 import pinocchio as pin
 import pytest
 import viser
+from support.sessions import scripted_session
 
 from controller.kinematics import HpsmKinematics
 from controller.scenario import load_scenario
@@ -20,7 +21,6 @@ from server.web.twin_view import TwinView
 from sessions.reader import SessionReader, sample_from_dict
 from sessions.scene import COLOUR_ABOVE_BETA, COLOUR_ABOVE_BETA_C, COLOUR_BELOW_BETA
 from sessions.schemas import SAMPLE_TOPIC, SCENE_TOPIC
-from tests.support.sessions import scripted_session
 
 MM_PER_M = 1000.0
 
