@@ -55,7 +55,7 @@ def _sweep(args: argparse.Namespace) -> int:
         parse_grid,
         parse_seeds,
         parse_strategies,
-        run_sweep,
+        run_specs,
         sweep_specs,
         write_sweep,
     )
@@ -71,12 +71,11 @@ def _sweep(args: argparse.Namespace) -> int:
         seeds = parse_seeds(args.seeds)
         strategies = parse_strategies(args.strategy)
         plots = _plots(args.plot, [axis.key for axis in axes])
-        total = len(sweep_specs(args.scenario, axes, seeds, strategies))
+        specs = sweep_specs(args.scenario, axes, seeds, strategies)
     except (SweepError, ValueError) as exc:
         return fail(str(exc))
     started = time.perf_counter()
-    table = run_sweep(args.scenario, axes, seeds, strategies, args.jobs,
-                      ProgressBar(sys.stderr, label="sweep"))
+    table = run_specs(specs, axes, args.jobs, ProgressBar(sys.stderr, label="sweep"))
     elapsed_s = time.perf_counter() - started
     metrics = {name for row in table for name in row}
     missing = [metric for metric, _, _ in plots if metric not in metrics]
@@ -89,6 +88,6 @@ def _sweep(args: argparse.Namespace) -> int:
         written = write_sweep(out, table, axes, setup, elapsed_s, plots)
     except OSError as exc:
         return fail(f"cannot write into --out {out}: {exc}")
-    print(f"{total} runs in {elapsed_s:.1f} s on {args.jobs} processes; wrote "
+    print(f"{len(specs)} runs in {elapsed_s:.1f} s on {args.jobs} processes; wrote "
           + ", ".join(str(p) for p in written))
     return 0

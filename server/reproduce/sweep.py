@@ -143,7 +143,12 @@ def run_sweep(scenario: str, axes: Sequence[Axis], seeds: Sequence[int],
               strategies: Sequence[str], jobs: int,
               progress: ProgressCallback | None = None) -> list[dict[str, Any]]:
     """Every run of the grid on `jobs` local processes; the table's rows, in grid order."""
-    specs = sweep_specs(scenario, axes, seeds, strategies)
+    return run_specs(sweep_specs(scenario, axes, seeds, strategies), axes, jobs, progress)
+
+
+def run_specs(specs: Sequence[RunSpec], axes: Sequence[Axis], jobs: int,
+              progress: ProgressCallback | None = None) -> list[dict[str, Any]]:
+    """`run_sweep` of specs already made (and checked) by `sweep_specs`."""
     return rows(run_all(specs, jobs, progress, work=execute_with_recovery), axes)
 
 
