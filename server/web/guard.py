@@ -11,6 +11,7 @@ over `max_body_bytes` (413, counted as it arrives, with or without Content-Lengt
 
 from __future__ import annotations
 
+import asyncio
 import ipaddress
 import json
 import logging
@@ -50,7 +51,12 @@ WILDCARD_HOSTS = frozenset({"", "0.0.0.0", "::"})
 
 # The largest request body (every body the API takes is far smaller).
 MAX_BODY_BYTES = 64 * 1024
-
+# A refused body up to this size is read to its end (and dropped) before the 413 is
+# sent, within DRAIN_TIMEOUT_S: a server that closes with a body still arriving makes
+# the kernel reset the connection, and the client, still sending, reads "connection
+# reset" instead of the 413. A larger body is answered at once, reset and all.
+DRAIN_BYTES = 4 * MAX_BODY_BYTES
+DRAIN_TIMEOUT_S = 0.5
 
 
 class HostNameError(ValueError):
@@ -201,15 +207,20 @@ class RequestGuard:
             status, reason = 403, change_refusal(headers)
         if reason is None:
             status, reason = 413, self._declared_size_refusal(headers)
+        read_bytes = 0
         if reason is None:
             try:
                 body = await self._read_body(receive)
             except _BodyTooLargeError:
                 status, reason = 413, self._too_large()
+                read_bytes = self.policy.max_body_bytes
             else:
                 if body is not None:  # None: the client left while sending it
                     await self.app(scope, _replaying(body, receive), send)
                 return
+        declared = _declared_bytes(headers)
+        if declared is None or declared <= DRAIN_BYTES:
+            await _drain(receive, DRAIN_BYTES - read_bytes)
         if status != 413:
             log.warning("%s %s refused (%d): %s", scope["method"], scope.get("path", ""),
                         status, reason)
@@ -221,12 +232,12 @@ class RequestGuard:
         return f"request body over {self.policy.max_body_bytes} bytes refused"
 
     def _declared_size_refusal(self, headers: Headers) -> str | None:
-        declared = headers.get("content-length")
-        if declared is None:
+        if "content-length" not in headers:
             return None
-        if not declared.strip().isdigit():
+        declared = _declared_bytes(headers)
+        if declared is None:
             return "the Content-Length header is not a number"
-        return self._too_large() if int(declared) > self.policy.max_body_bytes else None
+        return self._too_large() if declared > self.policy.max_body_bytes else None
 
     async def _read_body(self, receive: Receive) -> bytes | None:
         """The whole body, counted as its chunks arrive (a chunked body has no
@@ -246,6 +257,26 @@ class RequestGuard:
                 return b"".join(chunks)
 
 
+def _declared_bytes(headers: Headers) -> int | None:
+    """The body's size its Content-Length declares; None if none or not a number."""
+    declared = headers.get("content-length", "").strip()
+    return int(declared) if declared.isdigit() else None
+
+
+async def _drain(receive: Receive, budget_bytes: int) -> None:
+    """Read and drop the rest of a refused body: to its end, or until `budget_bytes`
+    or DRAIN_TIMEOUT_S run out, or the client leaves."""
+    try:
+        async with asyncio.timeout(DRAIN_TIMEOUT_S):
+            while budget_bytes > 0:
+                message = await receive()
+                if message["type"] != "http.request" or not message.get("more_body"):
+                    return
+                budget_bytes -= len(message.get("body", b""))
+    except TimeoutError:
+        return
+
+
 def _replaying(body: bytes, receive: Receive) -> Receive:
     """A receive that hands the app the body read already, then waits as `receive`
     does (for the client's disconnect)."""
@@ -259,7 +290,7 @@ def _replaying(body: bytes, receive: Receive) -> Receive:
 
 def _json_answer(status: int, reason: str) -> tuple[Message, Message]:
     """The start and body messages of a JSON error answer {"detail": reason}; a 413
-    also closes the connection (the rest of the body is not read)."""
+    also closes the connection (a body over DRAIN_BYTES is not read to its end)."""
     body = json.dumps({"detail": reason}).encode()
     headers = [(b"content-type", b"application/json"),
                (b"content-length", str(len(body)).encode())]

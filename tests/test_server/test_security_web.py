@@ -7,6 +7,7 @@ applies. Against consoles served in this process, with and without a token."""
 from __future__ import annotations
 
 import json
+import select
 import socket
 import threading
 import time
@@ -324,6 +325,32 @@ def test_bodies_of_one_byte_chunks_do_not_hold_the_estop_up(served: Served) -> N
                 attacker.join(30)
             served.http.post("/api/estop/reset", headers=operator(served))
     assert during_s < max(1.0, 5 * idle_s), (during_s, idle_s)
+
+
+@pytest.mark.parametrize("chunked", [False, True], ids=["length", "chunked"])
+def test_a_body_just_over_the_limit_is_read_to_its_end_before_the_413(
+        served: Served, chunked: bool) -> None:
+    """CI saw "connection reset by peer" in place of the 413: the server answered from
+    the headers and closed while the body was still arriving, and the kernel resets
+    such a connection. Now the refused body is read (and dropped) first: no answer
+    while the body is still to come, then the 413 and a clean close."""
+    body = b" " * (MAX_BODY_BYTES + 1)
+    if chunked:
+        extra = "Transfer-Encoding: chunked\r\n"
+        first, rest = f"{len(body):x}\r\n".encode() + body + b"\r\n", b"0\r\n\r\n"
+    else:
+        extra = f"Content-Length: {len(body)}\r\n"
+        first, rest = body[:MAX_BODY_BYTES // 2], body[MAX_BODY_BYTES // 2:]
+    host, port = served.url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=10) as sock:
+        sock.sendall(head(served, extra).encode() + first)
+        readable, _, _ = select.select([sock], [], [], 0.2)
+        assert not readable, sock.recv(200)
+        sock.sendall(rest)
+        answer = b""
+        while chunk := sock.recv(65536):  # a reset raises here
+            answer += chunk
+    assert answer.startswith(b"HTTP/1.1 413 "), answer[:200]
 
 
 def test_a_body_at_the_limit_is_read_and_one_byte_more_is_not(served: Served) -> None:
