@@ -66,7 +66,8 @@ class ControlCycle:
                 trips.append(verdict)
             else:
                 limited = verdict
-                self.runtime.commit(output)
+                self.runtime.commit(output, plant.period_s,
+                                    _done_fraction(output.qdot_mm_s, verdict.qdot_mm_s))
         if limited is None:
             if "stale-hold" not in supervisor.clamping:
                 supervisor.no_clamp()
@@ -86,6 +87,13 @@ class ControlCycle:
         started = tuple(c for c in supervisor.clamping if c not in previous_clamps)
         return CycleResult(sample, tuple(trips), started,
                            limited.detail if limited is not None and started else "")
+
+
+def _done_fraction(asked: np.ndarray, sent: np.ndarray) -> float:
+    """How much of the asked joint motion was sent: the factor of the supervisor's
+    speed clamp (which scales the command), a least-squares one for a limit's stop."""
+    asked_sq = float(asked @ asked)
+    return 1.0 if asked_sq == 0.0 else float(asked @ sent) / asked_sq
 
 
 def twin_cycle(sim: Simulation, limits: SafetyLimits | None = None, *,

@@ -9,6 +9,7 @@ from controller.bounds import Bounds
 
 STRATEGIES = ("fixed", "adaptive", "airs")
 AIRS_VARIANTS = ("stall", "literal")
+HUMAN_CAUSED_MODES = ("paper", "rcm-shift")
 
 # The paper merges the unknown trocar stiffness lambda into l_r (Eq. 23). The twin needs
 # l_r in physical units, mm / (mN rad^2); this is what one unit of the paper's l_r is
@@ -36,6 +37,13 @@ class ControllerParams:
     rotation_deadband_rad_s: |thetadot_hat| above this counts as a rotation command.
     max_kappa_step_mm_per_rad: optional safeguard, an upper bound on the change of
         |kappa| (Frobenius) in one step; 0 disables it (the paper has none).
+    human_caused_mode: "paper" (Eq. 3, the displacement learned into kappa) or
+        "rcm-shift" (the RCM point in use moves toward the force: controller.rcm_shift).
+    rcm_shift_stiffness_mN_per_mm: the trocar's lateral stiffness the rcm-shift module
+        starts from (its estimate then follows the measured one).
+    rcm_shift_time_constant_s: how fast the rcm-shift module closes the gap to its
+        target force (one step closes step / (this + step) of it).
+    rcm_shift_max_speed_mm_s: the fastest the RCM point in use moves.
     """
 
     strategy: str = "adaptive"
@@ -49,6 +57,10 @@ class ControllerParams:
     airs_variant: str = "stall"
     rotation_deadband_rad_s: float = 1e-6
     max_kappa_step_mm_per_rad: float = 0.0
+    human_caused_mode: str = "paper"
+    rcm_shift_stiffness_mN_per_mm: float = 2000.0
+    rcm_shift_time_constant_s: float = 0.03
+    rcm_shift_max_speed_mm_s: float = 10.0
 
     def __post_init__(self) -> None:
         validate_params(self)
@@ -101,6 +113,20 @@ PARAMS: dict[str, Bounds] = {
                                       "command", "rad/s", 0.0, 0.1),
     "max_kappa_step_mm_per_rad": Bounds("bound on the change of |kappa| per step; 0 = no "
                                         "bound", "mm/rad", 0.0, 1000.0),
+    "human_caused_mode": Bounds("paper (Eq. 3, the eye's displacement learned into kappa) "
+                                "or rcm-shift (the RCM point in use moves toward the "
+                                "force; a deviation from the paper)",
+                                choices=HUMAN_CAUSED_MODES),
+    "rcm_shift_stiffness_mN_per_mm": Bounds("rcm-shift: the trocar's lateral stiffness "
+                                            "to start from (then estimated)", "mN/mm",
+                                            10.0, 100_000.0),
+    "rcm_shift_time_constant_s": Bounds("rcm-shift: the admittance's time constant (a "
+                                        "step closes step / (this + step) of the gap "
+                                        "to the target force)", "s", 0.001, 10.0,
+                                        symbol="rcm-shift time constant",
+                                        slider=(0.005, 0.2), step=0.005),
+    "rcm_shift_max_speed_mm_s": Bounds("rcm-shift: the RCM point's top speed", "mm/s",
+                                       0.0, 20.0, open_low=True),
 }
 
 

@@ -1,7 +1,8 @@
 """The controller's side of a control loop, apart from any plant.
 
 - `ControllerRuntime`: the controller's mutable state (parameters, the RCM point in
-  use, the learned W and b) and its step, whose learning the caller `commit`s.
+  use, the learned W and b, the rcm-shift module's state) and its step, whose learning
+  and RCM move the caller `commit`s.
 - `SimulationRuntime`: the same, with its state kept in a `Simulation` (the twin).
 - `held_output`: the report of a step the supervisor holds (zero command, no learning).
 
@@ -20,13 +21,15 @@ from controller.forces import sensor_to_base
 from controller.kinematics import HpsmKinematics, Pose
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator
+from controller.rcm_shift import ShiftState, moved_rcm_point
 from controller.scenario import Scenario
 from controller.simulation import Simulation, approximator_for
 from controller.step import LearningState, OperatorCommand, StepOutput, controller_step
 
 
 class ControllerRuntime:
-    """Parameters, RCM point in use (mm, base frame) and learned W, b of one loop."""
+    """Parameters, RCM point in use (mm, base frame), learned W, b and the rcm-shift
+    state of one loop."""
 
     def __init__(self, robot: HpsmKinematics, approximator: RbfApproximator,
                  params: ControllerParams, rcm_point_mm: np.ndarray) -> None:
@@ -35,6 +38,7 @@ class ControllerRuntime:
         self.params = params
         self.rcm_point_mm = np.asarray(rcm_point_mm, dtype=float)
         self.learning = LearningState.zeros(approximator.n_centres)
+        self.shift = ShiftState.initial(params.rcm_shift_stiffness_mN_per_mm)
 
     @classmethod
     def for_scenario(cls, scenario: Scenario, q_mm: np.ndarray,
@@ -51,11 +55,14 @@ class ControllerRuntime:
         pose: robot.pose(q_mm), if the caller has it already."""
         return controller_step(self.params, self.robot, self.approximator, self.learning,
                                q_mm, tau_abc_mN, command, step_s, self.rcm_point_mm,
-                               pose=pose)
+                               pose=pose, shift=self.shift)
 
-    def commit(self, output: StepOutput) -> None:
-        """Keep the learning of a step whose command went to the plant."""
-        self.learning = output.state
+    def commit(self, output: StepOutput, step_s: float, done_fraction: float = 1.0) -> None:
+        """Keep the learning and the RCM move of a step whose command went to the plant,
+        `done_fraction` of it (a supervisor's clamp)."""
+        self.learning, self.shift = output.state, output.shift
+        self.rcm_point_mm = moved_rcm_point(self.rcm_point_mm, output.rcm_velocity_mm_s,
+                                            step_s, done_fraction)
 
     def set_params(self, q_mm: np.ndarray, **changes: Any) -> ControllerParams:
         """A partial parameter change (validated; nothing changes on error). A new
@@ -63,11 +70,14 @@ class ControllerRuntime:
         self.params = self.params.updated(**changes)
         if "rcm_depth_mm" in changes:
             self.rcm_point_mm = self.robot.point_on_axis(q_mm, self.params.rcm_depth_mm)
+        if "rcm_shift_stiffness_mN_per_mm" in changes or "human_caused_mode" in changes:
+            self.shift = ShiftState.initial(self.params.rcm_shift_stiffness_mN_per_mm)
         return self.params
 
     def reset_learning(self) -> None:
-        """W and b back to zero."""
+        """W and b back to zero, the stiffness estimate back to its prior."""
         self.learning = LearningState.zeros(self.approximator.n_centres)
+        self.shift = ShiftState.initial(self.params.rcm_shift_stiffness_mN_per_mm)
 
 
 class SimulationRuntime(ControllerRuntime):
@@ -102,6 +112,14 @@ class SimulationRuntime(ControllerRuntime):
         self.sim.learning = value
 
     @property  # type: ignore[override]
+    def shift(self) -> ShiftState:
+        return self.sim.shift
+
+    @shift.setter
+    def shift(self, value: ShiftState) -> None:
+        self.sim.shift = value
+
+    @property  # type: ignore[override]
     def rcm_point_mm(self) -> np.ndarray:
         return self.sim.rcm_point_mm
 
@@ -113,6 +131,9 @@ class SimulationRuntime(ControllerRuntime):
         # Simulation.set_params places a new RCM point at the twin's own joints (q_mm).
         return self.sim.set_params(**changes)
 
+    def reset_learning(self) -> None:
+        self.sim.reset_learning()
+
 
 def held_output(runtime: ControllerRuntime, q_mm: np.ndarray,
                 tau_abc_mN: np.ndarray) -> StepOutput:
@@ -122,4 +143,4 @@ def held_output(runtime: ControllerRuntime, q_mm: np.ndarray,
         qdot_mm_s=np.zeros(5), state=runtime.learning, module="idle", learning=False,
         tau_xyz_mN=sensor_to_base(tau_abc_mN, runtime.robot.angles(q_mm)),
         tau_norm_mN=float(np.linalg.norm(tau_abc_mN)), theta_rate_rad_s=np.zeros(2),
-        kappa_norm=0.0)
+        kappa_norm=0.0, shift=runtime.shift)

@@ -107,7 +107,8 @@ def parse_override(text: str) -> tuple[str, Any]:
 
 
 def apply_overrides(raw: dict[str, Any], overrides: list[tuple[str, Any]]) -> dict[str, Any]:
-    """A copy of raw with overrides applied; unknown keys and type changes are errors."""
+    """A copy of raw with overrides applied; unknown keys and type changes are errors.
+    A number indexes a list of tables: `events.0.angle_rad` is the first event's angle."""
     out = copy.deepcopy(raw)
     for key, value in overrides:
         parts = key.split(".")
@@ -118,16 +119,25 @@ def apply_overrides(raw: dict[str, Any], overrides: list[tuple[str, Any]]) -> di
                                     f"key {key!r} is ambiguous; use one of "
                                     f"{', '.join(f'{o}.{key}' for o in owners)}")
             parts = [owners[0], key]
-        node = out
+        node: Any = out
         for part in parts[:-1]:
-            if not isinstance(node.get(part), dict):
+            node = _child(node, part)
+            if not isinstance(node, dict | list):
                 raise ScenarioError(f"unknown key {key!r}")
-            node = node[part]
+        if not isinstance(node, dict):
+            raise ScenarioError(f"unknown key {key!r}")
         leaf = parts[-1]
         if leaf not in node:
             raise ScenarioError(f"unknown key {key!r}")
         node[leaf] = _coerce(key, node[leaf], value)
     return out
+
+
+def _child(node: dict[str, Any] | list[Any], part: str) -> Any:
+    """node[part], or item `part` of a list of tables; None if there is none."""
+    if isinstance(node, list):
+        return node[int(part)] if part.isdigit() and int(part) < len(node) else None
+    return node.get(part)
 
 
 def _coerce(key: str, old: Any, new: Any) -> Any:

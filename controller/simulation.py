@@ -20,6 +20,7 @@ from controller.kinematics import HpsmKinematics, Pose
 from controller.master import TIME_TOLERANCE_S, Feedback, MasterScript, SweepOperator
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator, bandwidth_eq25
+from controller.rcm_shift import ShiftState, moved_rcm_point
 from controller.scenario import Scenario
 from controller.step import LearningState, OperatorCommand, StepOutput, controller_step
 from controller.twin.plant import EyeRotation, PlantState, advance, observe
@@ -217,23 +218,28 @@ class Simulation:
         self.plant_state = PlantState.initial(self.scenario.initial_q_mm)
         self.events: list[EyeRotation] = list(self.scenario.events)
         self.learning = LearningState.zeros(self.approximator.n_centres)
+        self.shift = ShiftState.initial(self.params.rcm_shift_stiffness_mN_per_mm)
         self.step_index = 0
         self.rcm_point_mm = self.robot.point_on_axis(self.plant_state.q_mm,
                                                      self.params.rcm_depth_mm)
 
     def reset_learning(self) -> None:
-        """W and b back to zero."""
+        """W and b back to zero, the rcm-shift stiffness estimate back to its prior."""
         self.learning = LearningState.zeros(self.approximator.n_centres)
+        self.shift = ShiftState.initial(self.params.rcm_shift_stiffness_mN_per_mm)
 
     def set_params(self, **changes: Any) -> ControllerParams:
         """Apply a partial parameter change (validated; nothing changes on error).
 
-        A new rcm_depth_mm sets the RCM point in use on the axis at the current pose.
+        A new rcm_depth_mm sets the RCM point in use on the axis at the current pose; a
+        new rcm-shift prior or mode restarts the stiffness estimate.
         """
         self.params = self.params.updated(**changes)
         if "rcm_depth_mm" in changes:
             self.rcm_point_mm = self.robot.point_on_axis(self.plant_state.q_mm,
                                                          self.params.rcm_depth_mm)
+        if "rcm_shift_stiffness_mN_per_mm" in changes or "human_caused_mode" in changes:
+            self.shift = ShiftState.initial(self.params.rcm_shift_stiffness_mN_per_mm)
         return self.params
 
     def rotate_eye(self, angle_rad: float, axis: tuple[float, float, float],
@@ -250,8 +256,8 @@ class Simulation:
                                    self.step_s, self.rng, pose=pose)
         out = controller_step(self.params, self.robot, self.approximator, self.learning,
                               state.q_mm, reading, command, self.step_s, self.rcm_point_mm,
-                              pose=pose)
-        self.learning = out.state
+                              pose=pose, shift=self.shift)
+        self.learning, self.shift = out.state, out.shift
         next_state = advance(self.scenario.plant, self.robot, state, contact, out.qdot_mm_s,
                              self.step_s)
 
@@ -261,6 +267,8 @@ class Simulation:
             TwinTruth(contact.force_mN, contact.trocar_mm, contact.offset_mm,
                       contact.eye_rotation), pose=pose)
         self.plant_state = next_state
+        self.rcm_point_mm = moved_rcm_point(self.rcm_point_mm, out.rcm_velocity_mm_s,
+                                            self.step_s)
         self.step_index += 1
         return sample
 

@@ -7,7 +7,9 @@ The three strategies share the same RCM rotation qdot = (Jinv[:, 3:5] + kappa) t
 - fixed: kappa = 0 and thetadot = the operator's command (traditional software RCM);
 - adaptive: the paper's method. Robot-caused module: a rotation command is present and
   |tau| > beta; learn with the operator's thetadot. Human-caused module: no rotation
-  command and |tau| > beta + c; rotate with the Eq. 3 rates and learn with them;
+  command and |tau| > beta + c; rotate with the Eq. 3 rates and learn with them (or,
+  with human_caused_mode "rcm-shift", move the RCM point toward the force:
+  controller.rcm_shift);
 - airs: kappa = 0 and thetadot_0 = thetadot + V (Eq. 26-27) while |tau| > beta.
 """
 
@@ -22,9 +24,10 @@ from controller.forces import human_caused_rates, sensor_to_base_floats
 from controller.kinematics import JacobianRows, Pose, RobotKinematics
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator, kappa
+from controller.rcm_shift import ShiftState, shift_velocity
 from controller.update_law import weight_bias_update
 
-MODULES = ("idle", "robot-caused", "human-caused", "airs")
+MODULES = ("idle", "robot-caused", "human-caused", "rcm-shift", "airs")
 
 # Eq. 27's fixed magnitude: 0.005 rad/s per unit of C.
 AIRS_LITERAL_RATE_RAD_S = 0.005
@@ -65,6 +68,9 @@ class StepOutput:
     tau_xyz_mN, tau_norm_mN: the measured force in the base frame and its norm.
     theta_rate_rad_s: the angle rates actually commanded (after AIRS or Eq. 3).
     kappa_norm: Frobenius norm of kappa(q) used this step (mm/rad).
+    shift: the rcm-shift module's state after this step.
+    rcm_velocity_mm_s: how fast the RCM point in use moves this step (base frame; zero
+        but in the rcm-shift module).
     """
 
     qdot_mm_s: np.ndarray
@@ -75,6 +81,8 @@ class StepOutput:
     tau_norm_mN: float
     theta_rate_rad_s: np.ndarray
     kappa_norm: float
+    shift: ShiftState
+    rcm_velocity_mm_s: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 def _bounded(d_weights: np.ndarray, d_bias: np.ndarray, features: np.ndarray,
@@ -137,13 +145,15 @@ def _cross(u: tuple[float, float, float],
 def controller_step(params: ControllerParams, robot: RobotKinematics,
                     approximator: RbfApproximator, state: LearningState, q_mm: np.ndarray,
                     tau_abc_mN: np.ndarray, command: OperatorCommand, step_s: float,
-                    rcm_point_mm: np.ndarray, *, pose: Pose | None = None) -> StepOutput:
+                    rcm_point_mm: np.ndarray, *, pose: Pose | None = None,
+                    shift: ShiftState | None = None) -> StepOutput:
     """Compute the joint velocity command for one step of length step_s (s).
 
-    rcm_point_mm: the RCM point in use (gamma hat), fixed in the base frame. Its depth
-    below A changes as the tool tilts (A stays in its stage's plane), so the Jacobian is
-    taken at the depth it has now.
+    rcm_point_mm: the RCM point in use (gamma hat), fixed in the base frame but for the
+    rcm-shift module's moves. Its depth below A changes as the tool tilts (A stays in
+    its stage's plane), so the Jacobian is taken at the depth it has now.
     pose: robot.pose(q_mm) when the caller has it already (one per step).
+    shift: the rcm-shift module's state (None: as at the start of a run).
     """
     if pose is None:
         pose = robot.pose(q_mm)
@@ -163,15 +173,26 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
     learning = False
     new_state = state
     kappa_now: np.ndarray | None = None
+    if shift is None:
+        shift = ShiftState.initial(params.rcm_shift_stiffness_mN_per_mm)
+    velocity = (0.0, 0.0, 0.0)
 
     if params.strategy == "adaptive":
         features = approximator.features(q_mm)
+        shifting = params.human_caused_mode == "rcm-shift"
+        if shifting:
+            velocity, shift = shift_velocity(
+                shift, tuple(tau_xyz.tolist()), tau_norm, pose.axis, params.beta_mN,
+                params.c_mN, params.rcm_shift_stiffness_mN_per_mm,
+                params.rcm_shift_time_constant_s, params.rcm_shift_max_speed_mm_s, step_s)
         if rotating and tau_norm > params.beta_mN:
             module = "robot-caused"
-        elif not rotating and tau_norm > params.beta_mN + params.c_mN:
+        elif shifting and shift.active:
+            module = "rcm-shift"
+        elif not shifting and not rotating and tau_norm > params.beta_mN + params.c_mN:
             module = "human-caused"
             rate = human_caused_rates(tau_xyz, params.thetadot_max_rad_s)
-        if module != "idle":
+        if module in ("robot-caused", "human-caused"):
             d_weights, d_bias = weight_bias_update(tau_xyz, np.array(jac[:3]), features, rate,
                                                    step_s, params.learning_gain)
             d_weights, d_bias = _bounded(d_weights, d_bias, features,
@@ -204,5 +225,10 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
     # only, Jinv [J_t e5; 0; 0]. The angle rows of J do not depend on q5, so that vector
     # is J e5 and the motion is e5 itself: q5 alone, at the commanded speed.
     qdot[4] += command.insertion_mm_s
+    if velocity != (0.0, 0.0, 0.0):
+        # The joint motion that moves the tool point at the RCM by `velocity` and turns
+        # nothing: inv(J) (velocity, 0, 0), a translation of the whole tool.
+        qdot = (np.array(qdot) + np.linalg.solve(np.array(jac),
+                                                 np.array((*velocity, 0.0, 0.0)))).tolist()
     return StepOutput(np.array(qdot), new_state, module, learning, tau_xyz, tau_norm, rate,
-                      kappa_norm)
+                      kappa_norm, shift, velocity)

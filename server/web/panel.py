@@ -19,7 +19,7 @@ from typing import Any
 
 import viser
 
-from controller.params import PARAMS, STRATEGIES
+from controller.params import HUMAN_CAUSED_MODES, PARAMS, STRATEGIES
 from controller.requests import (
     MASTER_MAX_INSERTION_MM_S,
     EStop,
@@ -117,6 +117,9 @@ class ConsolePanel:
         with gui.add_folder("Strategy and parameters"):
             strategy = gui.add_dropdown("strategy", STRATEGIES, initial_value=params.strategy)
             self._bind_param(strategy, "strategy", str)
+            mode = gui.add_dropdown("human-caused module", HUMAN_CAUSED_MODES,
+                                    initial_value=params.human_caused_mode)
+            self._bind_param(mode, "human_caused_mode", str)
             for name, bounds in PARAMS.items():  # those with a slider, in their order
                 if bounds.slider is None or bounds.step is None:
                     continue

@@ -1,0 +1,116 @@
+"""The rcm-shift human-caused module, an opt-in deviation from the paper's Eq. 3.
+
+Instead of turning the tool (Eq. 3) and storing the eye's displacement in kappa, the
+RCM point in use moves laterally toward the force: an admittance, speed proportional
+to the lateral force above a target, with a gain that follows the measured stiffness.
+It acts from |tau| > beta + c, while the master moves too, and releases at |tau| <= beta.
+Why and the measurements: docs/assumptions.md ("rcm-shift").
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# The lateral force the shift aims for, as a fraction of beta: below the release
+# threshold beta, so that a shift that reaches its aim also releases.
+TARGET_FRACTION_OF_BETA = 0.5
+# A shift shorter than this (mm) tells nothing of the stiffness: the sensor's 10 mN
+# resolution is 5 % of the force change it makes on a 2 N/mm trocar.
+MIN_MEASURED_SHIFT_MM = 0.02
+# The estimate stays within [1/4, 4] x the prior.
+STIFFNESS_RANGE = (0.25, 4.0)
+# A secant off the estimate by more than this factor either way is not taken: the force
+# changed for another reason than the shift (the eye turning under the tool, or coming
+# to rest, or slipping).
+SECANT_GATE = 2.0
+# How much of a new secant the estimate takes (a low-pass against the sensor's noise).
+STIFFNESS_SMOOTHING = 0.3
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class ShiftState:
+    """What the module carries from step to step.
+
+    active: shifting (between |tau| > beta + c and |tau| <= beta).
+    stiffness_mN_per_mm: the trocar's lateral stiffness, as estimated.
+    force_mN: the lateral force (base frame) when the last shift was commanded.
+    shift_mm: that shift (base frame); None when the last step made none.
+    """
+
+    active: bool
+    stiffness_mN_per_mm: float
+    force_mN: Vec3 | None = None
+    shift_mm: Vec3 | None = None
+
+    @classmethod
+    def initial(cls, prior_stiffness_mN_per_mm: float) -> ShiftState:
+        return cls(False, prior_stiffness_mN_per_mm)
+
+
+def lateral(vector: Vec3, axis: Vec3) -> Vec3:
+    """The part of `vector` perpendicular to the unit `axis`."""
+    along = vector[0] * axis[0] + vector[1] * axis[1] + vector[2] * axis[2]
+    return (vector[0] - along * axis[0], vector[1] - along * axis[1],
+            vector[2] - along * axis[2])
+
+
+def estimated_stiffness(state: ShiftState, force_mN: Vec3, prior_mN_per_mm: float) -> float:
+    """The estimate after this step: the secant -(dF . dx) / |dx|^2 of the last shift dx,
+    smoothed, when the shift was long enough to measure and the secant lies within
+    SECANT_GATE of the estimate; kept within STIFFNESS_RANGE of the prior."""
+    if state.shift_mm is None or state.force_mN is None:
+        return state.stiffness_mN_per_mm
+    dx = state.shift_mm
+    dx_sq = dx[0] * dx[0] + dx[1] * dx[1] + dx[2] * dx[2]
+    if dx_sq < MIN_MEASURED_SHIFT_MM * MIN_MEASURED_SHIFT_MM:
+        return state.stiffness_mN_per_mm
+    df = tuple(now - before for now, before in zip(force_mN, state.force_mN, strict=True))
+    secant = -(df[0] * dx[0] + df[1] * dx[1] + df[2] * dx[2]) / dx_sq
+    estimate = state.stiffness_mN_per_mm
+    if not estimate / SECANT_GATE <= secant <= estimate * SECANT_GATE:
+        return estimate
+    low, high = (prior_mN_per_mm * bound for bound in STIFFNESS_RANGE)
+    return min(max(estimate + STIFFNESS_SMOOTHING * (secant - estimate), low), high)
+
+
+def shift_velocity(state: ShiftState, tau_xyz_mN: Vec3, tau_norm_mN: float, axis: Vec3,
+                   beta_mN: float, c_mN: float, prior_mN_per_mm: float,
+                   time_constant_s: float, max_speed_mm_s: float,
+                   step_s: float) -> tuple[Vec3, ShiftState]:
+    """The RCM point's lateral velocity (mm/s, base frame) for this step, and the state
+    after it.
+
+    The admittance dx/dt = (|F| - F_target) / (k time_constant_s), integrated by
+    backward Euler against a spring k (the estimate): one step closes the fraction
+    step_s / (time_constant_s + step_s) of the gap between the lateral force and its
+    target. Implicit, so that a step long against the time constant does not overshoot
+    a stiff contact; capped at max_speed_mm_s.
+    """
+    force = lateral(tau_xyz_mN, axis)
+    stiffness = estimated_stiffness(state, force, prior_mN_per_mm)
+    active = tau_norm_mN > beta_mN + c_mN or (state.active and tau_norm_mN > beta_mN)
+    magnitude = math.sqrt(force[0] * force[0] + force[1] * force[1] + force[2] * force[2])
+    gap_mN = magnitude - TARGET_FRACTION_OF_BETA * beta_mN
+    if not active or gap_mN <= 0.0:
+        return (0.0, 0.0, 0.0), ShiftState(active, stiffness)
+    fraction = step_s / (time_constant_s + step_s)
+    speed = min(fraction * gap_mN / (stiffness * step_s), max_speed_mm_s)
+    velocity = (force[0] / magnitude * speed, force[1] / magnitude * speed,
+                force[2] / magnitude * speed)
+    return velocity, ShiftState(True, stiffness, force,
+                                (velocity[0] * step_s, velocity[1] * step_s,
+                                 velocity[2] * step_s))
+
+
+def moved_rcm_point(rcm_point_mm: np.ndarray, velocity_mm_s: Vec3, step_s: float,
+                    done_fraction: float = 1.0) -> np.ndarray:
+    """The RCM point in use after a step that moved it at `velocity_mm_s`, of which a
+    supervisor let `done_fraction` happen (its joint-speed clamp scales the command)."""
+    if velocity_mm_s == (0.0, 0.0, 0.0):
+        return rcm_point_mm
+    return rcm_point_mm + (done_fraction * step_s) * np.array(velocity_mm_s)

@@ -1,0 +1,174 @@
+"""controller.rcm_shift: the admittance's maths, its thresholds, its stiffness estimate,
+and in the twin a recovery where the paper's Eq. 3 does not recover."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.forces import base_to_sensor
+from controller.kinematics import HpsmKinematics
+from controller.metrics import summary_metrics
+from controller.params import ControllerParams
+from controller.rcm_shift import (
+    MIN_MEASURED_SHIFT_MM,
+    STIFFNESS_RANGE,
+    TARGET_FRACTION_OF_BETA,
+    ShiftState,
+    estimated_stiffness,
+    lateral,
+    shift_velocity,
+)
+from controller.scenario import load_scenario
+from controller.simulation import approximator_for, run_scenario
+from controller.step import LearningState, OperatorCommand, controller_step
+
+AXIS = (0.0, 0.0, -1.0)
+PRIOR = 2000.0
+
+
+def velocity(state: ShiftState, force: tuple[float, float, float], *, beta: float = 100.0,
+             c: float = 100.0, time_constant_s: float = 0.03, max_speed: float = 10.0,
+             step_s: float = 0.1) -> tuple[tuple[float, float, float], ShiftState]:
+    norm = math.sqrt(sum(f * f for f in force))
+    return shift_velocity(state, force, norm, AXIS, beta, c, PRIOR, time_constant_s,
+                          max_speed, step_s)
+
+
+def test_lateral_is_perpendicular_to_the_axis() -> None:
+    axis = tuple(np.array([0.3, -0.2, -1.0]) / np.linalg.norm([0.3, -0.2, -1.0]))
+    part = lateral((120.0, -40.0, 300.0), axis)
+    assert abs(float(np.dot(part, axis))) < 1e-9
+    # What is left is along the axis.
+    rest = np.array((120.0, -40.0, 300.0)) - np.array(part)
+    assert np.linalg.norm(np.cross(rest, axis)) < 1e-9
+
+
+@pytest.mark.parametrize("step_s", [0.1, 0.01, 0.001])
+def test_one_step_on_the_estimated_spring_closes_step_over_tau_plus_step(step_s: float
+                                                                        ) -> None:
+    """Backward Euler of dx/dt = (|F| - F*) / (k tau) against F = k (d - x)."""
+    force = (0.0, -900.0, 0.0)
+    v, _ = velocity(ShiftState(True, PRIOR), force, step_s=step_s, max_speed=1e9)
+    target = TARGET_FRACTION_OF_BETA * 100.0
+    after = 900.0 - PRIOR * math.hypot(*v) * step_s
+    assert (900.0 - after) / (900.0 - target) == pytest.approx(step_s / (0.03 + step_s))
+    assert v[1] < 0 and v[0] == 0.0 and v[2] == 0.0  # toward the force
+
+
+def test_it_starts_above_beta_plus_c_and_lets_go_at_beta() -> None:
+    idle = ShiftState.initial(PRIOR)
+    assert velocity(idle, (0.0, 190.0, 0.0))[1].active is False
+    v, on = velocity(idle, (0.0, 210.0, 0.0))
+    assert on.active and v[1] > 0
+    # Between beta and beta + c it keeps going once started ...
+    v, still = velocity(on, (0.0, 150.0, 0.0))
+    assert still.active and v[1] > 0
+    # ... and stops at beta.
+    v, off = velocity(still, (0.0, 95.0, 0.0))
+    assert not off.active and v == (0.0, 0.0, 0.0)
+
+
+def test_the_speed_is_capped() -> None:
+    v, _ = velocity(ShiftState(True, PRIOR), (5000.0, 0.0, 0.0), max_speed=2.5,
+                    time_constant_s=0.001)
+    assert math.hypot(*v) == pytest.approx(2.5)
+
+
+def spring_run(stiffness_of_step: list[float], disturbance_mm: list[float],
+               step_s: float = 0.01) -> list[float]:
+    """The module against a lateral spring F = k (d - x) along y, whose rest d and
+    stiffness k change by step; the stiffness estimate after each step."""
+    state, x, estimates = ShiftState(True, PRIOR), 0.0, []
+    for k, d in zip(stiffness_of_step, disturbance_mm, strict=True):
+        force = (0.0, k * (d - x), 0.0)
+        v, state = velocity(state, force, beta=0.0, c=0.0, step_s=step_s)
+        x += v[1] * step_s
+        estimates.append(state.stiffness_mN_per_mm)
+    return estimates
+
+
+def test_the_stiffness_estimate_converges_on_a_step_change_of_stiffness() -> None:
+    # The trocar's rest moves by 0.5 mm every 20 steps (each a new push to yield to);
+    # the stiffness goes from the prior to 1.6 times it at step 100.
+    steps = 300
+    k = [PRIOR if i < 100 else 1.6 * PRIOR for i in range(steps)]
+    d = [0.5 * (1 + i // 20) for i in range(steps)]
+    estimates = spring_run(k, d)
+    assert estimates[99] == pytest.approx(PRIOR, rel=0.02)
+    assert estimates[-1] == pytest.approx(1.6 * PRIOR, rel=0.05)
+
+
+def test_a_secant_far_off_the_estimate_is_not_taken() -> None:
+    """The force dropping with no shift to speak of (the eye coming to rest) says
+    nothing of the stiffness."""
+    state = ShiftState(True, PRIOR, (0.0, 900.0, 0.0), (0.0, 0.05, 0.0))
+    assert estimated_stiffness(state, (0.0, 300.0, 0.0), PRIOR) == PRIOR  # 12000 mN/mm
+    assert estimated_stiffness(state, (0.0, 800.0, 0.0), PRIOR) == pytest.approx(
+        PRIOR + 0.3 * (2000.0 - PRIOR))
+    short = ShiftState(True, PRIOR, (0.0, 900.0, 0.0), (0.0, MIN_MEASURED_SHIFT_MM / 2, 0.0))
+    assert estimated_stiffness(short, (0.0, 880.0, 0.0), PRIOR) == PRIOR
+
+
+def test_the_estimate_stays_within_its_range_of_the_prior() -> None:
+    k = [STIFFNESS_RANGE[1] * 3 * PRIOR] * 400
+    d = [0.5 * (1 + i // 20) for i in range(400)]
+    assert max(spring_run(k, d)) <= STIFFNESS_RANGE[1] * PRIOR + 1e-9
+
+
+def test_the_shift_translates_the_tool_and_turns_nothing() -> None:
+    """The joint motion the step adds moves the tool point at the RCM by the shift's
+    velocity and leaves the RCM angles as they are (finite differences on the robot;
+    the tool's material point is the axis point at the RCM's depth plus the insertion
+    q5 along the axis)."""
+    robot = HpsmKinematics()
+    scenario = load_scenario("phantom-master-slave")
+    approximator = approximator_for(scenario, robot)
+    q = np.array([0.4, -0.3, 0.1, 0.2, 1.0])
+    params = ControllerParams(human_caused_mode="rcm-shift")
+    rcm = robot.point_on_axis(q, params.rcm_depth_mm)
+    pose = robot.pose(q)
+    tau_xyz = np.array([300.0, -150.0, 0.0])
+    tau_abc = base_to_sensor(tau_xyz, np.array(pose.theta_rad))
+    out = controller_step(params, robot, approximator, LearningState.zeros(
+        approximator.n_centres), q, tau_abc, OperatorCommand.zero(), 0.01, rcm)
+    assert out.module == "rcm-shift" and not out.learning
+    h = 1e-4
+    q_next = q + h * out.qdot_mm_s
+    depth = float(np.dot(rcm - np.array(pose.gimbal_a_mm), np.array(pose.axis)))
+    moved = (robot.point_on_axis(q_next, depth) - robot.point_on_axis(q, depth)) / h \
+        + out.qdot_mm_s[4] * np.array(pose.axis)
+    np.testing.assert_allclose(moved, out.rcm_velocity_mm_s, atol=1e-3)
+    np.testing.assert_allclose((np.array(robot.angles(q_next)) - robot.angles(q)) / h,
+                               0.0, atol=1e-6)
+    # Toward the lateral force.
+    assert float(np.dot(out.rcm_velocity_mm_s, lateral(tuple(out.tau_xyz_mN),
+                                                       pose.axis))) > 0
+
+
+def recovery_s(mode: str, overrides: list[str]) -> float | None:
+    scenario = load_scenario("phantom-master-slave",
+                             [f"controller.human_caused_mode={mode}", *overrides])
+    samples = run_scenario(scenario, "adaptive", 0)
+    return summary_metrics(scenario, "adaptive", 0, samples)["recovery_s"]
+
+
+@pytest.mark.parametrize("step_s", [0.1, 0.01])
+def test_rcm_shift_recovers_where_the_paper_s_module_does_not(step_s: float) -> None:
+    """The eye turned about y in place of x: Eq. 3's module leaves |tau| above beta + c
+    for longer than 0.2 s after the rotation, rcm-shift brings it below in that time."""
+    case = ["events.0.axis=[0.0, 1.0, 0.0]", f"run.step_s={step_s}"]
+    paper = recovery_s("paper", case)
+    assert paper is None or paper > 0.2
+    shifted = recovery_s("rcm-shift", case)
+    assert shifted is not None and shifted <= 0.2 + 1e-9
+
+
+def test_the_paper_mode_is_the_default_and_moves_no_rcm_point() -> None:
+    scenario = load_scenario("phantom-master-slave")
+    assert scenario.controller.human_caused_mode == "paper"
+    samples = run_scenario(scenario, "adaptive", 0)
+    assert {tuple(s.rcm_point_mm) for s in samples} == {tuple(samples[0].rcm_point_mm)}
+    assert "rcm-shift" not in {s.module for s in samples}
