@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "server.cli.params",
     "server.cli.reproduce",
     "server.cli.sweep",
+    "server.cli.robustness",
     "server.cli.sessions",
     "server.cli.bench",
     "server.cli.robot",
