@@ -52,7 +52,8 @@ COLOUR_ABOVE_BETA_C: Colour = (215, 40, 40)
 LEGEND = (
     "**Scene** (mm): orange: RCM point in use; green: true trocar centre; magenta: "
     "effective pivot; arrow: force on the tool at the trocar, 1 N = 15 mm (green < beta "
-    "< amber < beta + c < red); blue: trail of the tool axis at the trocar."
+    "< amber < beta + c < red); blue: trail of the tool axis at the trocar; orange line: "
+    "path of the RCM point in use (it moves in the rcm-shift module)."
 )
 
 

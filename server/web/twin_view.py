@@ -4,8 +4,8 @@ The HPSM stages and tool (the package's URDF through ViserUrdf, scaled from metr
 the eye (a translucent sphere with an equator and a meridian, so that its rotation
 shows), the trocar cannula, the RCM point in use, the true trocar centre, the effective
 pivot (while the axis rotates), the force on the tool at the trocar as an arrow coloured
-by beta and beta + c, and a trail of where the tool axis passed the trocar. `LEGEND`
-says so in the panel.
+by beta and beta + c, a trail of where the tool axis passed the trocar, and the path of
+the RCM point in use (which moves in the rcm-shift module). `LEGEND` says so in the panel.
 """
 
 from __future__ import annotations
@@ -52,6 +52,10 @@ from sessions.scene import (
 
 # How many of the tool axis's recent passes at the trocar the trail shows.
 TRAIL_POINTS = 600
+# How many of the RCM point's recent places its path shows, and how far (mm) it must
+# move to make a new one.
+RCM_PATH_POINTS = 600
+RCM_PATH_STEP_MM = 1e-3
 
 
 def rotation_z_to(direction: np.ndarray) -> np.ndarray:
@@ -97,6 +101,7 @@ class TwinView:
         self.robot = robot
         self.eye = eye
         self._trail: deque[np.ndarray] = deque(maxlen=TRAIL_POINTS)
+        self._rcm_path: deque[np.ndarray] = deque(maxlen=RCM_PATH_POINTS)
         self._last_step = -1
         # The joints (mm) of the pose on display, for status and tests.
         self.displayed_q_mm: np.ndarray | None = None
@@ -149,43 +154,58 @@ class TwinView:
         self.trail = scene.add_line_segments(
             "/markers/trail", np.zeros((1, 2, 3)) + trocar, COLOUR_TRAIL, thickness=3.0,
             thickness_units="screen")
+        self.rcm_path = scene.add_line_segments(
+            "/markers/rcm_path", np.zeros((1, 2, 3)) + trocar, COLOUR_RCM, thickness=2.0,
+            thickness_units="screen")
 
     def show_live(self, samples: list[Sample], beta_mN: float, c_mN: float) -> None:
         """Pose the twin with the newest live samples (the trail takes all of them);
         beta and c colour the force arrow."""
         if self.displayed_replay is not None:  # back from a replay
-            self._trail.clear()
-            self._last_step = -1
+            self._forget()
             self.displayed_replay = None
         sample = samples[-1]
         if sample.step < self._last_step:  # the twin was reset
-            self._trail.clear()
+            self._forget()
         self._last_step = sample.step
         for s in samples:
-            self._trail.append(axis_point_nearest(s.gimbal_a_mm, s.tool_axis,
-                                                  self._trocar_of(s.trocar_mm)))
+            self._remember(s.gimbal_a_mm, s.tool_axis, s.trocar_mm, s.rcm_point_mm)
         self._draw(sample, beta_mN, c_mN)
 
     def show_replay(self, shown: PlayerFrame) -> None:
         """Pose the twin with the replayed sample; the trail follows the recording."""
         frame = shown.frame
         if frame.seeked or self.displayed_replay is None:
-            self._trail.clear()
-            self._last_step = -1
+            self._forget()
         new = frame.new_samples[-TRAIL_POINTS:]
         if not new and self.displayed_replay == (shown.session_id, frame.index):
             return  # paused: nothing moved
         for d in new:
             if d["step"] < self._last_step:  # a reset during the recording
-                self._trail.clear()
+                self._forget()
             self._last_step = d["step"]
-            self._trail.append(axis_point_nearest(np.asarray(d["gimbal_a_mm"], dtype=float),
-                                                  np.asarray(d["tool_axis"], dtype=float),
-                                                  self._trocar_of(d["trocar_mm"])))
+            self._remember(np.asarray(d["gimbal_a_mm"], dtype=float),
+                           np.asarray(d["tool_axis"], dtype=float), d["trocar_mm"],
+                           np.asarray(d["rcm_point_mm"], dtype=float))
         params = shown.params
         self._draw(sample_from_dict(frame.sample), float(params.get("beta_mN", 0.0)),
                    float(params.get("c_mN", 0.0)))
         self.displayed_replay = (shown.session_id, frame.index)
+
+    def _forget(self) -> None:
+        """Clear the trail and the RCM point's path (a reset, a seek, live again)."""
+        self._trail.clear()
+        self._rcm_path.clear()
+        self._last_step = -1
+
+    def _remember(self, gimbal_a_mm: np.ndarray, tool_axis: np.ndarray, trocar_mm: Any,
+                  rcm_point_mm: np.ndarray) -> None:
+        """Add one sample to the trail, and to the RCM point's path if it moved."""
+        self._trail.append(axis_point_nearest(gimbal_a_mm, tool_axis,
+                                              self._trocar_of(trocar_mm)))
+        if not self._rcm_path or float(np.linalg.norm(
+                rcm_point_mm - self._rcm_path[-1])) >= RCM_PATH_STEP_MM:
+            self._rcm_path.append(np.asarray(rcm_point_mm, dtype=float))
 
     def _trocar_of(self, trocar_mm: Any) -> np.ndarray:
         """A sample's trocar (mm), or the eye's rest trocar for a robot's sample (None:
@@ -205,9 +225,8 @@ class TwinView:
         start = force.start_mm
         # viser cannot draw an arrow of no length: a thousandth of a mm stands for none.
         end = force.end_mm if force.length_mm >= 1e-3 else start + np.array([1e-3, 0, 0])
-        trail = np.array(self._trail) if self._trail else start[None, :]
-        segments = np.stack([trail[:-1], trail[1:]], axis=1) if len(trail) > 1 else \
-            np.stack([trail, trail], axis=1)
+        trail = _segments(self._trail, start)
+        rcm_path = _segments(self._rcm_path, markers.rcm.centre_mm)
 
         with self.server.atomic():
             self.urdf.update_cfg(cfg)
@@ -222,5 +241,15 @@ class TwinView:
             self.pivot_marker.visible = markers.pivot is not None
             self.force_arrow.points = np.array([[start, end]], dtype=np.float32)
             self.force_arrow.colors = np.array(force.colour, dtype=np.uint8)
-            self.trail.points = segments.astype(np.float32)
+            self.trail.points = trail
+            self.rcm_path.points = rcm_path
         self.displayed_q_mm = sample.q_mm
+
+
+def _segments(points: deque[np.ndarray], only: np.ndarray) -> np.ndarray:
+    """Line segments (n, 2, 3) through `points`, float32; one of no length at `only`
+    while there are fewer than two."""
+    if len(points) < 2:
+        return np.stack([only, only])[None, :, :].astype(np.float32)
+    path = np.array(points)
+    return np.stack([path[:-1], path[1:]], axis=1).astype(np.float32)

@@ -12,11 +12,9 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 import pytest
-import viser
+from support.scene import twin_view
 from support.sessions import scripted_session
 
-from controller.kinematics import HpsmKinematics
-from controller.scenario import load_scenario
 from server.web.twin_view import TwinView
 from sessions.reader import SessionReader, sample_from_dict
 from sessions.scene import COLOUR_ABOVE_BETA, COLOUR_ABOVE_BETA_C, COLOUR_BELOW_BETA
@@ -27,12 +25,8 @@ MM_PER_M = 1000.0
 
 @pytest.fixture(scope="module")
 def view() -> Iterator[TwinView]:
-    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    try:
-        scenario = load_scenario("phantom-master-slave")
-        yield TwinView(server, HpsmKinematics(None), scenario.plant.eye)
-    finally:
-        server.stop()
+    with twin_view() as shown:
+        yield shown
 
 
 def _mm(vector: dict[str, float]) -> np.ndarray:
