@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controller.clock import TIME_TOLERANCE_S
 from controller.step import OperatorCommand
 
 
@@ -24,9 +25,6 @@ class Segment:
     insertion_mm_s: float = 0.0
 
 
-# Twin times within this of a segment's end count as at its end: step times are sums of
-# floating-point steps (the smallest step a scenario may have is 1e-4 s).
-TIME_TOLERANCE_S = 1e-6
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,8 @@
 Instead of turning the tool (Eq. 3) and storing the eye's displacement in kappa, the
 RCM point in use moves laterally toward the force: an admittance, speed proportional
 to the lateral force above a target, with a gain that follows the measured stiffness.
-It acts from |tau| > beta + c, while the master moves too, and releases at |tau| <= beta.
+It acts from |tau| > beta + c, while the master moves too, and releases once |tau| has
+stayed <= beta for RELEASE_AFTER_S.
 Why and the measurements: docs/assumptions.md ("rcm-shift").
 """
 
@@ -14,9 +15,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controller.clock import TIME_TOLERANCE_S
+
 # The lateral force the shift aims for, as a fraction of beta: below the release
 # threshold beta, so that a shift that reaches its aim also releases.
 TARGET_FRACTION_OF_BETA = 0.5
+# How long |tau| must stay at or below beta before the module lets go: the eye's damped
+# yield goes on after the tool stops, and a release at the first sample below beta left
+# 170 mN on the sclera for good (above beta, below beta + c: nothing acts there).
+RELEASE_AFTER_S = 0.2
 # A shift shorter than this (mm) tells nothing of the stiffness: the sensor's 10 mN
 # resolution is 5 % of the force change it makes on a 2 N/mm trocar.
 MIN_MEASURED_SHIFT_MM = 0.02
@@ -36,7 +43,8 @@ Vec3 = tuple[float, float, float]
 class ShiftState:
     """What the module carries from step to step.
 
-    active: shifting (between |tau| > beta + c and |tau| <= beta).
+    active: shifting (from |tau| > beta + c until |tau| <= beta for RELEASE_AFTER_S).
+    below_beta_s: how long |tau| has been at or below beta while active.
     stiffness_mN_per_mm: the trocar's lateral stiffness, as estimated.
     force_mN: the lateral force (base frame) when the last shift was commanded.
     shift_mm: that shift (base frame); None when the last step made none.
@@ -44,6 +52,7 @@ class ShiftState:
 
     active: bool
     stiffness_mN_per_mm: float
+    below_beta_s: float = 0.0
     force_mN: Vec3 | None = None
     shift_mm: Vec3 | None = None
 
@@ -93,16 +102,20 @@ def shift_velocity(state: ShiftState, tau_xyz_mN: Vec3, tau_norm_mN: float, axis
     """
     force = lateral(tau_xyz_mN, axis)
     stiffness = estimated_stiffness(state, force, prior_mN_per_mm)
-    active = tau_norm_mN > beta_mN + c_mN or (state.active and tau_norm_mN > beta_mN)
+    below_s = state.below_beta_s + step_s if tau_norm_mN <= beta_mN else 0.0
+    active = tau_norm_mN > beta_mN + c_mN or (
+        state.active and below_s < RELEASE_AFTER_S - TIME_TOLERANCE_S)
+    if not active:
+        below_s = 0.0
     magnitude = math.sqrt(force[0] * force[0] + force[1] * force[1] + force[2] * force[2])
     gap_mN = magnitude - TARGET_FRACTION_OF_BETA * beta_mN
     if not active or gap_mN <= 0.0:
-        return (0.0, 0.0, 0.0), ShiftState(active, stiffness)
+        return (0.0, 0.0, 0.0), ShiftState(active, stiffness, below_s)
     fraction = step_s / (time_constant_s + step_s)
     speed = min(fraction * gap_mN / (stiffness * step_s), max_speed_mm_s)
     velocity = (force[0] / magnitude * speed, force[1] / magnitude * speed,
                 force[2] / magnitude * speed)
-    return velocity, ShiftState(True, stiffness, force,
+    return velocity, ShiftState(True, stiffness, below_s, force,
                                 (velocity[0] * step_s, velocity[1] * step_s,
                                  velocity[2] * step_s))
 

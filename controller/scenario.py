@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from controller.master import TIME_TOLERANCE_S, Segment
+from controller.clock import TIME_TOLERANCE_S
+from controller.master import Segment
 from controller.params import ControllerParams
 from controller.twin.eye import EyeParams
 from controller.twin.plant import EyeRotation, PlantParams

@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from controller.clock import TIME_TOLERANCE_S
 from controller.kinematics import HpsmKinematics, Pose
-from controller.master import TIME_TOLERANCE_S, Feedback, MasterScript, SweepOperator
+from controller.master import Feedback, MasterScript, SweepOperator
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator, bandwidth_eq25
 from controller.rcm_shift import ShiftState, moved_rcm_point

@@ -14,6 +14,7 @@ from controller.metrics import summary_metrics
 from controller.params import ControllerParams
 from controller.rcm_shift import (
     MIN_MEASURED_SHIFT_MM,
+    RELEASE_AFTER_S,
     STIFFNESS_RANGE,
     TARGET_FRACTION_OF_BETA,
     ShiftState,
@@ -22,7 +23,7 @@ from controller.rcm_shift import (
     shift_velocity,
 )
 from controller.scenario import load_scenario
-from controller.simulation import approximator_for, run_scenario
+from controller.simulation import Simulation, approximator_for, run_scenario
 from controller.step import LearningState, OperatorCommand, controller_step
 
 AXIS = (0.0, 0.0, -1.0)
@@ -66,9 +67,19 @@ def test_it_starts_above_beta_plus_c_and_lets_go_at_beta() -> None:
     # Between beta and beta + c it keeps going once started ...
     v, still = velocity(on, (0.0, 150.0, 0.0))
     assert still.active and v[1] > 0
-    # ... and stops at beta.
-    v, off = velocity(still, (0.0, 95.0, 0.0))
-    assert not off.active and v == (0.0, 0.0, 0.0)
+    # ... and lets go once |tau| has stayed at or below beta for RELEASE_AFTER_S, still
+    # shifting toward its target until then.
+    state, held_s = still, 0.0
+    while True:
+        v, state = velocity(state, (0.0, 95.0, 0.0), step_s=0.01)
+        if not state.active:
+            break
+        held_s += 0.01
+        assert v[1] > 0
+    assert held_s == pytest.approx(RELEASE_AFTER_S - 0.01) and v == (0.0, 0.0, 0.0)
+    # Above beta again the wait starts over.
+    _, again = velocity(ShiftState(True, PRIOR, 0.09), (0.0, 150.0, 0.0), step_s=0.01)
+    assert again.active and again.below_beta_s == 0.0
 
 
 def test_the_speed_is_capped() -> None:
@@ -164,6 +175,26 @@ def test_rcm_shift_recovers_where_the_paper_s_module_does_not(step_s: float) -> 
     assert paper is None or paper > 0.2
     shifted = recovery_s("rcm-shift", case)
     assert shifted is not None and shifted <= 0.2 + 1e-9
+
+
+@pytest.mark.parametrize("step_s", [0.1, 0.01])
+def test_with_the_master_still_it_leaves_no_more_than_beta_on_the_sclera(step_s: float
+                                                                         ) -> None:
+    """Found in the console: released at the first sample below beta, the eye's damped
+    yield brought the force back to 170 mN, above beta and below beta + c, for good."""
+    scenario = load_scenario("phantom-master-slave", [
+        'controller.human_caused_mode="rcm-shift"', f"run.step_s={step_s}"])
+    sim = Simulation.from_scenario(scenario)
+    sim.events.clear()
+    for step in range(round(5.0 / step_s)):
+        if step == round(1.0 / step_s):
+            sim.rotate_eye(math.pi / 18, (0.0, 1.0, 0.0), 0.5)
+        sample = sim.step(OperatorCommand.zero())
+    assert sample.module == "idle"
+    # At beta, give or take the sensor's 10 mN resolution.
+    assert sample.tau_norm_mN <= scenario.controller.beta_mN + \
+        scenario.plant.sensor.resolution_mN
+    assert sample.rcm_point_mm[0] > 1.5  # it followed the trocar, 2.1 mm in +x
 
 
 def test_the_paper_mode_is_the_default_and_moves_no_rcm_point() -> None:
