@@ -1,11 +1,12 @@
 """The paper's experiments as a grid of independent twin runs, run over the cores and
 aggregated into one JSON-ready results object.
 
-`build_grid` lists the runs (`RunSpec`s for Fig. 4-5, Fig. 6, Fig. 7 and Table I, N
-repeats each, repeat r with noise seed r), `run_all` runs them on `jobs` processes
-(`execute`, a `RunOutcome` each), `aggregate` builds the results object and `reproduce`
-does it all, claims included. Units: forces in mN, joints in mm, angles in rad, steps
-numbered from 1 as in the paper. Why and how: docs/modules.md.
+`build_grid` lists the runs (`RunSpec`s for Fig. 4-5, Fig. 4 at both steps and in both
+human-caused modes with Fig. 8, Fig. 6, Fig. 7 and Table I, N repeats each, repeat r
+with noise seed r), `run_all` runs them on `jobs` processes (`execute`, a `RunOutcome`
+each), `aggregate` builds the results object and `reproduce` does it all, claims
+included. Units: forces in mN, joints in mm, angles in rad, steps numbered from 1 as in
+the paper. Why and how: docs/modules.md.
 """
 
 from __future__ import annotations
@@ -20,7 +21,13 @@ from typing import Any
 
 import numpy as np
 
-from controller.metrics import relative_metrics, run_metrics
+from controller.metrics import (
+    first_event_end_s,
+    recovery_metrics,
+    recovery_threshold_mN,
+    relative_metrics,
+    run_metrics,
+)
 from controller.scenario import Scenario, load_scenario
 from controller.simulation import Sample, run_scenario
 from server.reproduce.claims import evaluate_claims, paper_values
@@ -28,6 +35,13 @@ from server.reproduce.claims import evaluate_claims, paper_values
 FIG4_SCENARIO = "phantom-master-slave"
 FIG6_SCENARIO = "phantom-sweep"
 TABLE1_SCENARIO = "porcine-sweep"
+
+# Fig. 4 again at the paper's step and the console's, in both human-caused modes (the
+# paper's Eq. 3 and the opt-in rcm-shift, docs/assumptions.md): (label, strategy,
+# overrides). Reported beside the paper's figure, not claims of it.
+FIG4_STEPS_S = (0.1, 0.01)
+FIG4_MODES = (("fixed", "fixed", ()), ("adaptive", "adaptive", ()),
+              ("rcm-shift", "adaptive", ('controller.human_caused_mode="rcm-shift"',)))
 
 FIG6_LR_VALUES = (1.0, 2.0, 3.0, 4.0)
 FIG6_BETA_VALUES_MN = (0.0, 50.0, 100.0, 150.0, 200.0)
@@ -96,6 +110,11 @@ def build_grid(repeats: int) -> list[RunSpec]:
     for seed in range(repeats):
         for strategy in ("fixed", "adaptive"):
             specs.append(RunSpec("fig4", strategy, FIG4_SCENARIO, (), strategy, seed, True))
+        for step_s in FIG4_STEPS_S:
+            for label, strategy, overrides in FIG4_MODES:
+                specs.append(RunSpec("fig4-steps", f"{label}@{step_s:g}", FIG4_SCENARIO,
+                                     (*overrides, f"run.step_s={step_s!r}"), strategy, seed,
+                                     True))
         specs.append(RunSpec("fig6", "fixed", FIG6_SCENARIO, (), "fixed", seed, False))
         for l_r in FIG6_LR_VALUES:
             for beta in FIG6_BETA_VALUES_MN:
@@ -123,6 +142,10 @@ def _trace(samples: Sequence[Sample]) -> dict[str, np.ndarray]:
         "theta_rad": np.array([s.theta_rad for s in samples]),
         "master": np.array([[*s.master.theta_rad_s, s.master.insertion_mm_s]
                             for s in samples]),
+        "t_s": np.array([s.t_s for s in samples]),
+        "gimbal_a_mm": np.array([s.gimbal_a_mm for s in samples]),
+        "tip_mm": np.array([s.tip_mm for s in samples]),
+        "trocar_mm": np.array([s.trocar_mm for s in samples]),
     }
 
 
@@ -284,6 +307,44 @@ def aggregate_fig4_5(outcomes: Sequence[RunOutcome]) -> tuple[dict[str, Any], di
     return fig4, fig5
 
 
+def aggregate_fig4_steps(outcomes: Sequence[RunOutcome]) -> dict[str, Any]:
+    """Fig. 4's |tau| at each of FIG4_STEPS_S in each of FIG4_MODES: the band over time
+    and, per run, the recovery after the rotation (to beta + c)."""
+    steps = []
+    for step_s in FIG4_STEPS_S:
+        scenario = _scenario(FIG4_SCENARIO, (f"run.step_s={step_s!r}",))
+        end_s = first_event_end_s(scenario)
+        configs = {}
+        for label, _, _ in FIG4_MODES:
+            runs = _select(outcomes, "fig4-steps", f"{label}@{step_s:g}")
+            traces = [o.trace for o in runs if o.trace is not None]
+            recoveries = [recovery_metrics(t["force_norm_mN"], t["t_s"], end_s,
+                                           recovery_threshold_mN(scenario)) for t in traces]
+            configs[label] = {
+                "force_norm_mN": band([t["force_norm_mN"] for t in traces]),
+                "recovery": {key: [r[key] for r in recoveries]
+                             for key in ("force_at_rotation_end_mN", "recovery_s",
+                                         "peak_force_after_mN")}}
+        steps.append({"step_s": step_s, "t_s": traces[0]["t_s"].tolist(),
+                      "rotation_s": [scenario.events[0].start_s, end_s],
+                      "recovery_threshold_mN": recovery_threshold_mN(scenario),
+                      "configs": configs})
+    return {"scenario": FIG4_SCENARIO, "steps": steps}
+
+
+def aggregate_fig8(outcomes: Sequence[RunOutcome]) -> dict[str, Any]:
+    """Fig. 8: the tool (gimbal A to tip) and the trocar over the master-slave run at the
+    paper's step, seed 0, in each of FIG4_MODES."""
+    configs = {}
+    for label, _, _ in FIG4_MODES:
+        trace = _select(outcomes, "fig4-steps", f"{label}@{FIG4_STEPS_S[0]:g}")[0].trace
+        assert trace is not None  # fig4-steps runs keep their traces
+        configs[label] = {key: trace[key].tolist()
+                          for key in ("gimbal_a_mm", "tip_mm", "trocar_mm")}
+    return {"scenario": FIG4_SCENARIO, "step_s": FIG4_STEPS_S[0], "seed": 0,
+            "configs": configs}
+
+
 def aggregate_fig6(outcomes: Sequence[RunOutcome]) -> tuple[list[dict[str, Any]],
                                                             dict[str, Any]]:
     """Fig. 6 rows (one per l_r, beta) and the fixed reference on the same sweep."""
@@ -390,7 +451,9 @@ def aggregate(outcomes: Sequence[RunOutcome], repeats: int, jobs: int,
                           for name in (FIG4_SCENARIO, FIG6_SCENARIO, TABLE1_SCENARIO)},
         },
         "fig4": fig4,
+        "fig4_steps": aggregate_fig4_steps(outcomes),
         "fig5": fig5,
+        "fig8": aggregate_fig8(outcomes),
         "fig6": fig6,
         "fig6_fixed": fig6_fixed,
         "fig7": fig7,

@@ -1,4 +1,5 @@
-"""The paper's Fig. 4-7 redrawn from a results object (experiments.aggregate).
+"""The paper's Fig. 4-8 redrawn from a results object (experiments.aggregate), and Fig. 4
+at the console's step in both human-caused modes.
 
 matplotlib's object API with the Agg canvas: no pyplot state, no display needed, safe
 in worker processes and tests. Steps are numbered from 1 as in the paper; forces in mN,
@@ -27,7 +28,11 @@ LABELS = {"fixed": "fixed RCM (traditional)", "adaptive": "online RCM adjusting"
 STYLE = {"font.size": 12, "axes.titlesize": 13, "axes.labelsize": 12, "legend.fontsize": 10,
          "xtick.labelsize": 11, "ytick.labelsize": 11, "axes.grid": True,
          "grid.alpha": 0.3, "savefig.dpi": 110}
-FIGURE_NAMES = ("fig4.png", "fig5.png", "fig6.png", "fig7.png")
+FIGURE_NAMES = ("fig4.png", "fig4_steps.png", "fig5.png", "fig6.png", "fig7.png", "fig8.png")
+# Fig. 4 at both steps and Fig. 8: the paper's human-caused module and rcm-shift.
+MODE_COLOURS = {"fixed": "tab:blue", "adaptive": "tab:red", "rcm-shift": "tab:orange"}
+MODE_LABELS = {"fixed": "fixed RCM", "adaptive": "online adjusting (paper, Eq. 3)",
+               "rcm-shift": "online adjusting, rcm-shift (not the paper's)"}
 
 
 def _steps(length: int) -> np.ndarray:
@@ -88,6 +93,66 @@ def draw_fig4(results: dict[str, Any], path: Path) -> Path:
         axes[0, 0].legend(loc="upper left")
         figure.suptitle(f"Fig. 4: trocar force, master-slave on the phantom "
                         f"({block['scenario']})\n{_repeats_note(results)}")
+        return _save(figure, path)
+
+
+def draw_fig4_steps(results: dict[str, Any], path: Path) -> Path:
+    """Fig. 4(a) at the paper's step and at the console's, in both human-caused modes:
+    |tau| over time with beta + c."""
+    block = results["fig4_steps"]
+    with rc_context(STYLE):
+        figure = Figure(figsize=(14, 5), layout="constrained")
+        axes = figure.subplots(1, len(block["steps"]), sharey=True, squeeze=False)[0]
+        for ax, step in zip(axes, block["steps"], strict=True):
+            t_s = np.asarray(step["t_s"])
+            ax.axvspan(*step["rotation_s"], color="0.5", alpha=0.15, linewidth=0,
+                       label="eye rotation")
+            ax.axhline(step["recovery_threshold_mN"], color="0.3", linestyle="--",
+                       linewidth=1, label="β + c")
+            for label, stats in step["configs"].items():
+                force = stats["force_norm_mN"]
+                ax.fill_between(t_s, force["min"], force["max"], color=MODE_COLOURS[label],
+                                alpha=0.18, linewidth=0)
+                ax.plot(t_s, force["mean"], color=MODE_COLOURS[label], linewidth=1.6,
+                        label=MODE_LABELS[label])
+            ax.set_title(f"step {step['step_s']:g} s")
+            ax.set_xlabel("time (s)")
+        axes[0].set_ylabel("force |τ| (mN)")
+        axes[0].legend(loc="upper left", fontsize=9)
+        figure.suptitle(f"Fig. 4(a) at two steps, both human-caused modes "
+                        f"({block['scenario']})\n{_repeats_note(results)}")
+        return _save(figure, path)
+
+
+def draw_fig8(results: dict[str, Any], path: Path) -> Path:
+    """Fig. 8: the tool's projections on the XZ plane (microscope 1) and the YZ plane
+    (microscope 2) over the master-slave run, every fifth step, shaded by time; the
+    trocar's centre as a line."""
+    block = results["fig8"]
+    configs = block["configs"]
+    with rc_context(STYLE):
+        figure = Figure(figsize=(4.5 * len(configs), 8), layout="constrained")
+        axes = figure.subplots(2, len(configs), squeeze=False)
+        for column, (label, geometry) in enumerate(configs.items()):
+            a_mm, tip_mm = np.asarray(geometry["gimbal_a_mm"]), np.asarray(geometry["tip_mm"])
+            trocar_mm = np.asarray(geometry["trocar_mm"])
+            shades = np.linspace(0.25, 1.0, len(a_mm))
+            for row, (axis, plane) in enumerate(((0, "XZ (microscope 1)"),
+                                                 (1, "YZ (microscope 2)"))):
+                ax = axes[row, column]
+                for index in range(0, len(a_mm), 5):
+                    ax.plot([a_mm[index, axis], tip_mm[index, axis]],
+                            [a_mm[index, 2], tip_mm[index, 2]], color=MODE_COLOURS[label],
+                            alpha=float(shades[index]), linewidth=0.8)
+                ax.plot(trocar_mm[:, axis], trocar_mm[:, 2], color="tab:green",
+                        linewidth=2.0, label="trocar centre")
+                ax.set_title(f"{MODE_LABELS[label]}\n{plane}", fontsize=10)
+                ax.set_xlabel(f"{'xy'[axis]} (mm)")
+                ax.set_ylabel("z (mm)")
+                ax.set_aspect("equal", adjustable="datalim")
+        axes[0, 0].legend(loc="lower left", fontsize=9)
+        figure.suptitle(f"Fig. 8: the tool seen by the two microscopes, every fifth step, "
+                        f"darker later ({block['scenario']}, seed {block['seed']})")
         return _save(figure, path)
 
 
@@ -209,7 +274,7 @@ def draw_fig7(results: dict[str, Any], path: Path) -> Path:
 
 
 def write_figures(results: dict[str, Any], out_dir: Path) -> list[Path]:
-    """Draw fig4.png .. fig7.png into out_dir; returns their paths."""
-    drawers = (draw_fig4, draw_fig5, draw_fig6, draw_fig7)
+    """Draw FIGURE_NAMES into out_dir; returns their paths."""
+    drawers = (draw_fig4, draw_fig4_steps, draw_fig5, draw_fig6, draw_fig7, draw_fig8)
     return [draw(results, out_dir / name)
             for draw, name in zip(drawers, FIGURE_NAMES, strict=True)]

@@ -13,6 +13,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from server.reproduce.claims import (
     PAPER_FIG4,
     PAPER_FIG7_ADAPTIVE_REDUCTION_PCT,
@@ -20,6 +22,7 @@ from server.reproduce.claims import (
     PAPER_SWEEP_RATE_RAD_S,
     PAPER_TABLE1,
 )
+from server.reproduce.figures import MODE_LABELS
 
 TABLE1_COLUMNS = (
     "strategy", "description", "force_reduction_pct", "force_reduction_min_pct",
@@ -161,6 +164,42 @@ def _fig4_section(results: dict[str, Any]) -> list[str]:
                  "twin, adaptive"), rows), "",
         "![Fig. 4: force magnitude and components, fixed vs adaptive](fig4.png)", "",
         "![Fig. 5: master signal, joints q1..q5 and RCM angles](fig5.png)", "",
+    ]
+
+
+def _recovery_text(values: Sequence[float | None], unit: str, digits: int) -> str:
+    """Mean (min-max) of the runs that reached the value; how many never did."""
+    known = [v for v in values if v is not None]
+    if not known:
+        return "never"
+    text = _spread({"mean": float(np.mean(known)), "min": min(known), "max": max(known)},
+                   digits, unit)
+    missing = len(values) - len(known)
+    return text + (f", {missing} of {len(values)} runs never" if missing else "")
+
+
+def _fig4_steps_section(results: dict[str, Any]) -> list[str]:
+    block = results["fig4_steps"]
+    rows = []
+    for step in block["steps"]:
+        for label, stats in step["configs"].items():
+            recovery = stats["recovery"]
+            rows.append([f"{step['step_s']:g} s", MODE_LABELS[label],
+                         _recovery_text(recovery["force_at_rotation_end_mN"], "mN", 0),
+                         _recovery_text(recovery["recovery_s"], "s", 2),
+                         _recovery_text(recovery["peak_force_after_mN"], "mN", 0)])
+    threshold = block["steps"][0]["recovery_threshold_mN"]
+    return [
+        "## Fig. 4 at the console's step, and with rcm-shift (beside the paper)", "",
+        "The same run at the paper's 0.1 s step and the console's 10 ms step, in the "
+        "paper's human-caused module (Eq. 3) and in the opt-in rcm-shift module, which is "
+        "not the paper's method (docs/assumptions.md, \"rcm-shift\"). Not claims: the "
+        f"paper reports one step. Recovery: time from the rotation's end to \\|τ\\| <= "
+        f"β + c = {threshold:g} mN.", "",
+        *_table(("step", "strategy", "\\|τ\\| at the rotation's end", "recovery",
+                 "peak after"), rows), "",
+        "![Fig. 4(a) at two steps, both human-caused modes](fig4_steps.png)", "",
+        "![Fig. 8: the tool seen by the two microscopes](fig8.png)", "",
     ]
 
 
@@ -341,7 +380,7 @@ def _differences_section(results: dict[str, Any], out_dir: Path) -> list[str]:
 def render_report(results: dict[str, Any], out_dir: Path) -> str:
     """report.md as text; out_dir is where it will be written (for relative links)."""
     sections = (_header(results), _claims_section(results), _fig4_section(results),
-                _fig6_section(results), _table1_section(results),
+                _fig4_steps_section(results), _fig6_section(results), _table1_section(results),
                 _differences_section(results, out_dir))
     return "\n".join(line for section in sections for line in section)
 

@@ -25,6 +25,7 @@ from server.reproduce.experiments import (
     build_grid,
     run_all,
 )
+from server.reproduce.figures import FIGURE_NAMES
 
 # The module's fixture runs `reproduce` once for every test here (about 20 s).
 pytestmark = pytest.mark.slow
@@ -32,8 +33,7 @@ pytestmark = pytest.mark.slow
 
 REPEATS = 10  # as in the paper; the trends are claims about the mean over repeats
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-OUTPUT_FILES = ("results.json", "table1.csv", "fig4.png", "fig5.png", "fig6.png",
-                "fig7.png", "report.md")
+OUTPUT_FILES = ("results.json", "table1.csv", *FIGURE_NAMES, "report.md")
 
 
 def run_cli(*argv: str) -> tuple[int, str, str]:
@@ -98,7 +98,7 @@ def test_writes_every_file_and_json_to_stdout(reproduction: dict[str, Any]) -> N
 def test_figures_are_valid_pngs(reproduction: dict[str, Any]) -> None:
     from matplotlib.image import imread
 
-    for name in ("fig4.png", "fig5.png", "fig6.png", "fig7.png"):
+    for name in FIGURE_NAMES:
         path = reproduction["out"] / name
         assert path.read_bytes()[:8] == PNG_SIGNATURE, name
         height, width = imread(path).shape[:2]
@@ -139,10 +139,36 @@ def test_results_schema(results: dict[str, Any]) -> None:
                                                   strict=True))
 
 
+def test_fig4_at_both_steps_repeats_fig4_at_the_paper_s_and_times_the_console_s(
+        results: dict[str, Any]) -> None:
+    """The 0.1 s runs of fig4_steps are Fig. 4's own runs again (same seeds): the same
+    bands; the 10 ms runs cover the same 8 s in ten times the samples."""
+    paper_step, console_step = results["fig4_steps"]["steps"]
+    for strategy in ("fixed", "adaptive"):
+        assert paper_step["configs"][strategy]["force_norm_mN"] == \
+            results["fig4"]["strategies"][strategy]["force_norm_mN"]
+    assert len(console_step["t_s"]) == 10 * len(paper_step["t_s"])
+    assert console_step["t_s"][-1] == pytest.approx(paper_step["t_s"][-1] + 0.09)
+    for step in (paper_step, console_step):
+        assert set(step["configs"]) == {"fixed", "adaptive", "rcm-shift"}
+        for stats in step["configs"].values():
+            assert len(stats["recovery"]["recovery_s"]) == REPEATS
+        # The fixed RCM never comes back below beta + c after the rotation.
+        assert step["configs"]["fixed"]["recovery"]["recovery_s"] == [None] * REPEATS
+
+
+def test_fig8_draws_the_tool_that_fig4_ran(results: dict[str, Any]) -> None:
+    geometry = results["fig8"]["configs"]["rcm-shift"]
+    steps = len(results["fig4"]["strategies"]["fixed"]["force_norm_mN"]["mean"])
+    assert len(geometry["gimbal_a_mm"]) == len(geometry["tip_mm"]) == steps
+    # The eye's rotation about x moves the trocar about 2 mm in -y.
+    assert geometry["trocar_mm"][-1][1] < -1.5 < 0.0 == geometry["trocar_mm"][0][1]
+
+
 def test_report_sets_twin_numbers_beside_the_papers(reproduction: dict[str, Any],
                                                     results: dict[str, Any]) -> None:
     text = (reproduction["out"] / "report.md").read_text()
-    for name in ("fig4.png", "fig5.png", "fig6.png", "fig7.png"):
+    for name in FIGURE_NAMES:
         assert f"]({name})" in text
     for paper_number in ("151 mN", "427 mN", "64.2 %", "73.7 %", "26.2 %", "134 %"):
         assert paper_number in text
