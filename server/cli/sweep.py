@@ -1,5 +1,6 @@
 """`rcm-console sweep`: one scenario over a grid of scenario keys, seeds and strategies,
-on local worker processes; writes runs.csv, summary.json and heatmaps into --out."""
+on local worker processes; writes runs.csv, runs.parquet, summary.json and heatmaps
+into --out."""
 
 from __future__ import annotations
 
@@ -18,8 +19,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "sweep", help="run a scenario over a grid of keys, seeds and strategies",
         description="Run a scenario once for every combination of --grid values, seed and "
-                    "strategy; write runs.csv (one row a run: every swept value and every "
-                    "metric, the recovery after the eye rotation included), summary.json "
+                    "strategy; write runs.csv and runs.parquet (one row a run: every swept "
+                    "value and every metric, the recovery after the eye rotation "
+                    "included), summary.json "
                     "(mean, min, max over the seeds) and a heatmap per --plot.")
     parser.add_argument("--scenario", required=True, help="built-in name or .toml path")
     parser.add_argument("--grid", action="append", default=[], metavar="KEY=VALUES",

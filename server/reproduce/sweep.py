@@ -3,8 +3,8 @@
 `parse_grid` reads `key=v1,v2,...` or `key=lo:hi:n`, `parse_seeds` `0-4` or `0,3,7`;
 `sweep_specs` makes one `RunSpec` a combination, `run_sweep` runs them on local worker
 processes (`run_all`) with the recovery metrics (`summary_metrics`), and `write_sweep`
-writes the table (runs.csv, one row a run: every swept value and every metric a column),
-summary.json and any heatmaps.
+writes the table (runs.csv and runs.parquet, one row a run: every swept value and every
+metric a column), summary.json and any heatmaps.
 """
 
 from __future__ import annotations
@@ -19,6 +19,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
@@ -177,23 +179,32 @@ def summarise(table: Sequence[dict[str, Any]], axes: Sequence[Axis]) -> list[dic
 def write_sweep(out: Path, table: Sequence[dict[str, Any]], axes: Sequence[Axis],
                 setup: dict[str, Any], elapsed_s: float,
                 plots: Sequence[tuple[str, str, str]] = ()) -> list[Path]:
-    """runs.csv, summary.json and a heatmap per plot (metric, key1, key2); the paths."""
+    """runs.csv, runs.parquet (the same rows and columns, typed), summary.json and a
+    heatmap per plot (metric, key1, key2); the paths."""
     out.mkdir(parents=True, exist_ok=True)
     columns: list[str] = []
     for row in table:
         columns += [k for k in row if k not in columns]
-    written = [out / "runs.csv", out / "summary.json"]
+    written = [out / "runs.csv", out / "runs.parquet", out / "summary.json"]
     with open(written[0], "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         for row in table:
             writer.writerow({k: "" if row.get(k) is None else row[k] for k in columns})
+    pq.write_table(parquet_table(table, columns), written[1])
     summary = {**setup, "runs": len(table), "elapsed_s": elapsed_s,
                "columns": columns, "combinations": summarise(table, axes)}
-    written[1].write_text(json.dumps(summary, indent=1, allow_nan=False), encoding="utf-8")
+    written[2].write_text(json.dumps(summary, indent=1, allow_nan=False), encoding="utf-8")
     for metric, key1, key2 in plots:
         written.append(heatmap(out, table, metric, key1, key2))
     return written
+
+
+def parquet_table(table: Sequence[dict[str, Any]], columns: Sequence[str]) -> pa.Table:
+    """The rows as an Arrow table: a column each, its type from its values (int64 for
+    integers, float64 for numbers with a float among them, string, bool); a value a row
+    does not have, or None, is null (the CSV's empty cell)."""
+    return pa.table({name: pa.array([row.get(name) for row in table]) for name in columns})
 
 
 def heatmap(out: Path, table: Sequence[dict[str, Any]], metric: str, key1: str,

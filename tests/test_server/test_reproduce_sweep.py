@@ -8,6 +8,8 @@ import csv
 import json
 from pathlib import Path
 
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from server.cli import main
@@ -19,6 +21,7 @@ from server.reproduce.sweep import (
     parse_strategies,
     run_sweep,
     summarise,
+    write_sweep,
 )
 
 SCENARIO = "phantom-master-slave"
@@ -82,10 +85,31 @@ def test_the_command_writes_the_table_the_summary_and_a_heatmap(tmp_path: Path,
         rows = list(csv.DictReader(f))
     assert len(rows) == 16
     assert {"eye.slip_force_mN", "thetadot_max_rad_s", "recovery_steps"} <= set(rows[0])
+    parquet = pq.read_table(out / "runs.parquet")
+    assert parquet.column_names == list(rows[0])
+    assert [{k: "" if v is None else str(v) for k, v in row.items()}
+            for row in parquet.to_pylist()] == rows
+    assert parquet.schema.field("seed").type == pa.int64()
+    assert parquet.schema.field("mean_force_mN").type == pa.float64()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs"] == 16 and len(summary["combinations"]) == 8
     heatmap = out / "force_2_steps_after_mN__eye.slip_force_mN__thetadot_max_rad_s.png"
     assert heatmap.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_parquet_table_holds_the_rows_with_typed_columns_and_nulls(tmp_path: Path
+                                                                       ) -> None:
+    table = [{"strategy": "fixed", "seed": 0, "beta_mN": 50, "force_mN": 1.5,
+              "recovery_steps": None, "note": "never"},
+             {"strategy": "adaptive", "seed": 1, "beta_mN": 100.0, "force_mN": 2.0,
+              "recovery_steps": 3}]
+    write_sweep(tmp_path, table, [Axis("beta_mN", (50, 100.0))], {}, 0.0)
+    parquet = pq.read_table(tmp_path / "runs.parquet")
+    assert parquet.to_pylist() == [{**table[0]}, {**table[1], "note": None}]
+    types = {field.name: field.type for field in parquet.schema}
+    assert types == {"strategy": pa.string(), "seed": pa.int64(), "beta_mN": pa.float64(),
+                     "force_mN": pa.float64(), "recovery_steps": pa.int64(),
+                     "note": pa.string()}
 
 
 @pytest.mark.parametrize(("args", "message"), [
