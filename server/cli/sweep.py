@@ -1,6 +1,6 @@
 """`rcm-console sweep`: one scenario over a grid of scenario keys, seeds and strategies,
-on local worker processes; writes runs.csv, runs.parquet, summary.json and heatmaps
-into --out."""
+on local worker processes or a Dask cluster (--backend); writes runs.csv, runs.parquet,
+summary.json and heatmaps into --out."""
 
 from __future__ import annotations
 
@@ -35,7 +35,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
                         help=f"output directory (default: {DEFAULT_OUT})")
     parser.add_argument("--jobs", type=int, default=default_jobs(), metavar="N",
-                        help="worker processes (default: the number of cores)")
+                        help="worker processes of --backend local (default: the number of "
+                             "cores)")
+    parser.add_argument("--backend", default="local", metavar="local|dask",
+                        help="where the runs execute: local worker processes (default) or "
+                             "the workers of a Dask cluster (needs --scheduler and the "
+                             "'cluster' extra)")
+    parser.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                        help="the Dask scheduler's address, with --backend dask")
     parser.set_defaults(handler=_sweep)
 
 
@@ -52,6 +59,7 @@ def _plots(texts: list[str], keys: list[str]) -> list[tuple[str, str, str]]:
 
 
 def _sweep(args: argparse.Namespace) -> int:
+    from server.reproduce.backends import BackendError, open_backend
     from server.reproduce.sweep import (
         SweepError,
         parse_grid,
@@ -76,20 +84,25 @@ def _sweep(args: argparse.Namespace) -> int:
         specs = sweep_specs(args.scenario, axes, seeds, strategies)
     except (SweepError, ValueError) as exc:
         return fail(str(exc))
-    started = time.perf_counter()
-    table = run_specs(specs, axes, args.jobs, ProgressBar(sys.stderr, label="sweep"))
-    elapsed_s = time.perf_counter() - started
+    try:
+        with open_backend(args.backend, args.jobs, args.scheduler) as runner:
+            started = time.perf_counter()
+            table = run_specs(specs, axes, runner, ProgressBar(sys.stderr, label="sweep"))
+            elapsed_s = time.perf_counter() - started
+    except BackendError as exc:
+        return fail(str(exc))
     metrics = {name for row in table for name in row}
     missing = [metric for metric, _, _ in plots if metric not in metrics]
     if missing:
         return fail(f"--plot: no metric {missing[0]!r}; the table has "
                     f"{', '.join(sorted(metrics))}")
     setup = {"scenario": args.scenario, "grid": {a.key: list(a.values) for a in axes},
-             "seeds": list(seeds), "strategies": list(strategies), "jobs": args.jobs}
+             "seeds": list(seeds), "strategies": list(strategies),
+             "backend": args.backend, "workers": runner.where}
     try:
         written = write_sweep(out, table, axes, setup, elapsed_s, plots)
     except OSError as exc:
         return fail(f"cannot write into --out {out}: {exc}")
-    print(f"{len(specs)} runs in {elapsed_s:.1f} s on {args.jobs} processes; wrote "
+    print(f"{len(specs)} runs in {elapsed_s:.1f} s on {runner.where}; wrote "
           + ", ".join(str(p) for p in written))
     return 0

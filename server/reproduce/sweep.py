@@ -1,10 +1,11 @@
 """A sweep: one scenario run over a grid of scenario keys, seeds and strategies.
 
 `parse_grid` reads `key=v1,v2,...` or `key=lo:hi:n`, `parse_seeds` `0-4` or `0,3,7`;
-`sweep_specs` makes one `RunSpec` a combination, `run_sweep` runs them on local worker
-processes (`run_all`) with the recovery metrics (`summary_metrics`), and `write_sweep`
-writes the table (runs.csv and runs.parquet, one row a run: every swept value and every
-metric a column), summary.json and any heatmaps.
+`sweep_specs` makes one `RunSpec` a combination, `run_sweep` runs them on a backend's
+workers (server.reproduce.backends: local processes or a Dask cluster) with the recovery
+metrics (`summary_metrics`), and `write_sweep` writes the table (runs.csv and
+runs.parquet, one row a run: every swept value and every metric a column), summary.json
+and any heatmaps.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ from controller.metrics import summary_metrics
 from controller.params import STRATEGIES
 from controller.scenario import ScenarioError, load_scenario, parse_override
 from controller.simulation import run_scenario
-from server.reproduce.experiments import ProgressCallback, RunOutcome, RunSpec, run_all
+from server.reproduce.backends import Runner
+from server.reproduce.experiments import ProgressCallback, RunOutcome, RunSpec
 
 # A grid bigger than this is refused (a typo of `0:1:100000` would run for hours).
 MAX_RUNS = 100_000
@@ -142,16 +144,17 @@ def rows(outcomes: Sequence[RunOutcome], axes: Sequence[Axis]) -> list[dict[str,
 
 
 def run_sweep(scenario: str, axes: Sequence[Axis], seeds: Sequence[int],
-              strategies: Sequence[str], jobs: int,
+              strategies: Sequence[str], runner: Runner,
               progress: ProgressCallback | None = None) -> list[dict[str, Any]]:
-    """Every run of the grid on `jobs` local processes; the table's rows, in grid order."""
-    return run_specs(sweep_specs(scenario, axes, seeds, strategies), axes, jobs, progress)
+    """Every run of the grid on the runner's workers (server.reproduce.backends); the
+    table's rows, in grid order."""
+    return run_specs(sweep_specs(scenario, axes, seeds, strategies), axes, runner, progress)
 
 
-def run_specs(specs: Sequence[RunSpec], axes: Sequence[Axis], jobs: int,
+def run_specs(specs: Sequence[RunSpec], axes: Sequence[Axis], runner: Runner,
               progress: ProgressCallback | None = None) -> list[dict[str, Any]]:
     """`run_sweep` of specs already made (and checked) by `sweep_specs`."""
-    return rows(run_all(specs, jobs, progress, work=execute_with_recovery), axes)
+    return rows(runner.run(specs, execute_with_recovery, progress), axes)
 
 
 def summarise(table: Sequence[dict[str, Any]], axes: Sequence[Axis]) -> list[dict[str, Any]]:

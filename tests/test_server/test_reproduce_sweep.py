@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from server.cli import main
+from server.reproduce.backends import local_runner
 from server.reproduce.sweep import (
     Axis,
     SweepError,
@@ -46,7 +47,7 @@ def test_a_grid_reads_lists_and_ranges() -> None:
 
 
 def test_every_combination_is_one_row_with_its_values_and_metrics() -> None:
-    table = run_sweep(SCENARIO, AXES, (0, 1), ("fixed", "adaptive"), jobs=1)
+    table = run_sweep(SCENARIO, AXES, (0, 1), ("fixed", "adaptive"), local_runner(1))
     assert len(table) == 2 * 2 * 2 * 2
     combos = {(r["strategy"], r["seed"], r["eye.slip_force_mN"],
                r["controller.thetadot_max_rad_s"]) for r in table}
@@ -67,8 +68,8 @@ def test_every_combination_is_one_row_with_its_values_and_metrics() -> None:
 
 
 def test_two_processes_give_the_rows_of_one() -> None:
-    one = run_sweep(SCENARIO, AXES[:1], (0, 1), ("adaptive",), jobs=1)
-    two = run_sweep(SCENARIO, AXES[:1], (0, 1), ("adaptive",), jobs=2)
+    one = run_sweep(SCENARIO, AXES[:1], (0, 1), ("adaptive",), local_runner(1))
+    two = run_sweep(SCENARIO, AXES[:1], (0, 1), ("adaptive",), local_runner(2))
     assert json.dumps(one) == json.dumps(two)
 
 
@@ -119,6 +120,11 @@ def test_the_parquet_table_holds_the_rows_with_typed_columns_and_nulls(tmp_path:
     (["--seeds", "x"], "--seeds 'x'"),
     (["--strategy", "magic"], "unknown strategy 'magic'"),
     (["--grid", "beta_mN=1,2", "--plot", "peak_force_mN:beta_mN"], "--plot"),
+    (["--backend", "dask"], "--backend dask needs --scheduler"),
+    (["--backend", "spark"], "--backend 'spark': choose from local, dask"),
+    (["--scheduler", "tcp://127.0.0.1:8786"], "--scheduler is for --backend dask"),
+    (["--backend", "dask", "--scheduler", "127.0.0.1"], "must look like tcp://HOST:PORT"),
+    (["--backend", "dask", "--scheduler", "tcp://h:port"], "must look like tcp://HOST:PORT"),
 ])
 def test_a_bad_sweep_exits_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture,
                                            args: list[str], message: str) -> None:
