@@ -100,7 +100,11 @@ def _sweep(args: argparse.Namespace) -> int:
              "seeds": list(seeds), "strategies": list(strategies),
              "backend": args.backend, "workers": runner.where}
     try:
-        written = write_sweep(out, table, axes, setup, elapsed_s, plots)
+        written = write_sweep(out, table, axes, setup, elapsed_s)
+        if plots:
+            # Only with --plot: matplotlib takes a second to import.
+            from server.reproduce.heatmap import heatmap
+            written += [heatmap(out, table, *plot) for plot in plots]
     except OSError as exc:
         return fail(f"cannot write into --out {out}: {exc}")
     print(f"{len(specs)} runs in {elapsed_s:.1f} s on {runner.where}; wrote "

@@ -4,8 +4,8 @@
 `sweep_specs` makes one `RunSpec` a combination, `run_sweep` runs them on a backend's
 workers (server.reproduce.backends: local processes or a Dask cluster) with the recovery
 metrics (`summary_metrics`), and `write_sweep` writes the table (runs.csv and
-runs.parquet, one row a run: every swept value and every metric a column), summary.json
-and any heatmaps.
+runs.parquet, one row a run: every swept value and every metric a column) and
+summary.json; server.reproduce.heatmap draws a metric over two swept keys.
 """
 
 from __future__ import annotations
@@ -23,8 +23,6 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
 
 from controller.metrics import summary_metrics
 from controller.params import STRATEGIES
@@ -191,10 +189,9 @@ def summarise(table: Sequence[dict[str, Any]], axes: Sequence[Axis]) -> list[dic
 
 
 def write_sweep(out: Path, table: Sequence[dict[str, Any]], axes: Sequence[Axis],
-                setup: dict[str, Any], elapsed_s: float,
-                plots: Sequence[tuple[str, str, str]] = ()) -> list[Path]:
-    """runs.csv, runs.parquet (the same rows and columns, typed), summary.json and a
-    heatmap per plot (metric, key1, key2); the paths."""
+                setup: dict[str, Any], elapsed_s: float) -> list[Path]:
+    """runs.csv, runs.parquet (the same rows and columns, typed) and summary.json; the
+    paths."""
     out.mkdir(parents=True, exist_ok=True)
     columns: list[str] = []
     for row in table:
@@ -209,8 +206,6 @@ def write_sweep(out: Path, table: Sequence[dict[str, Any]], axes: Sequence[Axis]
     summary = {**setup, "runs": len(table), "elapsed_s": elapsed_s,
                "columns": columns, "combinations": summarise(table, axes)}
     written[2].write_text(json.dumps(summary, indent=1, allow_nan=False), encoding="utf-8")
-    for metric, key1, key2 in plots:
-        written.append(heatmap(out, table, metric, key1, key2))
     return written
 
 
@@ -219,44 +214,3 @@ def parquet_table(table: Sequence[dict[str, Any]], columns: Sequence[str]) -> pa
     integers, float64 for numbers with a float among them, string, bool); a value a row
     does not have, or None, is null (the CSV's empty cell)."""
     return pa.table({name: pa.array([row.get(name) for row in table]) for name in columns})
-
-
-def heatmap(out: Path, table: Sequence[dict[str, Any]], metric: str, key1: str,
-            key2: str) -> Path:
-    """A PNG of `metric` (mean over seeds) over two swept keys, one panel a strategy
-    (matplotlib's object API and the Agg canvas, as server.reproduce.figures)."""
-    strategies = sorted({row["strategy"] for row in table})
-    xs = sorted({row[key1] for row in table})
-    ys = sorted({row[key2] for row in table})
-    figure = Figure(figsize=(4.2 * len(strategies), 3.6))
-    FigureCanvasAgg(figure)
-    panels = figure.subplots(1, len(strategies), squeeze=False)
-    grids = {}
-    for strategy in strategies:
-        grid = np.full((len(ys), len(xs)), np.nan)
-        for i, y in enumerate(ys):
-            for j, x in enumerate(xs):
-                values = [row[metric] for row in table
-                          if row["strategy"] == strategy and row[key1] == x
-                          and row[key2] == y and isinstance(row.get(metric), int | float)]
-                if values:
-                    grid[i, j] = float(np.mean(values))
-        grids[strategy] = grid
-    known = np.concatenate([g[np.isfinite(g)] for g in grids.values()])
-    # One colour scale for every panel, so that strategies compare at a glance.
-    low, high = (float(known.min()), float(known.max())) if len(known) else (0.0, 1.0)
-    for panel, strategy in zip(panels[0], strategies, strict=True):
-        image = panel.imshow(grids[strategy], origin="lower", aspect="auto",
-                             cmap="viridis", vmin=low, vmax=high)
-        panel.set_xticks(range(len(xs)), [f"{x:g}" if isinstance(x, float) else str(x)
-                                          for x in xs], rotation=45, fontsize=7)
-        panel.set_yticks(range(len(ys)), [f"{y:g}" if isinstance(y, float) else str(y)
-                                          for y in ys], fontsize=7)
-        panel.set_xlabel(key1, fontsize=8)
-        panel.set_ylabel(key2, fontsize=8)
-        panel.set_title(f"{strategy} (blank: no value)", fontsize=9)
-        figure.colorbar(image, ax=panel, label=metric)
-    figure.tight_layout()
-    path = out / f"{metric}__{key1}__{key2}.png".replace("/", "_")
-    figure.savefig(path, dpi=110)
-    return path
