@@ -1,10 +1,11 @@
 """A sweep: one scenario run over a grid of scenario keys, seeds and strategies.
 
 `parse_grid` reads `key=v1,v2,...` or `key=lo:hi:n`, `parse_seeds` `0-4` or `0,3,7`;
-`sweep_specs` makes one `RunSpec` a combination, `run_sweep` runs them on local worker
-processes (`run_all`) with the recovery metrics (`summary_metrics`), and `write_sweep`
-writes the table (runs.csv, one row a run: every swept value and every metric a column),
-summary.json and any heatmaps.
+`sweep_specs` makes one `RunSpec` a combination, `run_sweep` runs them on a backend's
+workers (server.reproduce.backends: local processes or a Dask cluster) with the recovery
+metrics (`summary_metrics`), and `write_sweep` writes the table (runs.csv and
+runs.parquet, one row a run: every swept value and every metric a column) and
+summary.json; server.reproduce.heatmap draws a metric over two swept keys.
 """
 
 from __future__ import annotations
@@ -15,21 +16,25 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.figure import Figure
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from controller.metrics import summary_metrics
 from controller.params import STRATEGIES
-from controller.scenario import ScenarioError, load_scenario, parse_override
+from controller.scenario import Scenario, ScenarioError, load_scenario, parse_override
 from controller.simulation import run_scenario
-from server.reproduce.experiments import ProgressCallback, RunOutcome, RunSpec, run_all
+from server.reproduce.backends import Runner
+from server.reproduce.experiments import ProgressCallback, RunOutcome, RunSpec
 
 # A grid bigger than this is refused (a typo of `0:1:100000` would run for hours).
 MAX_RUNS = 100_000
+# Scenarios kept loaded per process: a grid's combinations, up to this many.
+SCENARIO_CACHE = 1024
 
 
 class SweepError(ValueError):
@@ -108,7 +113,7 @@ def sweep_specs(scenario: str, axes: Sequence[Axis], seeds: Sequence[int],
         overrides = tuple(_override(axis.key, value)
                           for axis, value in zip(axes, values, strict=True))
         try:
-            load_scenario(scenario, list(overrides))
+            _scenario(scenario, overrides)
         except ScenarioError as exc:
             raise SweepError(str(exc)) from exc
         for strategy in strategies:
@@ -118,9 +123,17 @@ def sweep_specs(scenario: str, axes: Sequence[Axis], seeds: Sequence[int],
     return specs
 
 
+@lru_cache(maxsize=SCENARIO_CACHE)
+def _scenario(name: str, overrides: tuple[str, ...]) -> Scenario:
+    # Loaded (TOML parsed and checked) once a combination, not once a run: here for
+    # `sweep_specs`' check, which local worker processes inherit as they fork, and once
+    # in any other worker (a Dask one) for all the seeds and strategies.
+    return load_scenario(name, list(overrides))
+
+
 def execute_with_recovery(spec: RunSpec) -> RunOutcome:
     """One run (in a worker process): `summary_metrics`, with the recovery."""
-    scenario = load_scenario(spec.scenario, list(spec.overrides))
+    scenario = _scenario(spec.scenario, spec.overrides)
     samples = run_scenario(scenario, spec.strategy, spec.seed)
     return RunOutcome(spec, summary_metrics(scenario, spec.strategy, spec.seed, samples),
                       None)
@@ -140,16 +153,17 @@ def rows(outcomes: Sequence[RunOutcome], axes: Sequence[Axis]) -> list[dict[str,
 
 
 def run_sweep(scenario: str, axes: Sequence[Axis], seeds: Sequence[int],
-              strategies: Sequence[str], jobs: int,
+              strategies: Sequence[str], runner: Runner,
               progress: ProgressCallback | None = None) -> list[dict[str, Any]]:
-    """Every run of the grid on `jobs` local processes; the table's rows, in grid order."""
-    return run_specs(sweep_specs(scenario, axes, seeds, strategies), axes, jobs, progress)
+    """Every run of the grid on the runner's workers (server.reproduce.backends); the
+    table's rows, in grid order."""
+    return run_specs(sweep_specs(scenario, axes, seeds, strategies), axes, runner, progress)
 
 
-def run_specs(specs: Sequence[RunSpec], axes: Sequence[Axis], jobs: int,
+def run_specs(specs: Sequence[RunSpec], axes: Sequence[Axis], runner: Runner,
               progress: ProgressCallback | None = None) -> list[dict[str, Any]]:
     """`run_sweep` of specs already made (and checked) by `sweep_specs`."""
-    return rows(run_all(specs, jobs, progress, work=execute_with_recovery), axes)
+    return rows(runner.run(specs, execute_with_recovery, progress), axes)
 
 
 def summarise(table: Sequence[dict[str, Any]], axes: Sequence[Axis]) -> list[dict[str, Any]]:
@@ -175,63 +189,28 @@ def summarise(table: Sequence[dict[str, Any]], axes: Sequence[Axis]) -> list[dic
 
 
 def write_sweep(out: Path, table: Sequence[dict[str, Any]], axes: Sequence[Axis],
-                setup: dict[str, Any], elapsed_s: float,
-                plots: Sequence[tuple[str, str, str]] = ()) -> list[Path]:
-    """runs.csv, summary.json and a heatmap per plot (metric, key1, key2); the paths."""
+                setup: dict[str, Any], elapsed_s: float) -> list[Path]:
+    """runs.csv, runs.parquet (the same rows and columns, typed) and summary.json; the
+    paths."""
     out.mkdir(parents=True, exist_ok=True)
     columns: list[str] = []
     for row in table:
         columns += [k for k in row if k not in columns]
-    written = [out / "runs.csv", out / "summary.json"]
+    written = [out / "runs.csv", out / "runs.parquet", out / "summary.json"]
     with open(written[0], "w", newline="", encoding="utf-8") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         for row in table:
             writer.writerow({k: "" if row.get(k) is None else row[k] for k in columns})
+    pq.write_table(parquet_table(table, columns), written[1])
     summary = {**setup, "runs": len(table), "elapsed_s": elapsed_s,
                "columns": columns, "combinations": summarise(table, axes)}
-    written[1].write_text(json.dumps(summary, indent=1, allow_nan=False), encoding="utf-8")
-    for metric, key1, key2 in plots:
-        written.append(heatmap(out, table, metric, key1, key2))
+    written[2].write_text(json.dumps(summary, indent=1, allow_nan=False), encoding="utf-8")
     return written
 
 
-def heatmap(out: Path, table: Sequence[dict[str, Any]], metric: str, key1: str,
-            key2: str) -> Path:
-    """A PNG of `metric` (mean over seeds) over two swept keys, one panel a strategy
-    (matplotlib's object API and the Agg canvas, as server.reproduce.figures)."""
-    strategies = sorted({row["strategy"] for row in table})
-    xs = sorted({row[key1] for row in table})
-    ys = sorted({row[key2] for row in table})
-    figure = Figure(figsize=(4.2 * len(strategies), 3.6))
-    FigureCanvasAgg(figure)
-    panels = figure.subplots(1, len(strategies), squeeze=False)
-    grids = {}
-    for strategy in strategies:
-        grid = np.full((len(ys), len(xs)), np.nan)
-        for i, y in enumerate(ys):
-            for j, x in enumerate(xs):
-                values = [row[metric] for row in table
-                          if row["strategy"] == strategy and row[key1] == x
-                          and row[key2] == y and isinstance(row.get(metric), int | float)]
-                if values:
-                    grid[i, j] = float(np.mean(values))
-        grids[strategy] = grid
-    known = np.concatenate([g[np.isfinite(g)] for g in grids.values()])
-    # One colour scale for every panel, so that strategies compare at a glance.
-    low, high = (float(known.min()), float(known.max())) if len(known) else (0.0, 1.0)
-    for panel, strategy in zip(panels[0], strategies, strict=True):
-        image = panel.imshow(grids[strategy], origin="lower", aspect="auto",
-                             cmap="viridis", vmin=low, vmax=high)
-        panel.set_xticks(range(len(xs)), [f"{x:g}" if isinstance(x, float) else str(x)
-                                          for x in xs], rotation=45, fontsize=7)
-        panel.set_yticks(range(len(ys)), [f"{y:g}" if isinstance(y, float) else str(y)
-                                          for y in ys], fontsize=7)
-        panel.set_xlabel(key1, fontsize=8)
-        panel.set_ylabel(key2, fontsize=8)
-        panel.set_title(f"{strategy} (blank: no value)", fontsize=9)
-        figure.colorbar(image, ax=panel, label=metric)
-    figure.tight_layout()
-    path = out / f"{metric}__{key1}__{key2}.png".replace("/", "_")
-    figure.savefig(path, dpi=110)
-    return path
+def parquet_table(table: Sequence[dict[str, Any]], columns: Sequence[str]) -> pa.Table:
+    """The rows as an Arrow table: a column each, its type from its values (int64 for
+    integers, float64 for numbers with a float among them, string, bool); a value a row
+    does not have, or None, is null (the CSV's empty cell)."""
+    return pa.table({name: pa.array([row.get(name) for row in table]) for name in columns})

@@ -8,9 +8,12 @@ import csv
 import json
 from pathlib import Path
 
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from server.cli import main
+from server.reproduce.backends import local_runner
 from server.reproduce.sweep import (
     Axis,
     SweepError,
@@ -19,6 +22,7 @@ from server.reproduce.sweep import (
     parse_strategies,
     run_sweep,
     summarise,
+    write_sweep,
 )
 
 SCENARIO = "phantom-master-slave"
@@ -43,7 +47,7 @@ def test_a_grid_reads_lists_and_ranges() -> None:
 
 
 def test_every_combination_is_one_row_with_its_values_and_metrics() -> None:
-    table = run_sweep(SCENARIO, AXES, (0, 1), ("fixed", "adaptive"), jobs=1)
+    table = run_sweep(SCENARIO, AXES, (0, 1), ("fixed", "adaptive"), local_runner(1))
     assert len(table) == 2 * 2 * 2 * 2
     combos = {(r["strategy"], r["seed"], r["eye.slip_force_mN"],
                r["controller.thetadot_max_rad_s"]) for r in table}
@@ -64,8 +68,8 @@ def test_every_combination_is_one_row_with_its_values_and_metrics() -> None:
 
 
 def test_two_processes_give_the_rows_of_one() -> None:
-    one = run_sweep(SCENARIO, AXES[:1], (0, 1), ("adaptive",), jobs=1)
-    two = run_sweep(SCENARIO, AXES[:1], (0, 1), ("adaptive",), jobs=2)
+    one = run_sweep(SCENARIO, AXES[:1], (0, 1), ("adaptive",), local_runner(1))
+    two = run_sweep(SCENARIO, AXES[:1], (0, 1), ("adaptive",), local_runner(2))
     assert json.dumps(one) == json.dumps(two)
 
 
@@ -82,10 +86,31 @@ def test_the_command_writes_the_table_the_summary_and_a_heatmap(tmp_path: Path,
         rows = list(csv.DictReader(f))
     assert len(rows) == 16
     assert {"eye.slip_force_mN", "thetadot_max_rad_s", "recovery_steps"} <= set(rows[0])
+    parquet = pq.read_table(out / "runs.parquet")
+    assert parquet.column_names == list(rows[0])
+    assert [{k: "" if v is None else str(v) for k, v in row.items()}
+            for row in parquet.to_pylist()] == rows
+    assert parquet.schema.field("seed").type == pa.int64()
+    assert parquet.schema.field("mean_force_mN").type == pa.float64()
     summary = json.loads((out / "summary.json").read_text())
     assert summary["runs"] == 16 and len(summary["combinations"]) == 8
     heatmap = out / "force_2_steps_after_mN__eye.slip_force_mN__thetadot_max_rad_s.png"
     assert heatmap.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_parquet_table_holds_the_rows_with_typed_columns_and_nulls(tmp_path: Path
+                                                                       ) -> None:
+    table = [{"strategy": "fixed", "seed": 0, "beta_mN": 50, "force_mN": 1.5,
+              "recovery_steps": None, "note": "never"},
+             {"strategy": "adaptive", "seed": 1, "beta_mN": 100.0, "force_mN": 2.0,
+              "recovery_steps": 3}]
+    write_sweep(tmp_path, table, [Axis("beta_mN", (50, 100.0))], {}, 0.0)
+    parquet = pq.read_table(tmp_path / "runs.parquet")
+    assert parquet.to_pylist() == [{**table[0]}, {**table[1], "note": None}]
+    types = {field.name: field.type for field in parquet.schema}
+    assert types == {"strategy": pa.string(), "seed": pa.int64(), "beta_mN": pa.float64(),
+                     "force_mN": pa.float64(), "recovery_steps": pa.int64(),
+                     "note": pa.string()}
 
 
 @pytest.mark.parametrize(("args", "message"), [
@@ -95,6 +120,11 @@ def test_the_command_writes_the_table_the_summary_and_a_heatmap(tmp_path: Path,
     (["--seeds", "x"], "--seeds 'x'"),
     (["--strategy", "magic"], "unknown strategy 'magic'"),
     (["--grid", "beta_mN=1,2", "--plot", "peak_force_mN:beta_mN"], "--plot"),
+    (["--backend", "dask"], "--backend dask needs --scheduler"),
+    (["--backend", "spark"], "--backend 'spark': choose from local, dask"),
+    (["--scheduler", "tcp://127.0.0.1:8786"], "--scheduler is for --backend dask"),
+    (["--backend", "dask", "--scheduler", "127.0.0.1"], "must look like tcp://HOST:PORT"),
+    (["--backend", "dask", "--scheduler", "tcp://h:port"], "must look like tcp://HOST:PORT"),
 ])
 def test_a_bad_sweep_exits_2_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture,
                                            args: list[str], message: str) -> None:
