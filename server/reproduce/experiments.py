@@ -128,9 +128,15 @@ def build_grid(repeats: int) -> list[RunSpec]:
     return specs
 
 
-@lru_cache(maxsize=64)
-def _scenario(name: str, overrides: tuple[str, ...]) -> Scenario:
-    # Each worker process loads a configuration once, not once per repeat.
+# Scenarios kept loaded per process: a grid's configurations, up to this many.
+SCENARIO_CACHE = 1024
+
+
+@lru_cache(maxsize=SCENARIO_CACHE)
+def cached_scenario(name: str, overrides: tuple[str, ...]) -> Scenario:
+    """A scenario loaded once a configuration per process, not once a run: the parent's
+    check before a grid runs fills it, and local workers inherit it as they fork; any
+    other worker (a Dask one) loads each configuration once for all its seeds."""
     return load_scenario(name, list(overrides))
 
 
@@ -151,7 +157,7 @@ def _trace(samples: Sequence[Sample]) -> dict[str, np.ndarray]:
 
 def execute(spec: RunSpec) -> RunOutcome:
     """Run one spec (in a worker process) and keep what the aggregation needs."""
-    scenario = _scenario(spec.scenario, spec.overrides)
+    scenario = cached_scenario(spec.scenario, spec.overrides)
     samples = run_scenario(scenario, spec.strategy, spec.seed)
     return RunOutcome(spec, run_metrics(samples),
                       _trace(samples) if spec.keep_trace else None)
@@ -267,7 +273,7 @@ def _fig4_summary(force_norm: np.ndarray, first: int, end: int) -> dict[str, flo
 
 def aggregate_fig4_5(outcomes: Sequence[RunOutcome]) -> tuple[dict[str, Any], dict[str, Any]]:
     """Fig. 4 (forces) and Fig. 5 (joints, angles, master signal) blocks."""
-    scenario = _scenario(FIG4_SCENARIO, ())
+    scenario = cached_scenario(FIG4_SCENARIO, ())
     first, end = rotation_window(scenario)
     fig4_strategies: dict[str, Any] = {}
     fig5_strategies: dict[str, Any] = {}
@@ -312,7 +318,7 @@ def aggregate_fig4_steps(outcomes: Sequence[RunOutcome]) -> dict[str, Any]:
     and, per run, the recovery after the rotation (to beta + c)."""
     steps = []
     for step_s in FIG4_STEPS_S:
-        scenario = _scenario(FIG4_SCENARIO, (f"run.step_s={step_s!r}",))
+        scenario = cached_scenario(FIG4_SCENARIO, (f"run.step_s={step_s!r}",))
         end_s = first_event_end_s(scenario)
         configs = {}
         for label, _, _ in FIG4_MODES:
@@ -380,7 +386,7 @@ def aggregate_table1(outcomes: Sequence[RunOutcome]) -> tuple[list[dict[str, Any
     fixed = _select(outcomes, "table1", "fixed")
     rows = []
     fig7: dict[str, Any] = {"scenario": TABLE1_SCENARIO,
-                            "step_s": _scenario(TABLE1_SCENARIO, ()).step_s,
+                            "step_s": cached_scenario(TABLE1_SCENARIO, ()).step_s,
                             "strategies": {}}
     for config in (None, *TABLE1_CONFIGS):
         label = "fixed" if config is None else config.label
@@ -395,7 +401,7 @@ def aggregate_table1(outcomes: Sequence[RunOutcome]) -> tuple[list[dict[str, Any
         relative = _relative_per_seed(runs, fixed)
         reduction = spread([r["force_reduction_pct"] for r in relative])
         angle = spread([r["angle_range_pct"] for r in relative])
-        scenario = _scenario(TABLE1_SCENARIO, config.overrides)
+        scenario = cached_scenario(TABLE1_SCENARIO, config.overrides)
         rows.append({
             "strategy": config.label,
             "description": config.description,
@@ -426,7 +432,7 @@ def aggregate_table1(outcomes: Sequence[RunOutcome]) -> tuple[list[dict[str, Any
 
 def scenario_summary(name: str) -> dict[str, Any]:
     """The constants of a built-in scenario that shape the results (for the report)."""
-    scenario = _scenario(name, ())
+    scenario = cached_scenario(name, ())
     return {
         "description": scenario.description,
         "step_s": scenario.step_s,
@@ -471,7 +477,7 @@ def reproduce(repeats: int, jobs: int, progress: ProgressCallback | None = None
     specs = build_grid(repeats)
     # Load every configuration here first: a broken scenario fails before any run starts.
     for scenario, overrides in dict.fromkeys((s.scenario, s.overrides) for s in specs):
-        _scenario(scenario, overrides)
+        cached_scenario(scenario, overrides)
     start = time.monotonic()
     outcomes = run_all(specs, jobs, progress)
     results = aggregate(outcomes, repeats, jobs, time.monotonic() - start)

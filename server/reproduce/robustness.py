@@ -23,7 +23,8 @@ from controller.metrics import relative_metrics
 from controller.params import HUMAN_CAUSED_MODES
 from server.reproduce.claims import ADAPTIVE_MIN_ANGLE_RANGE_PCT, ADAPTIVE_MIN_REDUCTION_PCT
 from server.reproduce.experiments import ProgressCallback, RunOutcome, RunSpec, run_all
-from server.reproduce.sweep import execute_with_recovery, heatmap
+from server.reproduce.heatmap import heatmap
+from server.reproduce.sweep import execute_with_recovery
 
 SCENARIO = "phantom-master-slave"
 STEPS_S = (0.1, 0.01)
@@ -218,7 +219,7 @@ def map_cases(chosen: Map) -> list[tuple[str, tuple[str, ...]]]:
 
 
 def map_table(chosen: Map, rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
-    """A map's rows as `sweep.heatmap` draws them: one panel a mode ("strategy"), the
+    """A map's rows as `heatmap` draws them: one panel a mode ("strategy"), the
     two conditions' labels as keys, `recovered` as 0 or 1."""
     labels = {f"{l1} | {l2}": (l1, l2) for l1, _ in chosen.values1 for l2, _ in chosen.values2}
     return [{"strategy": r["mode"], chosen.name1: labels[r["case"]][0],

@@ -16,7 +16,6 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -26,15 +25,18 @@ import pyarrow.parquet as pq
 
 from controller.metrics import summary_metrics
 from controller.params import STRATEGIES
-from controller.scenario import Scenario, ScenarioError, load_scenario, parse_override
+from controller.scenario import ScenarioError, parse_override
 from controller.simulation import run_scenario
 from server.reproduce.backends import Runner
-from server.reproduce.experiments import ProgressCallback, RunOutcome, RunSpec
+from server.reproduce.experiments import (
+    ProgressCallback,
+    RunOutcome,
+    RunSpec,
+    cached_scenario,
+)
 
 # A grid bigger than this is refused (a typo of `0:1:100000` would run for hours).
 MAX_RUNS = 100_000
-# Scenarios kept loaded per process: a grid's combinations, up to this many.
-SCENARIO_CACHE = 1024
 
 
 class SweepError(ValueError):
@@ -113,7 +115,7 @@ def sweep_specs(scenario: str, axes: Sequence[Axis], seeds: Sequence[int],
         overrides = tuple(_override(axis.key, value)
                           for axis, value in zip(axes, values, strict=True))
         try:
-            _scenario(scenario, overrides)
+            cached_scenario(scenario, overrides)
         except ScenarioError as exc:
             raise SweepError(str(exc)) from exc
         for strategy in strategies:
@@ -123,17 +125,9 @@ def sweep_specs(scenario: str, axes: Sequence[Axis], seeds: Sequence[int],
     return specs
 
 
-@lru_cache(maxsize=SCENARIO_CACHE)
-def _scenario(name: str, overrides: tuple[str, ...]) -> Scenario:
-    # Loaded (TOML parsed and checked) once a combination, not once a run: here for
-    # `sweep_specs`' check, which local worker processes inherit as they fork, and once
-    # in any other worker (a Dask one) for all the seeds and strategies.
-    return load_scenario(name, list(overrides))
-
-
 def execute_with_recovery(spec: RunSpec) -> RunOutcome:
     """One run (in a worker process): `summary_metrics`, with the recovery."""
-    scenario = _scenario(spec.scenario, spec.overrides)
+    scenario = cached_scenario(spec.scenario, spec.overrides)
     samples = run_scenario(scenario, spec.strategy, spec.seed)
     return RunOutcome(spec, summary_metrics(scenario, spec.strategy, spec.seed, samples),
                       None)
