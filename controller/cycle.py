@@ -17,7 +17,7 @@ import numpy as np
 from controller.plant import Plant, TwinPlant
 from controller.runtime import ControllerRuntime, SimulationRuntime, held_output
 from controller.safety import Limited, SafetyLimits, Supervisor, Trip
-from controller.simulation import Sample, Simulation, assemble_sample
+from controller.simulation import Sample, Simulation, assemble_sample, kept_learning
 from controller.step import OperatorCommand
 
 
@@ -56,34 +56,37 @@ class ControlCycle:
 
         previous_clamps = supervisor.clamping
         limited: Limited | None = None
-        pose = self.runtime.robot.pose(reading.q_mm)  # once, for the controller and sample
+        runtime = self.runtime
+        rcm_point_mm = runtime.rcm_point_mm  # where this step starts from
+        pose = runtime.robot.pose(reading.q_mm)  # once, for the controller and sample
         if supervisor.motion_allowed and not supervisor.stale_hold(reading):
-            output = self.runtime.step(reading.q_mm, reading.tau_abc_mN, command,
-                                       plant.period_s, pose=pose)
+            output = runtime.step(reading.q_mm, reading.tau_abc_mN, command, plant.period_s,
+                                  pose=pose)
             verdict = supervisor.limit(output.qdot_mm_s, reading.q_mm, plant.period_s,
                                        step, t_s)
             if isinstance(verdict, Trip):
                 trips.append(verdict)
             else:
                 limited = verdict
-                self.runtime.commit(output, plant.period_s,
-                                    _done_fraction(output.qdot_mm_s, verdict.qdot_mm_s))
         if limited is None:
             if "stale-hold" not in supervisor.clamping:
                 supervisor.no_clamp()
-            output = held_output(self.runtime, reading.q_mm, reading.tau_abc_mN)
+            output = held_output(runtime, reading.q_mm, reading.tau_abc_mN)
             qdot, stopped, given = np.zeros(5), np.zeros(5, dtype=bool), \
                 OperatorCommand.zero()
         else:
             qdot, stopped, given = limited.qdot_mm_s, limited.at_limit, command
 
         plant.set_enabled(limited is not None)
-        plant_at_limit = plant.command(qdot)
-        runtime = self.runtime
+        at_limit = np.asarray(plant.command(qdot), dtype=bool) | stopped
+        if limited is not None:  # the command went out: keep what the step learned
+            output = kept_learning(output, runtime.learning, runtime.params,
+                                   bool(at_limit.any()))
+            runtime.commit(output, plant.period_s,
+                           _done_fraction(output.qdot_mm_s, limited.qdot_mm_s))
         sample = assemble_sample(step, t_s, reading.q_mm, reading.tau_abc_mN, output, qdot,
-                                 runtime.robot, runtime.rcm_point_mm, runtime.params.strategy,
-                                 given, np.asarray(plant_at_limit, dtype=bool) | stopped,
-                                 reading.truth, pose=pose)
+                                 runtime.robot, rcm_point_mm, runtime.params.strategy,
+                                 given, at_limit, reading.truth, pose=pose)
         started = tuple(c for c in supervisor.clamping if c not in previous_clamps)
         return CycleResult(sample, tuple(trips), started,
                            limited.detail if limited is not None and started else "")

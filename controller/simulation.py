@@ -10,7 +10,7 @@ step k records the state *before* the integration plus the command computed from
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -182,6 +182,15 @@ def assemble_sample(step: int, t_s: float, q_mm: np.ndarray, tau_abc_mN: np.ndar
                   rcm_error_mm=truth.rcm_error_mm, eye_rotation=truth.eye_rotation)
 
 
+def kept_learning(output: StepOutput, before: LearningState, params: ControllerParams,
+                  blocked: bool) -> StepOutput:
+    """The step's output with its learning undone when a joint limit stopped the motion
+    it learned from (rcm-shift only: the paper's mode learns on, as the paper does)."""
+    if not (blocked and output.learning and params.human_caused_mode == "rcm-shift"):
+        return output
+    return replace(output, state=before, learning=False)
+
+
 @dataclass
 class Simulation:
     """The twin in closed loop with a controller, stepped by its owner.
@@ -258,9 +267,10 @@ class Simulation:
         out = controller_step(self.params, self.robot, self.approximator, self.learning,
                               state.q_mm, reading, command, self.step_s, self.rcm_point_mm,
                               pose=pose, shift=self.shift)
-        self.learning, self.shift = out.state, out.shift
         next_state = advance(self.scenario.plant, self.robot, state, contact, out.qdot_mm_s,
                              self.step_s)
+        out = kept_learning(out, self.learning, self.params, bool(next_state.at_limit.any()))
+        self.learning, self.shift = out.state, out.shift
 
         sample = assemble_sample(
             self.step_index, state.t_s, state.q_mm, reading, out, out.qdot_mm_s, self.robot,

@@ -8,8 +8,10 @@ import math
 import numpy as np
 import pytest
 
+from controller.cycle import twin_cycle
 from controller.forces import base_to_sensor
 from controller.kinematics import HpsmKinematics
+from controller.master import MasterScript
 from controller.metrics import summary_metrics
 from controller.params import ControllerParams
 from controller.rcm_shift import (
@@ -203,3 +205,43 @@ def test_the_paper_mode_is_the_default_and_moves_no_rcm_point() -> None:
     samples = run_scenario(scenario, "adaptive", 0)
     assert {tuple(s.rcm_point_mm) for s in samples} == {tuple(samples[0].rcm_point_mm)}
     assert "rcm-shift" not in {s.module for s in samples}
+
+
+def test_rcm_shift_learns_nothing_on_a_step_a_joint_limit_blocks() -> None:
+    """q3 at its -12 mm stop and the master turning further into it with |tau| above
+    beta: the paper's mode learns from the motion that did not happen (as the paper
+    does; freezing it there would move Table I's adaptive reduction from 59.8 to
+    57.6 %), rcm-shift does not."""
+    learned = {}
+    for mode in ("paper", "rcm-shift"):
+        scenario = load_scenario("phantom-master-slave", [
+            f'controller.human_caused_mode="{mode}"',
+            "robot.initial_q_mm=[-5.3, 0.0, -12.0, 0.0, 0.0]"])
+        sim = Simulation.from_scenario(scenario)
+        sim.events.clear()
+        sample = sim.step(OperatorCommand(np.array([0.1, 0.0])))
+        assert sample.at_limit[2] and sample.module == "robot-caused"
+        assert sample.learning == (mode == "paper")
+        learned[mode] = float(np.linalg.norm(sim.learning.weights))
+    assert learned["paper"] > 0.0 == learned["rcm-shift"]
+
+
+def test_the_console_s_cycle_moves_the_rcm_point_as_the_headless_twin_does() -> None:
+    """controller.cycle (the console and re-simulation) against Simulation.step (run,
+    reproduce): the same samples, RCM point included, through an rcm-shift recovery."""
+    scenario = load_scenario("phantom-master-slave", [
+        'controller.human_caused_mode="rcm-shift"', "events.0.axis=[0.0, 1.0, 0.0]",
+        "safety.max_joint_speed_mm_s=1000.0", "safety.force_limit_mN=100000.0"])
+    headless = Simulation.from_scenario(scenario)
+    cycle = twin_cycle(Simulation.from_scenario(scenario), trips=False)
+    script = MasterScript(list(scenario.master.segments))
+    moved = False
+    while not script.done(headless.plant_state.t_s):
+        command = script.command(headless.plant_state.t_s)
+        expected, got = headless.step(command), cycle.step(command).sample
+        assert got is not None
+        np.testing.assert_array_equal(got.q_mm, expected.q_mm)
+        np.testing.assert_array_equal(got.rcm_point_mm, expected.rcm_point_mm)
+        assert got.module == expected.module and got.learning == expected.learning
+        moved |= bool(np.any(got.rcm_point_mm != cycle.runtime.rcm_point_mm))
+    assert moved
