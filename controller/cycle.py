@@ -17,7 +17,7 @@ import numpy as np
 from controller.plant import Plant, TwinPlant
 from controller.runtime import ControllerRuntime, SimulationRuntime, held_output
 from controller.safety import Limited, SafetyLimits, Supervisor, Trip
-from controller.simulation import Sample, Simulation, assemble_sample, kept_learning
+from controller.simulation import Sample, Simulation, assemble_sample, blocked_step_output
 from controller.step import OperatorCommand
 
 
@@ -71,6 +71,8 @@ class ControlCycle:
         if limited is None:
             if "stale-hold" not in supervisor.clamping:
                 supervisor.no_clamp()
+            # A held step: rcm-shift starts again only above beta + c.
+            runtime.shift = runtime.shift.released()
             output = held_output(runtime, reading.q_mm, reading.tau_abc_mN)
             qdot, stopped, given = np.zeros(5), np.zeros(5, dtype=bool), \
                 OperatorCommand.zero()
@@ -80,8 +82,8 @@ class ControlCycle:
         plant.set_enabled(limited is not None)
         at_limit = np.asarray(plant.command(qdot), dtype=bool) | stopped
         if limited is not None:  # the command went out: keep what the step learned
-            output = kept_learning(output, runtime.learning, runtime.params,
-                                   bool(at_limit.any()))
+            output = blocked_step_output(output, runtime.learning, runtime.shift,
+                                         runtime.params, bool(at_limit.any()))
             runtime.commit(output, plant.period_s,
                            _done_fraction(output.qdot_mm_s, limited.qdot_mm_s))
         sample = assemble_sample(step, t_s, reading.q_mm, reading.tau_abc_mN, output, qdot,
@@ -93,8 +95,8 @@ class ControlCycle:
 
 
 def _done_fraction(asked: np.ndarray, sent: np.ndarray) -> float:
-    """How much of the asked joint motion was sent: the factor of the supervisor's
-    speed clamp (which scales the command), a least-squares one for a limit's stop."""
+    """How much of the asked joint motion was sent: the factor by which the supervisor's
+    clamps scaled the command (1 when none acted)."""
     asked_sq = float(asked @ asked)
     return 1.0 if asked_sq == 0.0 else float(asked @ sent) / asked_sq
 

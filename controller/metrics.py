@@ -29,7 +29,8 @@ def run_metrics(samples: Sequence[Sample], after_s: float | None = None,
         np.array([s.rcm_error_mm for s in samples if s.rcm_error_mm is not None]),
         {"learning_steps": int(sum(s.learning for s in samples)),
          "robot_caused_steps": int(sum(s.module == "robot-caused" for s in samples)),
-         "human_caused_steps": int(sum(s.module == "human-caused" for s in samples))},
+         "human_caused_steps": int(sum(s.module == "human-caused" for s in samples)),
+         "rcm_shift_steps": int(sum(s.module == "rcm-shift" for s in samples))},
         after_s, recover_below_mN)
 
 

@@ -11,11 +11,13 @@ Why and the measurements: docs/assumptions.md ("rcm-shift").
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 
 from controller.clock import TIME_TOLERANCE_S
+from controller.params import ControllerParams
 
 # The lateral force the shift aims for, as a fraction of beta: below the release
 # threshold beta, so that a shift that reaches its aim also releases.
@@ -59,6 +61,18 @@ class ShiftState:
     @classmethod
     def initial(cls, prior_stiffness_mN_per_mm: float) -> ShiftState:
         return cls(False, prior_stiffness_mN_per_mm)
+
+    def released(self) -> ShiftState:
+        """Inactive, no shift on record; the stiffness estimate kept (a held step, a
+        change of strategy or mode: the module starts again only above beta + c)."""
+        return ShiftState(False, self.stiffness_mN_per_mm)
+
+    def done(self, fraction: float) -> ShiftState:
+        """The state with `fraction` of its last shift made (a supervisor's speed clamp
+        scales the command), so that the next secant divides by the shift that was."""
+        if self.shift_mm is None or fraction == 1.0:
+            return self
+        return replace(self, shift_mm=tuple(fraction * d for d in self.shift_mm))
 
 
 def lateral(vector: Vec3, axis: Vec3) -> Vec3:
@@ -127,3 +141,14 @@ def moved_rcm_point(rcm_point_mm: np.ndarray, velocity_mm_s: Vec3, step_s: float
     if velocity_mm_s == (0.0, 0.0, 0.0):
         return rcm_point_mm
     return rcm_point_mm + (done_fraction * step_s) * np.array(velocity_mm_s)
+
+
+def shift_after_change(state: ShiftState, params: ControllerParams, changes: dict[str, Any]
+                       ) -> ShiftState:
+    """The module's state after a parameter change: a new prior starts the estimate
+    afresh; a new strategy or human-caused mode releases it."""
+    if "rcm_shift_stiffness_mN_per_mm" in changes:
+        return ShiftState.initial(params.rcm_shift_stiffness_mN_per_mm)
+    if "strategy" in changes or "human_caused_mode" in changes:
+        return state.released()
+    return state

@@ -21,7 +21,7 @@ from controller.forces import sensor_to_base
 from controller.kinematics import HpsmKinematics, Pose
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator
-from controller.rcm_shift import ShiftState, moved_rcm_point
+from controller.rcm_shift import ShiftState, moved_rcm_point, shift_after_change
 from controller.scenario import Scenario
 from controller.simulation import Simulation, approximator_for
 from controller.step import LearningState, OperatorCommand, StepOutput, controller_step
@@ -60,7 +60,7 @@ class ControllerRuntime:
     def commit(self, output: StepOutput, step_s: float, done_fraction: float = 1.0) -> None:
         """Keep the learning and the RCM move of a step whose command went to the plant,
         `done_fraction` of it (a supervisor's clamp)."""
-        self.learning, self.shift = output.state, output.shift
+        self.learning, self.shift = output.state, output.shift.done(done_fraction)
         self.rcm_point_mm = moved_rcm_point(self.rcm_point_mm, output.rcm_velocity_mm_s,
                                             step_s, done_fraction)
 
@@ -70,8 +70,7 @@ class ControllerRuntime:
         self.params = self.params.updated(**changes)
         if "rcm_depth_mm" in changes:
             self.rcm_point_mm = self.robot.point_on_axis(q_mm, self.params.rcm_depth_mm)
-        if "rcm_shift_stiffness_mN_per_mm" in changes or "human_caused_mode" in changes:
-            self.shift = ShiftState.initial(self.params.rcm_shift_stiffness_mN_per_mm)
+        self.shift = shift_after_change(self.shift, self.params, changes)
         return self.params
 
     def reset_learning(self) -> None:
@@ -130,9 +129,6 @@ class SimulationRuntime(ControllerRuntime):
     def set_params(self, q_mm: np.ndarray, **changes: Any) -> ControllerParams:
         # Simulation.set_params places a new RCM point at the twin's own joints (q_mm).
         return self.sim.set_params(**changes)
-
-    def reset_learning(self) -> None:
-        self.sim.reset_learning()
 
 
 def held_output(runtime: ControllerRuntime, q_mm: np.ndarray,

@@ -137,7 +137,7 @@ def apply_overrides(raw: dict[str, Any], overrides: list[tuple[str, Any]]) -> di
 def _child(node: dict[str, Any] | list[Any], part: str) -> Any:
     """node[part], or item `part` of a list of tables; None if there is none."""
     if isinstance(node, list):
-        return node[int(part)] if part.isdigit() and int(part) < len(node) else None
+        return node[int(part)] if part.isdecimal() and int(part) < len(node) else None
     return node.get(part)
 
 

@@ -21,7 +21,7 @@ from controller.kinematics import HpsmKinematics, Pose
 from controller.master import Feedback, MasterScript, SweepOperator
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator, bandwidth_eq25
-from controller.rcm_shift import ShiftState, moved_rcm_point
+from controller.rcm_shift import ShiftState, moved_rcm_point, shift_after_change
 from controller.scenario import Scenario
 from controller.step import LearningState, OperatorCommand, StepOutput, controller_step
 from controller.twin.plant import EyeRotation, PlantState, advance, observe
@@ -182,13 +182,15 @@ def assemble_sample(step: int, t_s: float, q_mm: np.ndarray, tau_abc_mN: np.ndar
                   rcm_error_mm=truth.rcm_error_mm, eye_rotation=truth.eye_rotation)
 
 
-def kept_learning(output: StepOutput, before: LearningState, params: ControllerParams,
-                  blocked: bool) -> StepOutput:
-    """The step's output with its learning undone when a joint limit stopped the motion
-    it learned from (rcm-shift only: the paper's mode learns on, as the paper does)."""
-    if not (blocked and output.learning and params.human_caused_mode == "rcm-shift"):
+def blocked_step_output(output: StepOutput, learning: LearningState, shift: ShiftState,
+                        params: ControllerParams, blocked: bool) -> StepOutput:
+    """In rcm-shift, a step a joint limit stopped learns nothing and moves no RCM point
+    (`learning` and `shift` as they were before it): its update assumed a motion that did
+    not happen. The paper's mode learns on, as the paper does."""
+    if not blocked or params.human_caused_mode != "rcm-shift":
         return output
-    return replace(output, state=before, learning=False)
+    return replace(output, state=learning, learning=False, shift=shift,
+                   rcm_velocity_mm_s=(0.0, 0.0, 0.0))
 
 
 @dataclass
@@ -241,15 +243,14 @@ class Simulation:
     def set_params(self, **changes: Any) -> ControllerParams:
         """Apply a partial parameter change (validated; nothing changes on error).
 
-        A new rcm_depth_mm sets the RCM point in use on the axis at the current pose; a
-        new rcm-shift prior or mode restarts the stiffness estimate.
+        A new rcm_depth_mm sets the RCM point in use on the axis at the current pose; the
+        rcm-shift state follows `shift_after_change`.
         """
         self.params = self.params.updated(**changes)
         if "rcm_depth_mm" in changes:
             self.rcm_point_mm = self.robot.point_on_axis(self.plant_state.q_mm,
                                                          self.params.rcm_depth_mm)
-        if "rcm_shift_stiffness_mN_per_mm" in changes or "human_caused_mode" in changes:
-            self.shift = ShiftState.initial(self.params.rcm_shift_stiffness_mN_per_mm)
+        self.shift = shift_after_change(self.shift, self.params, changes)
         return self.params
 
     def rotate_eye(self, angle_rad: float, axis: tuple[float, float, float],
@@ -269,7 +270,8 @@ class Simulation:
                               pose=pose, shift=self.shift)
         next_state = advance(self.scenario.plant, self.robot, state, contact, out.qdot_mm_s,
                              self.step_s)
-        out = kept_learning(out, self.learning, self.params, bool(next_state.at_limit.any()))
+        out = blocked_step_output(out, self.learning, self.shift, self.params,
+                                  bool(next_state.at_limit.any()))
         self.learning, self.shift = out.state, out.shift
 
         sample = assemble_sample(

@@ -139,7 +139,7 @@ class SummaryStats:
         self._t_s = array("d")
         self._rcm_error_mm = array("d")  # the known ones (a robot's samples have none)
         self._counts = {"learning_steps": 0, "robot_caused_steps": 0,
-                        "human_caused_steps": 0}
+                        "human_caused_steps": 0, "rcm_shift_steps": 0}
 
     def add_sample(self, sample: dict[str, Any], log_time_ns: int) -> None:
         """Count a sample dict (KeyError, TypeError or ValueError, and nothing counted,
@@ -161,6 +161,7 @@ class SummaryStats:
         self._counts["learning_steps"] += learning
         self._counts["robot_caused_steps"] += module == "robot-caused"
         self._counts["human_caused_steps"] += module == "human-caused"
+        self._counts["rcm_shift_steps"] += module == "rcm-shift"
         self._seen(log_time_ns)
         if self.first_sample_ns is None:
             self.first_sample_ns = log_time_ns

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from controller.events import EventKind
+from controller.step import MODULES
 from sessions.foxglove_schemas import (
     FRAME_TRANSFORM_NAME,
     FRAME_TRANSFORM_SCHEMA_TEXT,
@@ -97,7 +98,7 @@ SAMPLE_SCHEMA: dict[str, Any] = {
         }, "the operator's (master) command given to this step"),
         "strategy": {"type": "string", "enum": ["fixed", "adaptive", "airs"]},
         "module": {"type": "string",
-                   "enum": ["idle", "robot-caused", "human-caused", "airs"]},
+                   "enum": list(MODULES)},
         "learning": {"type": "boolean", "description": "W and b updated this step"},
         "kappa_norm": _number("Frobenius norm of kappa(q), mm/rad"),
         "at_limit": {"type": "array", "items": {"type": "boolean"}, "minItems": 5,

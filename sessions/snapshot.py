@@ -4,7 +4,9 @@ A session recorded from the first step needs no snapshot: the scenario, seed and
 parameters rebuild its initial state. The console may start recording at any time,
 though; then `capture_state(sim)` taken between two steps (on the loop thread) holds
 everything `Simulation.step` depends on besides the scenario and the parameters: joints,
-eye state, active eye rotations, noise generator state and the learned W and b.
+eye state, active eye rotations, noise generator state, the learned W and b, the RCM
+point in use and the rcm-shift module's state (from version 2; a version 1 snapshot
+restores without them).
 `restore_state(sim, state)` puts it back. The snapshot is JSON-ready; arrays that can
 be large (W is 5 x 2 x k) are stored as zlib-compressed raw float64, so they come back
 bit for bit. On the loop's own thread, `copy_state(sim)` takes the copy in microseconds
@@ -22,12 +24,14 @@ from typing import Any
 
 import numpy as np
 
+from controller.rcm_shift import ShiftState
 from controller.simulation import Simulation
 from controller.step import LearningState
 from controller.twin.eye import EyeState
 from controller.twin.plant import EyeRotation, PlantState
 
-SNAPSHOT_VERSION = 1
+SNAPSHOT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 
 def pack_array(array: np.ndarray) -> dict[str, Any]:
@@ -75,13 +79,15 @@ class TwinState:
     rng: dict[str, Any]
     weights: np.ndarray
     bias: np.ndarray
+    rcm_point_mm: np.ndarray
+    shift: ShiftState
 
 
 def copy_state(sim: Simulation) -> TwinState:
     """The state of `sim` between two steps, copied (cheap; call on the loop thread)."""
     return TwinState(sim.step_index, copy.deepcopy(sim.plant_state), tuple(sim.events),
                      sim.rng.bit_generator.state, sim.learning.weights.copy(),
-                     sim.learning.bias.copy())
+                     sim.learning.bias.copy(), sim.rcm_point_mm.copy(), sim.shift)
 
 
 def encode_state(state: TwinState) -> dict[str, Any]:
@@ -95,6 +101,8 @@ def encode_state(state: TwinState) -> dict[str, Any]:
         "events": [{**asdict(e), "axis": list(e.axis)} for e in state.events],
         "rng": state.rng,
         "learning": {"weights": pack_array(state.weights), "bias": pack_array(state.bias)},
+        "rcm_point_mm": state.rcm_point_mm.tolist(),
+        "shift": asdict(state.shift),
     }
 
 
@@ -108,7 +116,7 @@ def restore_state(sim: Simulation, state: dict[str, Any]) -> None:
     Raises ValueError on a snapshot that does not fit this simulation; `sim` is
     unchanged then."""
     try:
-        if state.get("version") != SNAPSHOT_VERSION:
+        if state.get("version") not in READABLE_VERSIONS:
             raise ValueError(f"unsupported snapshot version {state.get('version')!r}")
         eye = EyeState(**{k: _decode(v) for k, v in state["eye"].items()})
         plant_state = PlantState(**{k: _decode(v) for k, v in state["plant"].items()},
@@ -120,6 +128,10 @@ def restore_state(sim: Simulation, state: dict[str, Any]) -> None:
         rng = np.random.default_rng()
         rng.bit_generator.state = state["rng"]
         step_index = int(state["step_index"])
+        rcm_point_mm, shift = sim.rcm_point_mm, sim.shift
+        if state["version"] >= 2:
+            rcm_point_mm = np.array([float(v) for v in state["rcm_point_mm"]])
+            shift = _shift_state(state["shift"])
     except (KeyError, TypeError, ValueError, zlib.error) as exc:
         raise ValueError(f"invalid twin state snapshot: {exc}") from exc
     if np.shape(plant_state.q_mm) != (5,):
@@ -127,8 +139,22 @@ def restore_state(sim: Simulation, state: dict[str, Any]) -> None:
     if learning.weights.shape != sim.learning.weights.shape:
         raise ValueError(f"invalid twin state snapshot: W has shape {learning.weights.shape}, "
                          f"this scenario's approximator needs {sim.learning.weights.shape}")
+    if rcm_point_mm.shape != (3,):
+        raise ValueError("invalid twin state snapshot: rcm_point_mm must have 3 values")
     sim.plant_state = plant_state
     sim.events = events
     sim.learning = learning
     sim.rng = rng
     sim.step_index = step_index
+    sim.rcm_point_mm = rcm_point_mm
+    sim.shift = shift
+
+
+def _shift_state(encoded: dict[str, Any]) -> ShiftState:
+    """ShiftState from its `asdict` (lists back to tuples)."""
+    def vector(value: Any) -> tuple[float, float, float] | None:
+        return None if value is None else tuple(float(v) for v in value)  # type: ignore[return-value]
+
+    return ShiftState(bool(encoded["active"]), float(encoded["stiffness_mN_per_mm"]),
+                      float(encoded["below_beta_s"]), vector(encoded["force_mN"]),
+                      vector(encoded["shift_mm"]))

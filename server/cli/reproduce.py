@@ -43,6 +43,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="worker processes (default: the number of cores)")
     parser.add_argument("--json", action="store_true",
                         help="also print the results object as JSON on stdout")
+    parser.add_argument("--neighbourhood", type=int, default=0, metavar="N",
+                        help="also check every claim with each calibrated constant at "
+                             "x0.8 and x1.25, one at a time, at 0.1 s and 10 ms steps, in "
+                             "both human-caused modes, N repeats a point (52 points; N = 1 "
+                             "takes about 10 min on 2 cores); default 0: not")
     parser.set_defaults(handler=_reproduce)
 
 
@@ -88,6 +93,9 @@ def _reproduce(args: argparse.Namespace) -> int:
         return fail(f"--repeats must be a positive integer, got {args.repeats}")
     if args.jobs < 1:
         return fail(f"--jobs must be a positive integer, got {args.jobs}")
+    if args.neighbourhood < 0:
+        return fail(f"--neighbourhood must be 0 or a positive integer, got "
+                    f"{args.neighbourhood}")
     out = Path(args.out)
     problem = _check_out_dir(out)
     if problem:
@@ -97,10 +105,14 @@ def _reproduce(args: argparse.Namespace) -> int:
     from controller.scenario import ScenarioError
     from server.reproduce.experiments import reproduce
     from server.reproduce.figures import write_figures
+    from server.reproduce.neighbourhood import run_neighbourhood
     from server.reproduce.report import write_report, write_table1_csv
 
     try:
         results = reproduce(args.repeats, args.jobs, ProgressBar(sys.stderr))
+        if args.neighbourhood:
+            results["neighbourhood"] = run_neighbourhood(
+                args.neighbourhood, args.jobs, ProgressBar(sys.stderr, label="neighbourhood"))
     except ScenarioError as exc:
         # A built-in scenario that does not load is the installation's fault, not the
         # user's input: exit status 1, not 2.

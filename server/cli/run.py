@@ -106,7 +106,7 @@ def format_summary(m: dict[str, Any]) -> str:
                                   if m["mean_rcm_error_mm"] is None else
                                   f"{m['mean_rcm_error_mm']:.3f} mm (lateral, at the trocar)"),
         f"  learning steps     {m['learning_steps']} (robot-caused {m['robot_caused_steps']},"
-        f" human-caused {m['human_caused_steps']})",
+        f" human-caused {m['human_caused_steps']}); rcm-shift steps {m['rcm_shift_steps']}",
     ]
     return "\n".join(lines)
 

@@ -271,9 +271,11 @@ def _fig4_summary(force_norm: np.ndarray, first: int, end: int) -> dict[str, flo
     }
 
 
-def aggregate_fig4_5(outcomes: Sequence[RunOutcome]) -> tuple[dict[str, Any], dict[str, Any]]:
-    """Fig. 4 (forces) and Fig. 5 (joints, angles, master signal) blocks."""
-    scenario = cached_scenario(FIG4_SCENARIO, ())
+def aggregate_fig4_5(outcomes: Sequence[RunOutcome], overrides: tuple[str, ...] = ()
+                     ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Fig. 4 (forces) and Fig. 5 (joints, angles, master signal) blocks; overrides: those
+    the runs had beyond the experiment's own (a neighbour of the calibration)."""
+    scenario = cached_scenario(FIG4_SCENARIO, overrides)
     first, end = rotation_window(scenario)
     fig4_strategies: dict[str, Any] = {}
     fig5_strategies: dict[str, Any] = {}

@@ -203,6 +203,36 @@ def _fig4_steps_section(results: dict[str, Any]) -> list[str]:
     ]
 
 
+def _neighbourhood_section(results: dict[str, Any]) -> list[str]:
+    block = results.get("neighbourhood")
+    if block is None:
+        return []
+    texts = {claim["id"]: claim["claim"] for claim in results["claims"]}
+    modes = list(block["fractions"])
+    steps = [f"{step:g}" for step in block["steps_s"]]
+    header = ["claim", *(f"{mode}, {step} s" for mode in modes for step in steps),
+              *(f"{mode}, all" for mode in modes)]
+    rows = []
+    for claim_id, text in texts.items():
+        shares = [block["fractions"][mode].get(claim_id, {}) for mode in modes]
+        rows.append([text, *(f"{100 * share.get(step, float('nan')):.0f} %"
+                             for share in shares for step in steps),
+                     *(f"{100 * share.get('all', float('nan')):.0f} %" for share in shares)])
+    points = len(block["points"]) // (len(modes) * len(steps))
+    return [
+        "## The claims around the calibration", "",
+        f"Each calibrated constant ({', '.join(f'`{c}`' for c in block['constants'])}) "
+        f"at x{' and x'.join(f'{f:g}' for f in block['factors'])} of each scenario's "
+        f"value, one at a time, plus the calibration itself: {points} points per step "
+        f"and mode, {block['repeats']} repeat(s) each. The share of them where each claim "
+        "holds:", "",
+        *_table(header, rows), "",
+        "Not holding: " + ("; ".join(
+            f"{p['label']}: {', '.join(k for k, v in p['claims'].items() if not v)}"
+            for p in block["points"] if not all(p["claims"].values())) or "none") + ".", "",
+    ]
+
+
 def _fig6_section(results: dict[str, Any]) -> list[str]:
     rows = results["fig6"]
     fixed = results["fig6_fixed"]
@@ -380,7 +410,8 @@ def _differences_section(results: dict[str, Any], out_dir: Path) -> list[str]:
 def render_report(results: dict[str, Any], out_dir: Path) -> str:
     """report.md as text; out_dir is where it will be written (for relative links)."""
     sections = (_header(results), _claims_section(results), _fig4_section(results),
-                _fig4_steps_section(results), _fig6_section(results), _table1_section(results),
+                _fig4_steps_section(results), _neighbourhood_section(results),
+                _fig6_section(results), _table1_section(results),
                 _differences_section(results, out_dir))
     return "\n".join(line for section in sections for line in section)
 

@@ -19,10 +19,17 @@ from typing import Any
 
 import numpy as np
 
+from controller.clock import TIME_TOLERANCE_S
 from controller.metrics import relative_metrics
 from controller.params import HUMAN_CAUSED_MODES
 from server.reproduce.claims import ADAPTIVE_MIN_ANGLE_RANGE_PCT, ADAPTIVE_MIN_REDUCTION_PCT
-from server.reproduce.experiments import ProgressCallback, RunOutcome, RunSpec, run_all
+from server.reproduce.experiments import (
+    ProgressCallback,
+    RunOutcome,
+    RunSpec,
+    cached_scenario,
+    run_all,
+)
 from server.reproduce.heatmap import heatmap
 from server.reproduce.sweep import execute_with_recovery
 
@@ -31,8 +38,6 @@ STEPS_S = (0.1, 0.01)
 # "Within 2 steps (0.2 s)": the paper's Fig. 4 back below 200 mN one step after the
 # rotation, with one step of slack; in seconds, so that it means the same at 10 ms.
 RECOVERY_WITHIN_S = 0.2
-# The calibrated scenario's master rates (rad/s) per script segment.
-MASTER_THETA1_RAD_S = (0.05, 0.05, 0.0, 0.05, -0.05)
 DIAGONAL = (math.sqrt(0.5), math.sqrt(0.5), 0.0)
 EYE_AXES = {"x": (1.0, 0.0, 0.0), "-x": (-1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0),
             "-y": (0.0, -1.0, 0.0), "diagonal": DIAGONAL}
@@ -49,7 +54,9 @@ class Variation:
 
 
 def _master(theta1_scale: float, theta2_scale: float) -> tuple[str, ...]:
-    return tuple(override for index, rate in enumerate(MASTER_THETA1_RAD_S) for override in (
+    """The scenario's master script with theta1 scaled and theta2 made a multiple of it."""
+    rates = [segment.theta1_rad_s for segment in cached_scenario(SCENARIO, ()).master.segments]
+    return tuple(override for index, rate in enumerate(rates) for override in (
         f"master.segments.{index}.theta1_rad_s={theta1_scale * rate!r}",
         f"master.segments.{index}.theta2_rad_s={theta2_scale * rate!r}"))
 
@@ -143,7 +150,8 @@ CHECKS = ("recovered", "reduction_ok", "range_ok")
 def _judge(adaptive: dict[str, Any], fixed: dict[str, Any]) -> dict[str, Any]:
     relative = relative_metrics(adaptive, fixed)
     recovery_s = adaptive.get("recovery_s")
-    return {"recovered": recovery_s is not None and recovery_s <= RECOVERY_WITHIN_S + 1e-9,
+    return {"recovered": recovery_s is not None
+            and recovery_s <= RECOVERY_WITHIN_S + TIME_TOLERANCE_S,
             "recovery_s": recovery_s,
             "force_2_steps_after_mN": adaptive.get("force_2_steps_after_mN"),
             "force_reduction_pct": relative["force_reduction_pct"],

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.cycle import twin_cycle
+from controller.cycle import ControlCycle, twin_cycle
 from controller.forces import base_to_sensor
 from controller.kinematics import HpsmKinematics
 from controller.master import MasterScript
@@ -18,6 +18,7 @@ from controller.rcm_shift import (
     MIN_MEASURED_SHIFT_MM,
     RELEASE_AFTER_S,
     STIFFNESS_RANGE,
+    STIFFNESS_SMOOTHING,
     TARGET_FRACTION_OF_BETA,
     ShiftState,
     estimated_stiffness,
@@ -80,7 +81,8 @@ def test_it_starts_above_beta_plus_c_and_lets_go_at_beta() -> None:
         assert v[1] > 0
     assert held_s == pytest.approx(RELEASE_AFTER_S - 0.01) and v == (0.0, 0.0, 0.0)
     # Above beta again the wait starts over.
-    _, again = velocity(ShiftState(True, PRIOR, 0.09), (0.0, 150.0, 0.0), step_s=0.01)
+    _, again = velocity(ShiftState(True, PRIOR, below_beta_s=0.09), (0.0, 150.0, 0.0),
+                        step_s=0.01)
     assert again.active and again.below_beta_s == 0.0
 
 
@@ -117,18 +119,23 @@ def test_the_stiffness_estimate_converges_on_a_step_change_of_stiffness() -> Non
 def test_a_secant_far_off_the_estimate_is_not_taken() -> None:
     """The force dropping with no shift to speak of (the eye coming to rest) says
     nothing of the stiffness."""
-    state = ShiftState(True, PRIOR, (0.0, 900.0, 0.0), (0.0, 0.05, 0.0))
-    assert estimated_stiffness(state, (0.0, 300.0, 0.0), PRIOR) == PRIOR  # 12000 mN/mm
-    assert estimated_stiffness(state, (0.0, 800.0, 0.0), PRIOR) == pytest.approx(
-        PRIOR + 0.3 * (2000.0 - PRIOR))
-    short = ShiftState(True, PRIOR, (0.0, 900.0, 0.0), (0.0, MIN_MEASURED_SHIFT_MM / 2, 0.0))
-    assert estimated_stiffness(short, (0.0, 880.0, 0.0), PRIOR) == PRIOR
+    state = ShiftState(True, PRIOR, force_mN=(0.0, 900.0, 0.0), shift_mm=(0.0, 0.05, 0.0))
+    # 600 mN for 0.05 mm: 12000 mN/mm, six times the estimate.
+    assert estimated_stiffness(state, (0.0, 300.0, 0.0), PRIOR) == PRIOR
+    # 125 mN for 0.05 mm: 2500 mN/mm, taken with the smoothing.
+    assert estimated_stiffness(state, (0.0, 775.0, 0.0), PRIOR) == pytest.approx(
+        PRIOR + STIFFNESS_SMOOTHING * (2500.0 - PRIOR))
+    short = ShiftState(True, PRIOR, force_mN=(0.0, 900.0, 0.0),
+                       shift_mm=(0.0, MIN_MEASURED_SHIFT_MM / 2, 0.0))
+    assert estimated_stiffness(short, (0.0, 860.0, 0.0), PRIOR) == PRIOR
 
 
 def test_the_estimate_stays_within_its_range_of_the_prior() -> None:
-    k = [STIFFNESS_RANGE[1] * 3 * PRIOR] * 400
+    # The stiffness climbs by 1.5 a time (inside the gate) to 8 times the prior.
+    k = [PRIOR * 1.5 ** min(i // 40, 5) for i in range(400)]
     d = [0.5 * (1 + i // 20) for i in range(400)]
-    assert max(spring_run(k, d)) <= STIFFNESS_RANGE[1] * PRIOR + 1e-9
+    estimates = spring_run(k, d)
+    assert max(estimates) == pytest.approx(STIFFNESS_RANGE[1] * PRIOR)
 
 
 def test_the_shift_translates_the_tool_and_turns_nothing() -> None:
@@ -245,3 +252,68 @@ def test_the_console_s_cycle_moves_the_rcm_point_as_the_headless_twin_does() -> 
         assert got.module == expected.module and got.learning == expected.learning
         moved |= bool(np.any(got.rcm_point_mm != cycle.runtime.rcm_point_mm))
     assert moved
+
+
+def recovering_cycle(**safety: float) -> tuple[ControlCycle, MasterScript]:
+    """The console's cycle on the twin in rcm-shift, the eye turned about y."""
+    scenario = load_scenario("phantom-master-slave", [
+        'controller.human_caused_mode="rcm-shift"', "events.0.axis=[0.0, 1.0, 0.0]",
+        *(f"safety.{key}={value!r}" for key, value in safety.items())])
+    return (twin_cycle(Simulation.from_scenario(scenario), trips=False),
+            MasterScript(list(scenario.master.segments)))
+
+
+def step_until_shifting(cycle: ControlCycle, script: MasterScript) -> None:
+    while not cycle.runtime.shift.active:
+        cycle.step(script.command(cycle.plant.t_s))
+
+
+def test_a_held_step_releases_the_shift_and_keeps_the_estimate() -> None:
+    cycle, script = recovering_cycle()
+    step_until_shifting(cycle, script)
+    estimate = cycle.runtime.shift.stiffness_mN_per_mm
+    cycle.supervisor.latch_estop()
+    point = cycle.runtime.rcm_point_mm.copy()
+    result = cycle.step(script.command(cycle.plant.t_s))
+    assert result.sample is not None and result.sample.module == "idle"
+    assert not cycle.runtime.shift.active
+    assert cycle.runtime.shift.stiffness_mN_per_mm == estimate
+    np.testing.assert_array_equal(cycle.runtime.rcm_point_mm, point)
+
+
+def test_a_change_of_strategy_releases_the_shift() -> None:
+    cycle, script = recovering_cycle()
+    step_until_shifting(cycle, script)
+    cycle.runtime.set_params(cycle.plant.sim.plant_state.q_mm, strategy="fixed")
+    assert not cycle.runtime.shift.active and cycle.runtime.shift.shift_mm is None
+
+
+def test_a_speed_clamp_scales_the_shift_the_estimate_divides_by() -> None:
+    """With the supervisor's joint-speed limit scaling the command, the RCM point moves
+    by the part that was sent, and the next secant divides by that part."""
+    cycle, script = recovering_cycle(max_joint_speed_mm_s=1.0)
+    clamped = 0
+    for _ in range(80):
+        before = cycle.runtime.rcm_point_mm.copy()
+        result = cycle.step(script.command(cycle.plant.t_s))
+        shift = cycle.runtime.shift
+        moved = cycle.runtime.rcm_point_mm - before
+        if shift.shift_mm is not None and "joint-speed" in cycle.supervisor.clamping:
+            clamped += 1
+            np.testing.assert_allclose(moved, shift.shift_mm, atol=1e-12)
+            assert result.sample is not None
+            assert float(np.abs(result.sample.qdot_cmd_mm_s).max()) <= 1.0 + 1e-9
+    assert clamped > 0
+
+
+def test_a_step_a_joint_limit_blocks_moves_no_rcm_point() -> None:
+    scenario = load_scenario("phantom-master-slave", [
+        'controller.human_caused_mode="rcm-shift"',
+        "robot.initial_q_mm=[-5.3, 0.0, -12.0, 0.0, 0.0]", "eye.trocar_mm=[-3.0, 0.0, -16.0]"])
+    sim = Simulation.from_scenario(scenario)
+    sim.events.clear()
+    start = sim.rcm_point_mm.copy()
+    for _ in range(10):
+        sample = sim.step(OperatorCommand(np.array([0.1, 0.0])))
+        assert sample.at_limit[2]
+    np.testing.assert_array_equal(sim.rcm_point_mm, start)

@@ -76,6 +76,26 @@ def test_snapshot_round_trip_continues_bit_for_bit():
         restore_state(second, {"version": 1})
 
 
+def test_an_rcm_shift_snapshot_carries_the_moving_rcm_point_and_the_module_s_state():
+    scenario = load_scenario("phantom-master-slave", [
+        'controller.human_caused_mode="rcm-shift"', "events.0.axis=[0.0, 1.0, 0.0]"])
+    command = OperatorCommand(np.zeros(2))
+    first = Simulation.from_scenario(scenario)
+    while not first.shift.active:
+        first.step(command)
+    state = json.loads(json.dumps(capture_state(first)))
+    second = Simulation.from_scenario(scenario)
+    restore_state(second, state)
+    assert second.shift == first.shift
+    for _ in range(20):
+        assert first.step(command).to_dict() == second.step(command).to_dict()
+    # A version 1 snapshot (before rcm-shift) still restores, without them.
+    old = {k: v for k, v in state.items() if k not in ("rcm_point_mm", "shift")}
+    third = Simulation.from_scenario(scenario)
+    restore_state(third, {**old, "version": 1})
+    assert third.step_index == state["step_index"] and not third.shift.active
+
+
 def test_mid_run_recording_reproduces_exactly(tmp_path):
     scenario = load_scenario("phantom-master-slave")
     sim = Simulation.from_scenario(scenario)
