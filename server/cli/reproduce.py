@@ -1,31 +1,21 @@
-"""`rcm-console reproduce`: the paper's Fig. 4-7 and Table I on the twin, in one command.
+"""`rcm-console reproduce`: the paper's Fig. 4-8 and Table I on the twin, in one command.
 
-Writes results.json, table1.csv, fig4.png .. fig7.png and report.md into --out; with
---json the results object also goes to stdout. Progress goes to stderr.
+Writes results.json, table1.csv, the figures and report.md into --out; with --json the
+results object also goes to stdout. Progress goes to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import time
 from pathlib import Path
-from typing import TextIO
 
+from server.cli.batch import ProgressBar, add_out_and_jobs, out_and_jobs_problem
 from server.cli.common import fail
 
 DEFAULT_REPEATS = 10  # as in the paper
 DEFAULT_OUT = "out/reproduce"
-
-
-def default_jobs() -> int:
-    """The number of cores this process may use."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -33,73 +23,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "reproduce", help="run the paper's experiments on the twin; write figures and a report",
         description="Run Fig. 4-5 (phantom master-slave), Fig. 6 (l_r x beta sweep) and "
                     "Fig. 7 / Table I (porcine sweep) on the digital twin, in parallel, and "
-                    "write results.json, table1.csv, fig4-7.png and report.md.")
-    parser.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
-                        help=f"output directory, created if missing (default: {DEFAULT_OUT})")
+                    "write results.json, table1.csv, the figures and report.md.")
+    add_out_and_jobs(parser, DEFAULT_OUT)
     parser.add_argument("--repeats", type=int, default=DEFAULT_REPEATS, metavar="N",
                         help=f"repeats per configuration, seeds 0..N-1 (default: "
                              f"{DEFAULT_REPEATS}, as in the paper)")
-    parser.add_argument("--jobs", type=int, default=default_jobs(), metavar="N",
-                        help="worker processes (default: the number of cores)")
     parser.add_argument("--json", action="store_true",
                         help="also print the results object as JSON on stdout")
     parser.add_argument("--neighbourhood", type=int, default=0, metavar="N",
                         help="also check every claim with each calibrated constant at "
                              "x0.8 and x1.25, one at a time, at 0.1 s and 10 ms steps, in "
                              "both human-caused modes, N repeats a point (52 points; N = 1 "
-                             "takes about 10 min on 2 cores); default 0: not")
+                             "took 9 min on 2 cores; the trend claims need N >= 3); "
+                             "default 0: not")
     parser.set_defaults(handler=_reproduce)
-
-
-class ProgressBar:
-    """A plain-text progress bar on a stream: redrawn in place on a terminal, one line
-    per tenth of the work otherwise (logs stay short)."""
-
-    def __init__(self, stream: TextIO, width: int = 30, label: str = "reproduce") -> None:
-        self.stream = stream
-        self.label = label
-        self.width = width
-        self.start = time.monotonic()
-        self.interactive = stream.isatty()
-        self.last_tenth = -1
-
-    def __call__(self, done: int, total: int) -> None:
-        elapsed = time.monotonic() - self.start
-        filled = self.width * done // total
-        text = (f"{self.label} [{'#' * filled}{'.' * (self.width - filled)}] "
-                f"{done}/{total} runs, {elapsed:.0f} s")
-        if self.interactive:
-            self.stream.write("\r" + text + ("\n" if done == total else ""))
-        elif (tenth := 10 * done // total) > self.last_tenth:
-            self.last_tenth = tenth
-            self.stream.write(text + "\n")
-        self.stream.flush()
-
-
-def _check_out_dir(out: Path) -> str | None:
-    """The problem with --out, or None when it is (or can become) a directory."""
-    if out.exists() and not out.is_dir():
-        return f"--out {out} exists and is not a directory"
-    for parent in out.absolute().parents:
-        if parent.exists():
-            if not parent.is_dir():
-                return f"--out {out}: {parent} is not a directory"
-            break
-    return None
 
 
 def _reproduce(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         return fail(f"--repeats must be a positive integer, got {args.repeats}")
-    if args.jobs < 1:
-        return fail(f"--jobs must be a positive integer, got {args.jobs}")
     if args.neighbourhood < 0:
         return fail(f"--neighbourhood must be 0 or a positive integer, got "
                     f"{args.neighbourhood}")
-    out = Path(args.out)
-    problem = _check_out_dir(out)
+    problem = out_and_jobs_problem(args)
     if problem:
         return fail(problem)
+    out = Path(args.out)
 
     # Imported here so that `--help` and argument errors stay fast.
     from controller.scenario import ScenarioError

@@ -9,8 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from server.cli.batch import ProgressBar, add_out_and_jobs, out_and_jobs_problem
 from server.cli.common import fail
-from server.cli.reproduce import ProgressBar, _check_out_dir, default_jobs
 
 DEFAULT_OUT = "out/robustness"
 
@@ -26,10 +26,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--seeds", default="0-2", help="seeds: 0-4 or 0,3,7 (default: 0-2)")
     parser.add_argument("--no-maps", action="store_true",
                         help="only the one-at-a-time cases, not the two maps")
-    parser.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
-                        help=f"output directory (default: {DEFAULT_OUT})")
-    parser.add_argument("--jobs", type=int, default=default_jobs(), metavar="N",
-                        help="worker processes (default: the number of cores)")
+    add_out_and_jobs(parser, DEFAULT_OUT)
     parser.set_defaults(handler=_robustness)
 
 
@@ -37,12 +34,10 @@ def _robustness(args: argparse.Namespace) -> int:
     from server.reproduce.robustness import render_markdown, run_robustness, write_robustness
     from server.reproduce.sweep import SweepError, parse_seeds
 
-    if args.jobs < 1:
-        return fail(f"--jobs must be a positive integer, got {args.jobs}")
-    out = Path(args.out)
-    problem = _check_out_dir(out)
+    problem = out_and_jobs_problem(args)
     if problem:
         return fail(problem)
+    out = Path(args.out)
     try:
         seeds = parse_seeds(args.seeds)
     except SweepError as exc:

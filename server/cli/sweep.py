@@ -9,8 +9,8 @@ import sys
 import time
 from pathlib import Path
 
+from server.cli.batch import ProgressBar, add_out_and_jobs, out_and_jobs_problem
 from server.cli.common import fail
-from server.cli.reproduce import ProgressBar, _check_out_dir, default_jobs
 
 DEFAULT_OUT = "out/sweep"
 
@@ -32,11 +32,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="strategies, comma-separated (default: adaptive)")
     parser.add_argument("--plot", action="append", default=[], metavar="METRIC:KEY1,KEY2",
                         help="a heatmap of METRIC (mean over seeds) over two swept keys")
-    parser.add_argument("--out", default=DEFAULT_OUT, metavar="DIR",
-                        help=f"output directory (default: {DEFAULT_OUT})")
-    parser.add_argument("--jobs", type=int, default=default_jobs(), metavar="N",
-                        help="worker processes of --backend local (default: the number of "
-                             "cores)")
+    add_out_and_jobs(parser, DEFAULT_OUT, "worker processes of --backend local (default: "
+                                          "the number of cores)")
     parser.add_argument("--backend", default="local", metavar="local|dask",
                         help="where the runs execute: local worker processes (default) or "
                              "the workers of a Dask cluster (needs --scheduler and the "
@@ -70,12 +67,10 @@ def _sweep(args: argparse.Namespace) -> int:
         write_sweep,
     )
 
-    if args.jobs < 1:
-        return fail(f"--jobs must be a positive integer, got {args.jobs}")
-    out = Path(args.out)
-    problem = _check_out_dir(out)
+    problem = out_and_jobs_problem(args)
     if problem:
         return fail(problem)
+    out = Path(args.out)
     try:
         axes = [parse_grid(text) for text in args.grid]
         seeds = parse_seeds(args.seeds)

@@ -225,7 +225,9 @@ def _neighbourhood_section(results: dict[str, Any]) -> list[str]:
         f"at x{' and x'.join(f'{f:g}' for f in block['factors'])} of each scenario's "
         f"value, one at a time, plus the calibration itself: {points} points per step "
         f"and mode, {block['repeats']} repeat(s) each. The share of them where each claim "
-        "holds:", "",
+        "holds:" + (" (with fewer than 3 repeats the trend claims, which allow a rise "
+                    "within the repeat spread, have no spread to allow it: read them "
+                    "with care)" if block["repeats"] < 3 else ""), "",
         *_table(header, rows), "",
         "Not holding: " + ("; ".join(
             f"{p['label']}: {', '.join(k for k, v in p['claims'].items() if not v)}"

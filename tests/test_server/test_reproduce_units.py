@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from controller.scenario import load_scenario
-from server.cli.reproduce import ProgressBar
+from server.cli.batch import ProgressBar
 from server.reproduce.claims import monotone_within_spread
 from server.reproduce.experiments import FIG4_SCENARIO, band, rotation_window
 
