@@ -8,7 +8,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import threading
 import time
 from collections.abc import Iterator
 from typing import Any
@@ -220,15 +219,15 @@ def test_the_child_exits_when_its_parent_is_killed() -> None:
 
 
 def test_the_reader_keeps_up_with_a_1_khz_loop() -> None:
+    """A thousand samples of a 1 kHz loop, every step, none dropped on the pipe. The
+    count waits for the loop: a fixed second, which also held the child's start, saw
+    463 samples on a loaded machine (a fresh check failed on it)."""
     process = LoopProcess(spec(0.001))
     process.start()
     try:
         buffer = process.subscribe("test", maxlen=10_000)
-        done = threading.Event()
-        threading.Timer(1.0, done.set).start()
-        done.wait()
+        wait_for(lambda: len(buffer) >= 1000, timeout_s=30, what="a thousand samples")
         received = buffer.drain()
-        assert len(received) > 500
         assert np.all(np.diff([s.step for s in received]) == 1)
         assert process.stats()["dropped"]["pipe"] == 0
     finally:
