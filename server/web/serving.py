@@ -14,9 +14,14 @@ import uvicorn
 
 
 def bind_listening_socket(host: str, port: int) -> socket.socket:
-    """Bind HOST:PORT now so that a busy port is reported before anything starts."""
+    """Bind HOST:PORT now so that a busy port is reported before anything starts.
+
+    The protocol is named: asyncio turns Nagle's algorithm off (TCP_NODELAY) only on
+    connections whose socket says IPPROTO_TCP, and one made with protocol 0 kept it on,
+    so every answer after the first on a kept-alive connection waited for the client's
+    delayed ACK: 44 ms for each e-stop a page sent, against 2 ms on a new connection."""
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, socket.SOCK_STREAM)
+    sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     try:
         sock.bind((host, port))
