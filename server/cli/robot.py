@@ -22,6 +22,7 @@ from controller.bounds import Bounds
 from controller.scenario import ScenarioError, load_scenario
 from server.cli.common import PERIOD_S, fail, out_of_bounds
 from server.robot.key import RobotKeyError, add_link_arguments, link_key_from_args
+from server.runtime.cpus import raise_priority
 
 DEFAULT_PERIOD_S = 0.01
 
@@ -104,6 +105,10 @@ def _fake_robot(args: argparse.Namespace) -> int:
     link = "authenticated link" if key is not None else "INSECURE link (version 1)"
     print(f"fake-robot: {scenario.name} twin on {robot.url}, {link}, period "
           f"{args.period * 1000:g} ms{faults}  (Ctrl-C stops)", flush=True)
+    # It plays a robot's controller, whose loop a real robot runs at real-time priority:
+    # at nice 0 on a busy machine it went silent for a quarter of a second, and the
+    # console rightly tripped stale-sensor on a run without faults.
+    raise_priority()
     try:
         robot.run(stop)
     finally:

@@ -1,10 +1,14 @@
-"""Which CPUs this process may use, one for the loop alone, and pinning to them (Linux;
-elsewhere each does nothing)."""
+"""Which CPUs this process may use, one for the loop alone, pinning to them, and a
+real-time process's priority (Linux; elsewhere each does nothing)."""
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
+
+# The nice value of a process that keeps a period (the loop's child, the fake robot).
+REAL_TIME_NICE = -10
 
 
 def allowed_cpus() -> set[int]:
@@ -27,3 +31,14 @@ def pin_process(cpus: set[int]) -> None:
     for thread_id in os.listdir("/proc/self/task"):  # one thread's affinity each
         with contextlib.suppress(OSError):  # refused, or the thread has just ended
             os.sched_setaffinity(int(thread_id), cpus)
+
+
+def raise_priority() -> None:
+    """Best effort, for a process that keeps a period: nice REAL_TIME_NICE and a 1 us
+    timer slack (Linux's default slack of 50 us shows in every period). Either may be
+    refused; nothing else changes."""
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, REAL_TIME_NICE)
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, in ns

@@ -9,7 +9,6 @@ kind, sequence number), batched by `_DataWriter`.
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import fcntl
 import gc
 import itertools
@@ -31,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from controller.simulation import Sample
-from server.runtime.cpus import pin_process
+from server.runtime.cpus import pin_process, raise_priority
 from server.runtime.loop import (
     CommandRejectedError,
     LoopSpec,
@@ -137,16 +136,11 @@ class _DataWriter:
 
 
 def _tighten_timing(cpu: int | None) -> None:
-    """Best effort: the CPU `cpu` for every thread of this process, a higher priority
-    and a 1 us timer slack (Linux's default slack of 50 us shows in every period). None
-    of these is needed; each may be refused."""
+    """Best effort: the CPU `cpu` for every thread of this process, and a real-time
+    process's priority. None of these is needed; each may be refused."""
     if cpu is not None:
         pin_process({cpu})
-    with contextlib.suppress(OSError):
-        os.setpriority(os.PRIO_PROCESS, 0, -10)
-    with contextlib.suppress(OSError, AttributeError):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, in ns
+    raise_priority()
 
 
 def child_entry() -> None:

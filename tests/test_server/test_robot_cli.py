@@ -7,19 +7,18 @@ exactly in tests/test_server/test_robot_faults.py; here the clocks are real.)"""
 from __future__ import annotations
 
 import json
-import os
 import signal
 import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
-from typing import Any
+from collections.abc import Iterator
 
 import httpx
 import pytest
 import websockets.sync.client as ws_client
 from support.console import console_http
+from support.robot_cli import ENV, KEY, free_port, rcm, state, stop, wait_for
 
 from controller.scenario import load_scenario
 from server.robot.key import RobotKeyError, key_from_options
@@ -31,44 +30,6 @@ pytestmark = pytest.mark.slow
 
 
 PERIOD_S = 0.02  # both sides; a little slack for a loaded test machine
-KEY = "the robot CLI tests' link key"  # both sides get it as RCM_ROBOT_KEY
-ENV = {**os.environ, "PYTHONUNBUFFERED": "1", "RCM_ROBOT_KEY": KEY}
-
-
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
-def rcm(*args: str) -> subprocess.Popen[str]:
-    return subprocess.Popen([sys.executable, "-m", "server.cli", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=ENV)
-
-
-def stop(process: subprocess.Popen[str]) -> str:
-    if process.poll() is None:
-        process.send_signal(signal.SIGINT)
-        try:
-            process.wait(20)
-        except subprocess.TimeoutExpired:
-            process.kill()
-    out, _ = process.communicate()
-    return out
-
-
-def wait_for(condition: Callable[[], Any], what: str, timeout_s: float = 20.0) -> Any:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        try:
-            value = condition()
-        except httpx.HTTPError:
-            value = None
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 class Robot:
@@ -100,12 +61,6 @@ def setup(request: pytest.FixtureRequest) -> Iterator[tuple[str, int, httpx.Clie
         http.close()
         out = stop(server)
         assert "Traceback" not in out and KEY not in out, out
-
-
-def state(http: httpx.Client) -> dict[str, Any]:
-    response = http.get("/api/state")
-    assert response.status_code == 200, response.text
-    return response.json()
 
 
 def moving(http: httpx.Client) -> bool:
