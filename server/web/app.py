@@ -47,6 +47,7 @@ from server.runtime.presets import Preset, paper_presets
 from server.web.auth import (
     OPEN_ACCESS,
     OperatorAccess,
+    client_address,
     document_operator_security,
     operator_router,
     require_operator_for_changes,
@@ -299,7 +300,7 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),
 
     @app.websocket("/viser")
     async def viser_socket(websocket: WebSocket) -> None:
-        with console.viser_slots.held() as free:
+        with console.viser_slots.held(client_address(websocket)) as free:
             if not free:  # accepted as viser's client asks, so that it sees the 1013
                 offered = list(websocket.scope.get("subprotocols", []))
                 await websocket.accept(subprotocol=offered[0] if offered else None)

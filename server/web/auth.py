@@ -196,6 +196,10 @@ async def require_operator_for_changes(connection: HTTPConnection) -> None:
                         headers={"WWW-Authenticate": "Bearer"})
 
 
+# `client_address` of every loopback address.
+LOOPBACK = "loopback"
+
+
 def client_address(connection: HTTPConnection) -> str:
     """What wrong tokens are counted under: the client's address, with every loopback
     address as one (any local user can send from any of 127.0.0.0/8) and an IPv6
@@ -208,7 +212,7 @@ def client_address(connection: HTTPConnection) -> str:
     if address.is_loopback or (isinstance(address, ipaddress.IPv6Address) and
                                address.ipv4_mapped is not None and
                                address.ipv4_mapped.is_loopback):
-        return "loopback"
+        return LOOPBACK
     if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is None:
         return str(ipaddress.ip_network(f"{address}/64", strict=False))
     return host

@@ -34,7 +34,7 @@ from server.runtime.loop import (
     command_dict,
 )
 from server.runtime.loop_process import LoopProcess
-from server.web.auth import OperatorAccess
+from server.web.auth import OperatorAccess, client_address
 from server.web.bodies import RequestBody, body_for, to_request
 from server.web.browser_messages import stream_message_refusal
 from server.web.close_codes import CLOSE_TRY_AGAIN_LATER
@@ -192,7 +192,7 @@ def api_router(console: LiveConsole) -> APIRouter:
         """The state (as GET /api/state) as one JSON text message per new sample, at up
         to the hub's rate; a client that reads slowly gets the newest state only."""
         await websocket.accept()
-        with console.stream_slots.held() as free:
+        with console.stream_slots.held(client_address(websocket)) as free:
             if not free:
                 await websocket.close(CLOSE_TRY_AGAIN_LATER, console.stream_slots.refusal())
                 return

@@ -4,6 +4,7 @@ that frees is taken again (`server.web.slots.ConnectionSlots`)."""
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -12,8 +13,9 @@ import websockets.sync.client as ws_client
 from support.console import Served, ViserTestClient, served_console, wait_for
 from websockets.exceptions import ConnectionClosed
 
+from server.web.auth import LOOPBACK
 from server.web.close_codes import CLOSE_TRY_AGAIN_LATER
-from server.web.slots import ConnectionSlots
+from server.web.slots import PER_ADDRESS_SHARE, ConnectionSlots
 
 LIMIT = 3
 
@@ -28,6 +30,24 @@ def test_slots_count_and_free() -> None:
         assert again
     with pytest.raises(ValueError):
         ConnectionSlots(0, "test")
+
+
+def test_one_address_takes_its_share_and_loopback_all() -> None:
+    """A machine on the network cannot take every slot; the local ones share an
+    address, so loopback is held only to the whole limit."""
+    slots = ConnectionSlots(8, "test")
+    assert slots.per_address == 8 // PER_ADDRESS_SHARE == 2
+    with slots.held("192.0.2.7") as first, slots.held("192.0.2.7") as second, \
+            slots.held("192.0.2.7") as third, slots.held("192.0.2.8") as other:
+        assert (first, second, third, other) == (True, True, False, True)
+        assert "2 from one address" in slots.refusal()
+        with contextlib.ExitStack() as stack:
+            local = [stack.enter_context(slots.held(LOOPBACK)) for _ in range(6)]
+            assert local == [True] * 5 + [False]  # the whole limit, shared
+    assert slots.used == 0 and not slots.by_address
+    with slots.held("192.0.2.7") as again:
+        assert again
+    assert slots.refused == 2
 
 
 @pytest.fixture
