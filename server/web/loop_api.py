@@ -85,11 +85,17 @@ LOOP_ERRORS = errors(409, 422, 503)
 
 def document_presets(app: FastAPI, names: tuple[str, ...]) -> None:
     """Name, in the app's OpenAPI schema, the presets `PlayPresetBody` takes (this console's;
-    any other name is answered 422)."""
+    any other name is answered 422). With none, the field says so: an empty `enum` is a
+    schema no value meets, which schema tools take for an error."""
     def amend(schema: dict[str, Any]) -> None:
         preset = schema.get("components", {}).get("schemas", {}).get("PlayPresetBody")
-        if preset is not None:
-            preset["properties"]["name"]["enum"] = list(names)
+        if preset is None:
+            return
+        name = preset["properties"]["name"]
+        if names:
+            name["enum"] = list(names)
+        else:
+            name["description"] = "this console has no presets: every name gets 422"
 
     amend_openapi(app, amend)
 

@@ -40,9 +40,10 @@ CHECKS = ("not_a_server_error", "status_code_conformance", "content_type_conform
           "missing_required_header", "ignored_auth")
 
 
-def openapi_schema(tmp_path: Path) -> dict[str, Any]:
+def openapi_schema(tmp_path: Path, **console_options: Any) -> dict[str, Any]:
     """The console's OpenAPI schema, as served (the app is built, nothing started)."""
-    console = Console(load_scenario("phantom-master-slave"), sessions_dir=tmp_path)
+    console = Console(load_scenario("phantom-master-slave"), sessions_dir=tmp_path,
+                      **console_options)
     return create_app(console).openapi()
 
 
@@ -107,6 +108,16 @@ def test_every_request_body_states_units_and_ranges(tmp_path: Path) -> None:
             "post /api/master/preset", "post /api/recording/start", "post /api/replay/seek",
             "post /api/sessions/{session_id}/resim"} <= set(found)
     assert {op: problems for op, problems in found.items() if problems} == {}
+
+
+def test_the_preset_names_are_the_consoles_and_none_is_no_empty_enum(
+        tmp_path: Path) -> None:
+    def name_schema(schema: dict[str, Any]) -> dict[str, Any]:
+        return schema["components"]["schemas"]["PlayPresetBody"]["properties"]["name"]
+
+    assert name_schema(openapi_schema(tmp_path))["enum"] == ["signal-set", "sweep"]
+    without = name_schema(openapi_schema(tmp_path, presets={}))
+    assert "enum" not in without and "no presets" in without["description"]
 
 
 # ---- rejected input ----------------------------------------------------------------
