@@ -361,7 +361,7 @@ class ConsolePlayer:
             "t", "norm", "beta", "betaC", "a", "b", "c", "q1", "q2", "q3", "q4", "q5",
             "th1", "th2", "rerun")}
         try:
-            samples = session.samples(first, until_index + 1, stride)
+            samples = session.samples(first, until_index + 1, stride, cache=False)
         except SessionError:
             if self._loaded is not loaded:  # left or replaced meanwhile: its file closed
                 raise PlayerError("the replay changed; ask for its trace again") from None

@@ -129,11 +129,14 @@ class StreamedSession:
         longer has it)."""
         return self.samples(index, index + 1)[0]
 
-    def samples(self, start: int, stop: int, stride: int = 1) -> list[dict[str, Any]]:
-        """Samples start, start + stride, ... before stop (clipped to the session)."""
+    def samples(self, start: int, stop: int, stride: int = 1, *,
+                cache: bool = True) -> list[dict[str, Any]]:
+        """Samples start, start + stride, ... before stop (clipped to the session).
+        cache=False: blocks read for this are not kept (a long read, such as a trace,
+        would otherwise push out the blocks the replay is playing from)."""
         start, stop = max(0, start), min(len(self), stop)
         try:
-            return [json.loads(data) for data in self._raw(start, stop, stride)]
+            return [json.loads(data) for data in self._raw(start, stop, stride, cache)]
         except ValueError as exc:
             raise SessionError(f"{self.path}: undecodable sample near {start}: "
                                f"{exc}") from exc
@@ -144,24 +147,26 @@ class StreamedSession:
         if 0 <= index < len(self):
             self._raw(index, index + 1)
 
-    def _raw(self, start: int, stop: int, stride: int = 1) -> list[bytes]:
+    def _raw(self, start: int, stop: int, stride: int = 1,
+             cache: bool = True) -> list[bytes]:
         out: list[bytes] = []
         if stop <= start:
             return out
         for block in range(start // BLOCK_SAMPLES, (stop - 1) // BLOCK_SAMPLES + 1):
             first = block * BLOCK_SAMPLES
             with self._lock:  # one block at a time: a long read holds nobody for long
-                messages = self._block(block)
+                messages = self._block(block, cache)
             # The first wanted index (start + k * stride) in this block.
             lo = start if start >= first else start + -(-(first - start) // stride) * stride
             hi = min(stop, first + len(messages))
             out.extend(messages[i - first] for i in range(lo, hi, stride))
         return out
 
-    def _block(self, block: int) -> list[bytes]:
+    def _block(self, block: int, cache: bool = True) -> list[bytes]:
         cached = self._blocks.get(block)
         if cached is not None:
-            self._blocks.move_to_end(block)
+            if cache:
+                self._blocks.move_to_end(block)
             return cached
         first = block * BLOCK_SAMPLES
         last = min(len(self), first + BLOCK_SAMPLES) - 1
@@ -170,6 +175,8 @@ class StreamedSession:
         if len(messages) != last - first + 1:
             raise SessionError(f"{self.path}: samples {first}..{last} are no longer in "
                                "the file (it changed during the replay)")
+        if not cache:
+            return messages
         self._blocks[block] = messages
         while len(self._blocks) > CACHED_BLOCKS:
             self._blocks.popitem(last=False)
