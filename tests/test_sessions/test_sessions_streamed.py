@@ -258,18 +258,22 @@ def test_the_stream_finds_its_samples_read_ahead(tmp_path: Path,
 
 def test_a_long_trace_leaves_the_replays_blocks_in_the_cache(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A 20 s trace at 1 kHz reads 40 blocks: it used to push out the 16 kept, and the
-    stream's next read, on the web server's event loop, waited for the file."""
+    """A 20 s trace at 1 kHz reads 40 blocks: it used to push out the 16 kept, the block
+    read ahead among them, and the stream's next read, on the web server's event loop,
+    waited for the file."""
     monkeypatch.setattr(streamed, "BLOCK_SAMPLES", 8)
+    monkeypatch.setattr(replay, "BLOCK_SAMPLES", 8)
     monkeypatch.setattr(streamed, "CACHED_BLOCKS", 2)
     path = tmp_path / "run.mcap"
     _write(path, [0.01 * k for k in range(400)])
+    now = [0.0]
     player = ConsolePlayer(tmp_path, worker=_NoWorker(),  # type: ignore[arg-type]
-                           clock=lambda: 0.0)
+                           clock=lambda: now[0])
     try:
         player.start("run")
-        player.seek(0.3)
-        current = player.current()["sample"]  # type: ignore[index]
+        player.seek(0.3)  # sample 300 (1 ms apart), in block 37 of 8 samples
+        player.play()
+        player.frame()  # reads block 38 ahead
         session = player._require().session
         reads = []
         real_messages = session._messages
@@ -278,7 +282,8 @@ def test_a_long_trace_leaves_the_replays_blocks_in_the_cache(
         trace = player.trace()
         assert len(trace["columns"]["t"]) > 8 * 2 and len(reads) > 2  # it read the file
         reads.clear()
-        assert player.current()["sample"] == current  # type: ignore[index]
+        now[0] += 0.006  # into block 38
+        assert player.current()["sample"]["step"] == 306  # type: ignore[index]
         assert reads == []
     finally:
         player.close()
