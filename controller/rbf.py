@@ -74,13 +74,13 @@ class RbfApproximator:
             distance = q_mm[:, None] - self._stacked_axes
             factors = np.exp(distance * distance * (-1.0 / self.sigma_mm**2))
             if len(factors) == 5:
-                # The HPSM's five joints, written out: p^2 and p^3 partial products, then
-                # one p^5 product (four numpy products instead of four outers and ravels
-                # through a list; the rounding differs only in the products' order).
-                e0, e1, e2, e3, e4 = factors
-                head = (e0[:, None] * e1).ravel()
-                tail = (e2[:, None] * (e3[:, None] * e4).ravel()).ravel()
-                return (head[:, None] * tail).ravel()
+                # The HPSM's five joints, written out: the p^2 head e0 e1 and the p^3 tail
+                # e2 (e3 e4), then one p^5 product, each by broadcasting (no ravels, no
+                # unpacking into rows). The grouping (e0 e1)(e2 (e3 e4)) rounds unlike
+                # _outer_all's e0 (e1 (e2 (e3 e4))); it is the one the golden runs hold.
+                head = factors[0, :, None] * factors[1]
+                tail = factors[2, :, None, None] * (factors[3, :, None] * factors[4])
+                return (head[:, :, None, None, None] * tail).ravel()
         else:
             factors = [np.exp(-((qj - axis) ** 2) / self.sigma_mm**2)
                        for axis, qj in zip(self.axes_mm, q_mm, strict=True)]

@@ -158,11 +158,12 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
     if pose is None:
         pose = robot.pose(q_mm)
     tau_abc = np.asarray(tau_abc_mN, dtype=float).tolist()
-    tau_xyz = np.array(sensor_to_base_floats(tau_abc, pose.theta_rad))
+    tau_xyz_floats = sensor_to_base_floats(tau_abc, pose.theta_rad)
+    tau_xyz = np.array(tau_xyz_floats)
     tau_a, tau_b, tau_c = tau_abc
     tau_norm = math.sqrt(tau_a * tau_a + tau_b * tau_b + tau_c * tau_c)
-    # The Jacobian's rows as Python floats (rotation_columns works on them); an array
-    # only for the translation rows the update law needs.
+    # The Jacobian's rows as Python floats (rotation_columns and the update law work on
+    # them).
     jac = robot.jacobian_rows(pose, _rcm_depth(pose, rcm_point_mm))
 
     operator_rate = np.asarray(command.theta_rad_s, dtype=float)
@@ -193,8 +194,9 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
             module = "human-caused"
             rate = human_caused_rates(tau_xyz, params.thetadot_max_rad_s)
         if module in ("robot-caused", "human-caused"):
-            d_weights, d_bias = weight_bias_update(tau_xyz, np.array(jac[:3]), features, rate,
-                                                   step_s, params.learning_gain)
+            d_weights, d_bias = weight_bias_update(tau_xyz_floats, jac[:3], features,
+                                                   rate.tolist(), step_s,
+                                                   params.learning_gain)
             d_weights, d_bias = _bounded(d_weights, d_bias, features,
                                          params.max_kappa_step_mm_per_rad)
             # d_weights is a fresh array: adding into it leaves the input state untouched.

@@ -11,6 +11,7 @@ until the eye slips at a breakaway force (creep, damping optional). Why and how:
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -51,14 +52,19 @@ class EyeParams:
         return np.asarray(self.trocar_mm) - np.array([0.0, 0.0, self.radius_mm])
 
     @cached_property
-    def _rest_geometry(self) -> tuple[Vec3, np.ndarray]:
-        """(the centre as Python floats, the trocar's rest offset from it, read-only),
-        which solve_contact needs every step; the parameters are frozen, so computed once
+    def _rest_geometry(self) -> tuple[Vec3, Vec3]:
+        """(the centre, the trocar's rest offset from it) as Python floats, which
+        solve_contact needs every step; the parameters are frozen, so computed once
         (the same operations as centre_mm)."""
         centre = self.centre_mm
         radius = np.asarray(self.trocar_mm) - centre
-        radius.flags.writeable = False
-        return tuple(centre.tolist()), radius  # type: ignore[return-value]
+        return tuple(centre.tolist()), tuple(radius.tolist())  # type: ignore[return-value]
+
+    @cached_property
+    def _stiffness(self) -> tuple[float, float, float]:
+        """(k_contact, k_eye, d_eye): the properties below, computed once."""
+        return (self.contact_stiffness_mN_per_mm, self.eye_stiffness_mN_per_mm,
+                self.eye_damping_mNs_per_mm)
 
     @property
     def eye_stiffness_mN_per_mm(self) -> float:
@@ -93,9 +99,6 @@ class EyeState:
     def rest(cls) -> EyeState:
         return cls(np.zeros(3), np.zeros(3), np.zeros(3))
 
-    def rest_rotation(self) -> np.ndarray:
-        return pin.exp3(self.slip_rotvec) @ pin.exp3(self.disturbance_rotvec)
-
 
 @dataclass(frozen=True)
 class Contact:
@@ -113,6 +116,32 @@ class Contact:
     offset_mm: float
     eye_rotation: np.ndarray
     state: EyeState
+
+
+def _rest_frame(slip_rotvec: np.ndarray, disturbance_rotvec: np.ndarray,
+                rest_radius: Vec3) -> tuple[np.ndarray, Vec3]:
+    """The eye's rest rotation exp(slip) exp(disturbance) (read-only) and the trocar's
+    offset from the centre after it, as Python floats."""
+    key = (np.asarray(slip_rotvec, dtype=float).tobytes(),
+           np.asarray(disturbance_rotvec, dtype=float).tobytes())
+    return _rest_rotation(*key), _rest_offset(*key, rest_radius)
+
+
+# The rotation vectors go in as their float64 bytes (a key that tells -0.0 from 0.0).
+# The eye keeps one orientation for most steps, and a step that slips asks for the
+# rotation after the slip first, then (the next step) for the offset after it.
+@functools.lru_cache(maxsize=64)
+def _rest_rotation(slip_rotvec: bytes, disturbance_rotvec: bytes) -> np.ndarray:
+    rotation = (pin.exp3(np.frombuffer(slip_rotvec))
+                @ pin.exp3(np.frombuffer(disturbance_rotvec)))
+    rotation.flags.writeable = False
+    return rotation
+
+
+@functools.lru_cache(maxsize=64)
+def _rest_offset(slip_rotvec: bytes, disturbance_rotvec: bytes, rest_radius: Vec3) -> Vec3:
+    rotation = _rest_rotation(slip_rotvec, disturbance_rotvec)
+    return tuple((rotation @ np.array(rest_radius)).tolist())  # type: ignore[return-value]
 
 
 def _lateral(vector: Sequence[float], axis: Sequence[float]) -> Vec3:
@@ -152,13 +181,13 @@ def solve_contact_floats(eye: EyeParams, state: EyeState, gimbal_a_mm: Sequence[
     t = axis
     ax, ay, az = gimbal_a_mm
     (cx, cy, cz), rest_radius = eye._rest_geometry
-    rest_rotation = state.rest_rotation()
-    rx, ry, rz = (rest_rotation @ rest_radius).tolist()
-    radius_vec = (rx, ry, rz)
+    rest_rotation, radius_vec = _rest_frame(state.slip_rotvec, state.disturbance_rotvec,
+                                            rest_radius)
+    rx, ry, rz = radius_vec
     rest_x, rest_y, rest_z = cx + rx, cy + ry, cz + rz
     ox, oy, oz = _lateral((rest_x - ax, rest_y - ay, rest_z - az), t)
-    k_contact, k_eye = eye.contact_stiffness_mN_per_mm, eye.eye_stiffness_mN_per_mm
-    damping = eye.eye_damping_mNs_per_mm / step_s
+    k_contact, k_eye, eye_damping = eye._stiffness
+    damping = eye_damping / step_s
     spring = damping + k_eye
     px, py, pz = _lateral(state.yield_mm.tolist(), t)
     hx, hy, hz = spring * ox + damping * px, spring * oy + damping * py, spring * oz + damping * pz
@@ -191,7 +220,9 @@ def solve_contact_floats(eye: EyeParams, state: EyeState, gimbal_a_mm: Sequence[
     trocar = (rest_x + yield_mm[0], rest_y + yield_mm[1], rest_z + yield_mm[2])
     if slip_rotvec is not state.slip_rotvec:
         # Slip or creep moved the rest orientation during this step.
-        rest_rotation = pin.exp3(slip_rotvec) @ pin.exp3(state.disturbance_rotvec)
+        rest_rotation = _rest_rotation(slip_rotvec.tobytes(),
+                                       np.asarray(state.disturbance_rotvec,
+                                                  dtype=float).tobytes())
     eye_rotation = pin.exp3(np.array(_rotvec_moving_point(radius_vec, yield_mm))) @ rest_rotation
     lx, ly, lz = _lateral((trocar[0] - ax, trocar[1] - ay, trocar[2] - az), t)
     offset_after = math.sqrt(lx * lx + ly * ly + lz * lz)

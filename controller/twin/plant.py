@@ -111,9 +111,18 @@ def limit_scale(q_mm: Sequence[float] | np.ndarray, dq_mm: Sequence[float] | np.
     """
     scale = 1.0
     for q, dq, lo, hi in zip(q_mm, dq_mm, lower_mm, upper_mm, strict=True):
-        room = (hi - q) if dq > 0 else (lo - q) if dq < 0 else None
-        if room is not None:
-            scale = min(scale, max(room / dq, 0.0))
+        if dq > 0:
+            fraction = (hi - q) / dq
+        elif dq < 0:
+            fraction = (lo - q) / dq
+        else:
+            continue
+        # min(scale, max(fraction, 0.0)) as Python's min and max choose (a nan fraction
+        # leaves scale as it is), without their calls.
+        if fraction < 0.0:
+            fraction = 0.0
+        if fraction < scale:
+            scale = fraction
     return scale
 
 
@@ -137,10 +146,16 @@ def advance(plant: PlantParams, robot: RobotKinematics, state: PlantState, conta
     lower, upper = robot.joint_lower_mm.tolist(), robot.joint_upper_mm.tolist()
     scale = limit_scale(q, [r * step_s for r in requested], lower, upper)
     qdot = [r * scale for r in requested]
-    q_next = [min(max(qj + vj * step_s, lo), hi)
-              for qj, vj, lo, hi in zip(q, qdot, lower, upper, strict=True)]
-    at_limit = [(qn <= lo and r < 0) or (qn >= hi and r > 0)
-                for qn, r, lo, hi in zip(q_next, requested, lower, upper, strict=True)]
+    q_next, at_limit = [], []
+    for qj, vj, r, lo, hi in zip(q, qdot, requested, lower, upper, strict=True):
+        # min(max(q + v step, lo), hi) as Python's min and max choose, without their calls.
+        value = qj + vj * step_s
+        if lo > value:
+            value = lo
+        if hi < value:
+            value = hi
+        q_next.append(value)
+        at_limit.append((value <= lo and r < 0) or (value >= hi and r > 0))
     # Time from the step count, so that long runs do not accumulate rounding.
     return PlantState(state.step + 1, (state.step + 1) * step_s, np.array(q_next),
                       np.array(qdot), contact.state, np.array(at_limit))

@@ -32,9 +32,11 @@ def read_sensor_floats(sensor: SensorParams, tau_xyz_mN: Sequence[float],
     """read_sensor on Python floats (cheaper than numpy calls for three axes)."""
     # round(x, 0) rounds half to even and keeps nan and inf, as np.round does.
     noise = sensor.noise_mN
-    reading = [t + noise * n for t, n in zip(base_to_sensor_floats(tau_xyz_mN, theta_rad),
-                                             rng.standard_normal(3).tolist(), strict=True)]
+    a, b, c = base_to_sensor_floats(tau_xyz_mN, theta_rad)
+    noise_a, noise_b, noise_c = rng.standard_normal(3).tolist()
+    a, b, c = a + noise * noise_a, b + noise * noise_b, c + noise * noise_c
     resolution = sensor.resolution_mN
     if resolution > 0.0:
-        reading = [round(r / resolution, 0) * resolution for r in reading]
-    return reading
+        return [round(a / resolution, 0) * resolution, round(b / resolution, 0) * resolution,
+                round(c / resolution, 0) * resolution]
+    return [a, b, c]
