@@ -2,11 +2,12 @@
 writing, the headless run and the full live loop at 1 kHz.
 
 Every measurement returns plain numbers (microseconds, fractions, ratios). The
-reference step below is a plain numpy transcription of the paper's equations, kept so
-the optimised `controller.step.controller_step` can be checked against it (a test does)
-and timed beside it. The live loop's and the viewers' imports are made where they run:
-each viewer is a spawned process that imports this module, and the web app's imports
-take 4.6 s (see `server.cli`).
+reference steps below are plain numpy transcriptions of the paper's equations and of the
+twin's model, kept so the optimised `controller.step.controller_step` and the twin's
+`observe` + `advance` can be checked against them (tests do) and timed beside them.
+The live loop's and the viewers' imports are made where they run: each viewer is a
+spawned process that imports this module, and the web app's imports take 4.6 s (see
+`server.cli`).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pinocchio as pin
 
 from controller.forces import human_caused_rates, sensor_rotation
 from controller.kinematics import HpsmKinematics
@@ -35,7 +37,8 @@ from controller.requests import PlayPreset
 from controller.scenario import load_scenario
 from controller.simulation import Simulation, run_scenario
 from controller.step import LearningState, OperatorCommand, controller_step, rcm_depth
-from controller.twin.plant import advance, observe
+from controller.twin.eye import EyeState
+from controller.twin.plant import PlantParams, PlantState, advance, observe
 from server.runtime.loop import PERIOD_ERROR_BIN_US
 
 LOOP_PERIOD_S = 0.001
@@ -133,16 +136,117 @@ class StepBench:
 
 # ---- the twin, MCAP and headless ----------------------------------------------------
 
+TWIN_QDOT_MM_S = (-0.1, -0.1, -0.25, -0.25, 0.0)
+
+
 def twin_step_us(count: int) -> np.ndarray:
     """observe + advance of the phantom twin with a constant rotation command."""
     sim = Simulation.from_scenario(load_scenario("phantom-sweep"), "fixed")
-    qdot = np.array([-0.1, -0.1, -0.25, -0.25, 0.0])
+    qdot = np.array(TWIN_QDOT_MM_S)
     state = sim.plant_state
 
     def step() -> None:
         nonlocal state
         contact, _ = observe(sim.scenario.plant, sim.robot, state, [], sim.step_s, sim.rng)
         state = advance(sim.scenario.plant, sim.robot, state, contact, qdot, sim.step_s)
+        if np.any(state.at_limit):
+            state = sim.plant_state
+
+    return time_calls_us(step, count)
+
+
+# ---- the reference twin step --------------------------------------------------------
+
+@dataclass(frozen=True)
+class ReferenceTwinStep:
+    """What reference_twin_step gives: the state after the step, the sensor reading
+    (mN) and the contact: force on the tool (mN), trocar centre (mm), RCM error (mm) and
+    the eye's orientation."""
+
+    state: PlantState
+    reading_mN: np.ndarray
+    force_mN: np.ndarray
+    trocar_mm: np.ndarray
+    offset_mm: float
+    eye_rotation: np.ndarray
+
+
+def reference_twin_step(plant: PlantParams, robot: HpsmKinematics, state: PlantState,
+                        disturbance_rotvec: np.ndarray, qdot_cmd_mm_s: np.ndarray,
+                        step_s: float, rng: np.random.Generator) -> ReferenceTwinStep:
+    """observe + advance written with numpy arrays, as controller.twin.eye's and
+    controller.twin.plant's docstrings state the model (implicit Euler on the eye's
+    yield, slip at breakaway, creep; R tau_xyz + noise, quantised; joints integrated,
+    the step shortened as a whole at a bound). Slow on purpose."""
+    eye, sensor = plant.eye, plant.sensor
+    gimbal_a, axis = robot.tool_axis(state.q_mm)
+
+    def lateral(vector: np.ndarray) -> np.ndarray:
+        return vector - (vector @ axis) * axis
+
+    def rotvec_moving(radius: np.ndarray, displacement: np.ndarray) -> np.ndarray:
+        return np.cross(radius, displacement) / (radius @ radius)
+
+    disturbance = pin.exp3(disturbance_rotvec)
+    slip = state.eye.slip_rotvec
+    radius = pin.exp3(slip) @ disturbance @ (np.asarray(eye.trocar_mm) - eye.centre_mm)
+    rest = eye.centre_mm + radius
+    offset = lateral(rest - gimbal_a)
+    damping = eye.eye_damping_mNs_per_mm / step_s
+    spring = damping + eye.eye_stiffness_mN_per_mm
+    k_contact = eye.contact_stiffness_mN_per_mm
+    rhs = spring * offset + damping * lateral(state.eye.yield_mm)
+    rhs_norm = float(np.linalg.norm(rhs))
+    if rhs_norm <= spring * eye.clearance_mm:
+        yield_mm, force = rhs / spring - offset, np.zeros(3)
+    else:
+        unit = rhs / rhs_norm
+        force_norm = k_contact * (rhs_norm - spring * eye.clearance_mm) / (spring + k_contact)
+        if 0.0 < eye.slip_force_mN < force_norm:
+            slide = (-(force_norm - eye.slip_force_mN) * (spring + k_contact)
+                     / (k_contact * spring)) * unit
+            slip = slip + rotvec_moving(radius, slide)
+            rest, offset, force_norm = rest + slide, offset + slide, eye.slip_force_mN
+        yield_mm = (eye.clearance_mm + force_norm / k_contact) * unit - offset
+        if eye.creep_per_s > 0.0:
+            slip = slip + rotvec_moving(radius, eye.creep_per_s * step_s * yield_mm)
+        force = force_norm * unit
+    trocar = rest + yield_mm
+    eye_rotation = pin.exp3(rotvec_moving(radius, yield_mm)) @ pin.exp3(slip) @ disturbance
+    reading = sensor_rotation(robot.angles(state.q_mm)) @ force \
+        + sensor.noise_mN * rng.standard_normal(3)
+    if sensor.resolution_mN > 0.0:
+        reading = np.round(reading / sensor.resolution_mN) * sensor.resolution_mN
+
+    requested = np.asarray(qdot_cmd_mm_s, dtype=float)
+    if plant.joint_lag_s > 0:
+        alpha = min(1.0, step_s / plant.joint_lag_s)
+        requested = state.qdot_mm_s + alpha * (requested - state.qdot_mm_s)
+    lower, upper, q = robot.joint_lower_mm, robot.joint_upper_mm, state.q_mm
+    dq = requested * step_s
+    moving = dq != 0
+    room = np.where(dq > 0, upper - q, lower - q)
+    scale = float(np.min(np.maximum(room[moving] / dq[moving], 0.0), initial=1.0))
+    qdot = requested * scale
+    q_next = np.clip(q + qdot * step_s, lower, upper)
+    at_limit = ((q_next <= lower) & (requested < 0)) | ((q_next >= upper) & (requested > 0))
+    next_state = PlantState(state.step + 1, (state.step + 1) * step_s, q_next, qdot,
+                            EyeState(disturbance_rotvec, slip, yield_mm), at_limit)
+    return ReferenceTwinStep(next_state, reading, force, trocar,
+                             float(np.linalg.norm(lateral(trocar - gimbal_a))), eye_rotation)
+
+
+def reference_twin_step_us(count: int) -> np.ndarray:
+    """reference_twin_step timed as twin_step_us times the twin's step."""
+    sim = Simulation.from_scenario(load_scenario("phantom-sweep"), "fixed")
+    qdot = np.array(TWIN_QDOT_MM_S)
+    state = sim.plant_state
+    no_disturbance = np.zeros(3)
+
+    def step() -> None:
+        nonlocal state
+        state = reference_twin_step(sim.scenario.plant, sim.robot, state, no_disturbance,
+                                    qdot, sim.step_s, sim.rng).state
         if np.any(state.at_limit):
             state = sim.plant_state
 

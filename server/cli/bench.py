@@ -17,7 +17,8 @@ from typing import Any
 from server.cli.common import fail
 
 TARGETS = {
-    "controller_step_us_median": ("<=", 50.0),
+    "controller_step_us_median": ("<=", 25.0),
+    "twin_step_us_median": ("<=", 15.0),
     "loop_period_error_us_p99": ("<=", 500.0),
     "loop_overrun_fraction": ("<=", 0.001),
     "headless_realtime_factor": (">=", 1000.0),
@@ -62,6 +63,7 @@ def run_bench(seconds: float, viewers: int, steps: int,
     reference = bench.time_calls_us(step_bench.reference, max(steps // 10, 50))
     note("twin step")
     twin = bench.twin_step_us(steps)
+    reference_twin = bench.reference_twin_step_us(max(steps // 10, 50))
     note("MCAP writing")
     mcap = bench.mcap_us_per_sample(2000)
     note("headless run")
@@ -71,11 +73,14 @@ def run_bench(seconds: float, viewers: int, steps: int,
         "controller_step_us_p99": float(np.percentile(optimised, 99)),
         "reference_step_us_median": float(np.median(reference)),
         "twin_step_us_median": float(np.median(twin)),
+        "reference_twin_step_us_median": float(np.median(reference_twin)),
         "mcap_us_per_sample": mcap,
         "headless_realtime_factor": realtime,
     }
     results["reference_over_controller"] = (results["reference_step_us_median"]
                                             / results["controller_step_us_median"])
+    results["reference_over_twin"] = (results["reference_twin_step_us_median"]
+                                      / results["twin_step_us_median"])
     results.update(bench.live_loop(
         seconds, viewers, record=True,
         progress=lambda f: note(f"1 kHz loop {100 * f:3.0f} % of {seconds:g} s")))
@@ -101,7 +106,8 @@ def format_table(results: dict[str, Any]) -> str:
     rows = [
         ("controller_step_us_median", "us"), ("controller_step_us_p99", "us"),
         ("reference_step_us_median", "us"), ("reference_over_controller", "x"),
-        ("twin_step_us_median", "us"), ("mcap_us_per_sample", "us"),
+        ("twin_step_us_median", "us"), ("reference_twin_step_us_median", "us"),
+        ("reference_over_twin", "x"), ("mcap_us_per_sample", "us"),
         ("headless_realtime_factor", "x real time"),
         ("loop_period_error_us_p50", "us"), ("loop_period_error_us_p99", "us"),
         ("loop_overrun_fraction", ""),

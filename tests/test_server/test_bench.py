@@ -1,5 +1,5 @@
-"""`rcm-console bench`: the reference step equals the optimised one, and the command
-prints every promised key."""
+"""`rcm-console bench`: the reference steps (controller and twin) equal the optimised
+ones, and the command prints every promised key."""
 
 import json
 import subprocess
@@ -9,11 +9,15 @@ import numpy as np
 import pytest
 
 from controller.forces import base_to_sensor
+from controller.scenario import load_scenario
+from controller.simulation import Simulation
 from controller.step import LearningState, OperatorCommand, controller_step
-from server.bench import StepBench, reference_adaptive_step
+from controller.twin.plant import advance, eye_disturbance, observe
+from server.bench import StepBench, reference_adaptive_step, reference_twin_step
 
 KEYS = ("controller_step_us_median", "controller_step_us_p99", "reference_step_us_median",
-        "twin_step_us_median", "loop_period_error_us_p50", "loop_period_error_us_p99",
+        "twin_step_us_median", "reference_twin_step_us_median", "reference_over_twin",
+        "loop_period_error_us_p50", "loop_period_error_us_p99",
         "loop_overrun_fraction", "mcap_us_per_sample", "headless_realtime_factor")
 
 
@@ -61,3 +65,38 @@ def test_bench_refuses_bad_arguments() -> None:
     result = subprocess.run([sys.executable, "-m", "server.cli", "bench", "--seconds", "0"],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "--seconds" in result.stderr
+
+
+@pytest.mark.parametrize("scenario, overrides", [
+    ("phantom-sweep", ()),  # slips at breakaway
+    ("porcine-sweep", ("robot.joint_lag_s=0.15",)),  # slip, creep and a joint lag
+    ("phantom-master-slave", ("eye.rotational_damping_mNmms_per_rad=0.0",)),  # eye turned
+])
+def test_reference_and_optimised_twin_steps_agree(scenario: str, overrides: tuple[str, ...]
+                                                  ) -> None:
+    sim = Simulation.from_scenario(load_scenario(scenario, list(overrides)), "fixed")
+    plant, robot, step_s = sim.scenario.plant, sim.robot, sim.step_s
+    rng_a, rng_b = np.random.default_rng(3), np.random.default_rng(3)
+    events = list(sim.scenario.events)
+    qdot = np.array([-0.4, 0.3, -0.9, 0.8, 0.2])
+    state, contacts, slipped = sim.plant_state, 0, 0
+    for _ in range(120):
+        contact, reading = observe(plant, robot, state, events, step_s, rng_a)
+        after = advance(plant, robot, state, contact, qdot, step_s)
+        reference = reference_twin_step(plant, robot, state, eye_disturbance(events, state.t_s),
+                                        qdot, step_s, rng_b)
+        close = dict(rtol=1e-9, atol=1e-9)
+        assert np.allclose(reading, reference.reading_mN, **close)
+        assert np.allclose(contact.force_mN, reference.force_mN, **close)
+        assert np.allclose(contact.trocar_mm, reference.trocar_mm, **close)
+        assert np.isclose(contact.offset_mm, reference.offset_mm, **close)
+        assert np.allclose(contact.eye_rotation, reference.eye_rotation, **close)
+        for name in ("q_mm", "qdot_mm_s", "at_limit"):
+            assert np.allclose(getattr(after, name), getattr(reference.state, name), **close)
+        for name in ("slip_rotvec", "yield_mm"):
+            assert np.allclose(getattr(after.eye, name), getattr(reference.state.eye, name),
+                               **close)
+        contacts += bool(np.any(contact.force_mN))
+        slipped += not np.array_equal(after.eye.slip_rotvec, state.eye.slip_rotvec)
+        state = sim.plant_state if np.any(after.at_limit) else after
+    assert contacts > 10 and (slipped > 0 or scenario == "phantom-master-slave")
