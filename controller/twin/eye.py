@@ -118,28 +118,32 @@ class Contact:
     state: EyeState
 
 
-def _rest_frame(slip_rotvec: np.ndarray, disturbance_rotvec: np.ndarray,
-                rest_radius: Vec3) -> tuple[np.ndarray, Vec3]:
-    """The eye's rest rotation exp(slip) exp(disturbance) (read-only) and the trocar's
-    offset from the centre after it, as Python floats."""
-    key = (np.asarray(slip_rotvec, dtype=float).tobytes(),
-           np.asarray(disturbance_rotvec, dtype=float).tobytes())
-    return _rest_rotation(*key), _rest_offset(*key, rest_radius)
+def _key(rotvec: np.ndarray) -> bytes:
+    """A rotation vector's float64 bytes: the caches' key (it tells -0.0 from 0.0)."""
+    return np.asarray(rotvec, dtype=float).tobytes()
 
 
-# The rotation vectors go in as their float64 bytes (a key that tells -0.0 from 0.0).
-# The eye keeps one orientation for most steps, and a step that slips asks for the
-# rotation after the slip first, then (the next step) for the offset after it.
+# The eye keeps one orientation for most steps: its rotations are kept for the last
+# orientations asked. A step that slips asks for the rotation after the slip first, then
+# (the next step) for the offset after it.
+@functools.lru_cache(maxsize=64)
+def _exp3(rotvec: bytes) -> np.ndarray:
+    rotation = pin.exp3(np.frombuffer(rotvec))
+    rotation.flags.writeable = False
+    return rotation
+
+
 @functools.lru_cache(maxsize=64)
 def _rest_rotation(slip_rotvec: bytes, disturbance_rotvec: bytes) -> np.ndarray:
-    rotation = (pin.exp3(np.frombuffer(slip_rotvec))
-                @ pin.exp3(np.frombuffer(disturbance_rotvec)))
+    """The eye's rest rotation exp(slip) exp(disturbance), read-only."""
+    rotation = _exp3(slip_rotvec) @ _exp3(disturbance_rotvec)
     rotation.flags.writeable = False
     return rotation
 
 
 @functools.lru_cache(maxsize=64)
 def _rest_offset(slip_rotvec: bytes, disturbance_rotvec: bytes, rest_radius: Vec3) -> Vec3:
+    """The trocar's offset from the centre after the rest rotation, as Python floats."""
     rotation = _rest_rotation(slip_rotvec, disturbance_rotvec)
     return tuple((rotation @ np.array(rest_radius)).tolist())  # type: ignore[return-value]
 
@@ -181,9 +185,9 @@ def solve_contact_floats(eye: EyeParams, state: EyeState, gimbal_a_mm: Sequence[
     t = axis
     ax, ay, az = gimbal_a_mm
     (cx, cy, cz), rest_radius = eye._rest_geometry
-    rest_rotation, radius_vec = _rest_frame(state.slip_rotvec, state.disturbance_rotvec,
-                                            rest_radius)
-    rx, ry, rz = radius_vec
+    slip_key, disturbance_key = _key(state.slip_rotvec), _key(state.disturbance_rotvec)
+    rest_rotation = _rest_rotation(slip_key, disturbance_key)
+    rx, ry, rz = radius_vec = _rest_offset(slip_key, disturbance_key, rest_radius)
     rest_x, rest_y, rest_z = cx + rx, cy + ry, cz + rz
     ox, oy, oz = _lateral((rest_x - ax, rest_y - ay, rest_z - az), t)
     k_contact, k_eye, eye_damping = eye._stiffness
@@ -220,9 +224,7 @@ def solve_contact_floats(eye: EyeParams, state: EyeState, gimbal_a_mm: Sequence[
     trocar = (rest_x + yield_mm[0], rest_y + yield_mm[1], rest_z + yield_mm[2])
     if slip_rotvec is not state.slip_rotvec:
         # Slip or creep moved the rest orientation during this step.
-        rest_rotation = _rest_rotation(slip_rotvec.tobytes(),
-                                       np.asarray(state.disturbance_rotvec,
-                                                  dtype=float).tobytes())
+        rest_rotation = _rest_rotation(_key(slip_rotvec), disturbance_key)
     eye_rotation = pin.exp3(np.array(_rotvec_moving_point(radius_vec, yield_mm))) @ rest_rotation
     lx, ly, lz = _lateral((trocar[0] - ax, trocar[1] - ay, trocar[2] - az), t)
     offset_after = math.sqrt(lx * lx + ly * ly + lz * lz)
