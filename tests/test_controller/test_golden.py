@@ -9,6 +9,11 @@ point, the trocar, the command, the module, ...) and the final W and b must hash
 recorded SHA-256 over all steps: agreement is bitwise, for every quantity. A mismatch
 reports the first recorded step (every STRIDE-th) where the values differ and by how
 much.
+
+The digests are this machine kind's: numpy picks its exp kernel and OpenBLAS its
+matrix-vector kernel by CPU, and another pick rounds some last bits differently (in
+the recorded code as in the new). On such a CPU, record the golden file there from the
+commit that recorded it (python -m support.golden) before comparing a change.
 """
 
 from __future__ import annotations
