@@ -27,6 +27,28 @@ def test_limit_scale_shortens_the_whole_step() -> None:
     assert limit_scale(np.full(5, 12.0), -np.ones(5), LOWER, UPPER) == 1.0
 
 
+def test_limit_scale_chooses_as_min_and_max_do_at_the_edges() -> None:
+    """Bit for bit the scale of min(scale, max(room / dq, 0.0)), as it was written
+    before it lost its calls: signed zeros at a bound, nan and inf steps included."""
+    def with_min_max(q: list[float], dq: list[float]) -> float:
+        scale = 1.0
+        for qj, dqj, lo, hi in zip(q, dq, LOWER.tolist(), UPPER.tolist(), strict=True):
+            room = (hi - qj) if dqj > 0 else (lo - qj) if dqj < 0 else None
+            if room is not None:
+                scale = min(scale, max(room / dqj, 0.0))
+        return scale
+
+    values = [-12.0, 12.0, -0.0, 0.0, 3.5, -13.0, 13.0, float("nan"), float("inf")]
+    steps = [-1.0, 1.0, 0.0, -0.0, 24.0, float("nan"), float("inf"), -float("inf")]
+    rng = np.random.default_rng(5)
+    for _ in range(2000):
+        q = [values[i] for i in rng.integers(len(values), size=5)]
+        dq = [steps[i] for i in rng.integers(len(steps), size=5)]
+        expected = with_min_max(q, dq)
+        got = limit_scale(q, dq, LOWER.tolist(), UPPER.tolist())
+        assert np.array([got]).tobytes() == np.array([expected]).tobytes(), (q, dq)
+
+
 def test_a_rotation_that_reaches_a_bound_stops_there_and_stays_an_rcm_rotation() -> None:
     scenario = load_scenario("phantom-sweep", ["controller.rcm_depth_mm=16.0",
                                                "sensor.noise_mN=0.0"])
