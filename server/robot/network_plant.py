@@ -377,7 +377,8 @@ class NetworkPlant:
         now = self.clock()
         if (self._keys is None or self._keys.link is not None) and \
                 self._send(rp.Command(self.session, sequence, self._time_us(now),
-                                      flags, tuple(float(v) for v in qdot))):
+                                      flags, tuple(float(v) for v in qdot),
+                                      0 if self._newest is None else self._newest.sequence)):
             self.last_command_sent = sequence
         self._sent_at[sequence] = (self._tick, now)
         if len(self._sent_at) > _COMMAND_MEMORY:

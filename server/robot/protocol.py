@@ -55,7 +55,7 @@ _CRC = struct.Struct("<I")
 _PAYLOADS = {
     HEARTBEAT: struct.Struct("<QI"),
     STATE: struct.Struct("<QII5d3d"),
-    COMMAND: struct.Struct("<QI5d"),
+    COMMAND: struct.Struct("<QI5dI"),
     HELLO: struct.Struct(f"<{NONCE_BYTES}s"),
     WELCOME: struct.Struct(f"<{NONCE_BYTES}s{NONCE_BYTES}s"),
 }
@@ -115,13 +115,16 @@ class State:
 
 @dataclass(frozen=True)
 class Command:
-    """A joint velocity command (mm/s); flags: COMMAND_* bits."""
+    """A joint velocity command (mm/s); flags: COMMAND_* bits; ack: the sequence of the
+    newest STATE the console had received when it computed the command (0: none yet),
+    which lets the robot time its states' round trip."""
 
     session: int
     sequence: int
     time_us: int
     flags: int
     qdot_mm_s: tuple[float, ...]
+    ack: int = 0
 
     @property
     def enabled(self) -> bool:
@@ -184,7 +187,7 @@ def _kind_and_payload(packet: Packet) -> tuple[int, tuple]:
         return STATE, (packet.time_us, packet.ack, packet.flags, *packet.q_mm,
                        *packet.force_abc_mN)
     if isinstance(packet, Command):
-        return COMMAND, (packet.time_us, packet.flags, *packet.qdot_mm_s)
+        return COMMAND, (packet.time_us, packet.flags, *packet.qdot_mm_s, packet.ack)
     if isinstance(packet, Hello):
         return HELLO, (packet.console_nonce,)
     if isinstance(packet, Welcome):
@@ -245,14 +248,14 @@ def decode(data: bytes, keys: LinkKeys | None = None) -> Packet:
         return Hello(session, sequence, values[0])
     if kind == WELCOME:
         return Welcome(session, sequence, values[0], values[1])
-    floats = values[3:] if kind == STATE else values[2:]
+    floats = values[3:] if kind == STATE else values[2:7]
     if not all(math.isfinite(v) for v in floats):
         raise PacketError("non-finite", f"{PACKET_TYPES[kind]} packet holds NaN or "
                                         f"infinity")
     if kind == STATE:
         return State(session, sequence, values[0], values[1], values[2],
                      tuple(values[3:8]), tuple(values[8:11]))
-    return Command(session, sequence, values[0], values[1], tuple(values[2:7]))
+    return Command(session, sequence, values[0], values[1], tuple(values[2:7]), values[7])
 
 
 def check_state_ranges(state: State, q_lower_mm: np.ndarray, q_upper_mm: np.ndarray,

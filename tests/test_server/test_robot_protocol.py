@@ -24,7 +24,7 @@ STATE = rp.State(session=0x1234ABCD, sequence=42, time_us=1_000_000, ack=41,
                  flags=rp.STATE_ENABLED | 1 << (rp.STATE_AT_LIMIT_SHIFT + 2),
                  q_mm=(1.5, 0.0, -2.25, 0.0, 0.5), force_abc_mN=(120.0, -35.5, 10.0))
 COMMAND = rp.Command(session=0x0BADF00D, sequence=7, time_us=250_000,
-                     flags=rp.COMMAND_ENABLE, qdot_mm_s=(0.1, 0.0, -0.2, 0.0, 0.05))
+                     flags=rp.COMMAND_ENABLE, qdot_mm_s=(0.1, 0.0, -0.2, 0.0, 0.05), ack=42)
 HEARTBEAT = rp.Heartbeat(session=0x0BADF00D, sequence=8, time_us=300_000, period_us=10_000)
 # The documented pairing: a fixed pre-shared key and fixed nonces.
 KEY = b"rcm-console example key 0123456789"
@@ -62,9 +62,9 @@ def test_the_documented_bytes_are_what_encode_produces() -> None:
         LINK, rp.encode(HELLO, KEY), rp.encode(WELCOME, KEY), rp.encode(STATE, LINK),
         rp.encode(COMMAND, LINK), rp.encode(HEARTBEAT, LINK),
         rp.encode(STATE), rp.encode(COMMAND), rp.encode(HEARTBEAT)]  # version 1
-    assert rp.PACKET_SIZES == {rp.HEARTBEAT: 40, rp.STATE: 108, rp.COMMAND: 80,
+    assert rp.PACKET_SIZES == {rp.HEARTBEAT: 40, rp.STATE: 108, rp.COMMAND: 84,
                                rp.HELLO: 44, rp.WELCOME: 60}
-    assert rp.INSECURE_PACKET_SIZES == {rp.HEARTBEAT: 28, rp.STATE: 96, rp.COMMAND: 68}
+    assert rp.INSECURE_PACKET_SIZES == {rp.HEARTBEAT: 28, rp.STATE: 96, rp.COMMAND: 72}
     assert rp.MAX_PACKET_SIZE == 108 and "largest packet (108 bytes)" in text
     assert STATE.at_limit.tolist() == [False, False, True, False, False]
 
