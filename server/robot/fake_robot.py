@@ -28,6 +28,7 @@ from controller.plant import TwinPlant
 from controller.scenario import Scenario
 from controller.simulation import Simulation
 from server.robot import protocol as rp
+from server.robot.link_timing import LinkTiming
 
 # The driver's own limit on any joint's commanded speed (mm/s): above the console's
 # default clamp (safety.max_joint_speed_mm_s, 20 mm/s), so that only a command the
@@ -115,6 +116,8 @@ class FakeRobot:
     scenario are left out (inject them as faults); the sensor noise is the scenario's.
     key: the pre-shared key (protocol version 2); None speaks the unauthenticated
     version 1. max_joint_speed_mm_s: a command with any joint faster is refused.
+    timing: told of every STATE handed over and every valid console packet taken in
+    (the link's round trip, as `rcm-console bench --robot-link` measures it).
     """
 
     def __init__(self, scenario: Scenario, port: int = 0, *, host: str = "127.0.0.1",
@@ -122,6 +125,7 @@ class FakeRobot:
                  schedule: tuple[FaultEvent, ...] = (), command_timeout_periods: int = 3,
                  peer_timeout_s: float = 0.5, seed: int = 0, key: bytes | None = None,
                  max_joint_speed_mm_s: float = DEFAULT_MAX_JOINT_SPEED_MM_S,
+                 timing: LinkTiming | None = None,
                  clock: Callable[[], float] = time.monotonic) -> None:
         if transport not in ("udp", "tcp"):
             raise ValueError(f"transport must be udp or tcp, got {transport!r}")
@@ -140,6 +144,7 @@ class FakeRobot:
         self.command_timeout_periods = command_timeout_periods
         self.peer_timeout_s = peer_timeout_s
         self.clock = clock
+        self.timing = timing
         self.random = random.Random(seed)
         self.session = random.SystemRandom().getrandbits(32)
         self._sequence = 0
@@ -234,6 +239,8 @@ class FakeRobot:
                          0 if self._command is None else self._command.sequence, flags,
                          tuple(float(v) for v in reading.q_mm),
                          tuple(float(v) for v in force))
+        if self.timing is not None:  # handed over now (a delay fault holds it after)
+            self.timing.state_sent(state.sequence, self.clock())
         self._send_state(self._encode(state), now, clean=not self.faults.nan_force,
                          sequence=state.sequence)
         if now - self._last_heartbeat_s >= 0.1:
@@ -337,6 +344,9 @@ class FakeRobot:
                     if len(self._used_nonces) > USED_NONCE_MEMORY:
                         self._used_nonces.popitem(last=False)
             self._peer, self._peer_heard_s = peer, now
+            if self.timing is not None:
+                self.timing.received(packet.sequence, packet.ack if isinstance(
+                    packet, rp.Command) else None, now)
             if isinstance(packet, rp.Command):
                 self._take_command(packet)
 
@@ -531,7 +541,7 @@ class FakeRobot:
 
     def wait_for_data(self, timeout_s: float) -> bool:
         """Block up to timeout_s until a packet (or, over TCP, a connection) is waiting
-        (for tick-by-tick tests; `run` never calls it)."""
+        (`run` waits so between ticks; tick-by-tick tests too)."""
         sock = self._client if self._client is not None else self.sock
         readable, _, _ = select.select([sock], [], [], timeout_s)
         return bool(readable)
@@ -539,17 +549,21 @@ class FakeRobot:
     # ---- real time ---------------------------------------------------------------------
 
     def run(self, stop: threading.Event | None = None) -> None:
-        """Tick every period (absolute deadlines) until `stop` is set."""
+        """Tick every period (absolute deadlines) until `stop` is set; between ticks,
+        take packets in as they arrive (as a driver's receiving thread would), so that a
+        command counts from its arrival, not from the next tick."""
         stop = self._stop if stop is None else stop
         deadline = time.monotonic()
         while not stop.is_set():
             self.tick()
             deadline += self.period_s
-            delay = deadline - time.monotonic()
-            if delay > 0:
-                stop.wait(delay)
-            else:  # late: skip the deadlines already missed rather than burst
+            if deadline <= time.monotonic():
+                # late: skip the deadlines already missed rather than burst
                 deadline = time.monotonic()
+                continue
+            while (delay := deadline - time.monotonic()) > 0 and not stop.is_set():
+                if self.wait_for_data(delay):
+                    self.poll()
 
     def start(self) -> None:
         """Run on a thread of its own (stop with `close()`)."""
