@@ -229,7 +229,7 @@ def live_loop(seconds: float, viewers: int, record: bool,
     preset playing, adaptive, learning), with its scene publisher, `viewers` viewers
     (stream and scene) and, if asked, a recording through the console's own recording
     path; returns the period error percentiles and the overrun fraction, counted by the
-    loop itself."""
+    loop itself, and each viewer's message rates."""
     from server.runtime.cpus import allowed_cpus, dedicated_cpu, pin_process
     from server.web.app import Console, create_app
     from server.web.serving import bind_listening_socket, serving_in_thread
@@ -262,15 +262,17 @@ def live_loop(seconds: float, viewers: int, record: bool,
                 if record:
                     console.recording.start("bench")
                 loop.request(PlayPreset("sweep")).result(timeout=5)
-                before = loop.timing()
-                end = time.monotonic() + seconds
+                before, counts_before = loop.timing(), np.array(counts[:])
+                started = time.monotonic()
+                end = started + seconds
                 while (now := time.monotonic()) < end:
                     time.sleep(min(1.0, end - now))
                     if progress is not None:
                         progress(1.0 - (end - time.monotonic()) / seconds)
                     if loop.status.preset is None:
                         loop.request(PlayPreset("sweep"))
-                after = loop.timing()
+                after, counts_after = loop.timing(), np.array(counts[:])
+                measured_s = time.monotonic() - started
                 if record:
                     recorded = console.recording.stop()["last"]
             finally:
@@ -283,6 +285,7 @@ def live_loop(seconds: float, viewers: int, record: bool,
                     pin_process(allowed)  # the console kept its loop's CPU for itself
     ticks = after["ticks"] - before["ticks"]
     counts_per_bin = after["period_error_counts"] - before["period_error_counts"]
+    rates = (counts_after - counts_before) / measured_s
     return {
         "loop_period_error_us_p50": histogram_percentile_us(counts_per_bin, 50),
         "loop_period_error_us_p99": histogram_percentile_us(counts_per_bin, 99),
@@ -292,6 +295,9 @@ def live_loop(seconds: float, viewers: int, record: bool,
         "loop_recording_dropped": int(recorded.get("dropped", 0)),
         "loop_viewer_messages": [int(c) for c in counts[0::2]],
         "loop_viewer_scene_frames": [int(c) for c in counts[1::2]],
+        # Over the measurement only (the totals above include the viewers' start).
+        "loop_viewer_messages_per_s": [float(r) for r in rates[0::2]],
+        "loop_viewer_scene_frames_per_s": [float(r) for r in rates[1::2]],
     }
 
 

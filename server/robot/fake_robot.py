@@ -319,6 +319,8 @@ class FakeRobot:
                 self.rejected[exc.reason] += 1
                 continue
             if isinstance(packet, rp.Hello):
+                if self.timing is not None:  # it takes a number of the console's sequence
+                    self.timing.received(packet.sequence, None, now)
                 self._hello(packet, peer, now)
                 continue
             alive = self.console_alive(now)

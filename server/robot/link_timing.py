@@ -70,8 +70,8 @@ class LinkTiming:
             self._sent_s[sequence] = t_s
 
     def received(self, sequence: int, ack: int | None, t_s: float) -> None:
-        """A valid console packet of `sequence` arrived at t_s; ack: a command's (None for
-        another packet)."""
+        """A console packet of `sequence` (a valid one, or a HELLO) arrived at t_s; ack: a
+        command's (None for another packet)."""
         last = self._last_console_sequence
         if self.measuring and last is not None:
             ahead = (sequence - last) & 0xFFFFFFFF  # u32, wrapping

@@ -1,5 +1,6 @@
 """`rcm-console bench`: the reference step equals the optimised one, and the command
-prints every promised key."""
+prints every promised key: per viewer count, per robot link transport, the sweep's
+throughput."""
 
 import json
 import subprocess
@@ -14,7 +15,16 @@ from server.bench import StepBench, reference_adaptive_step
 
 KEYS = ("controller_step_us_median", "controller_step_us_p99", "reference_step_us_median",
         "twin_step_us_median", "loop_period_error_us_p50", "loop_period_error_us_p99",
-        "loop_overrun_fraction", "mcap_us_per_sample", "headless_realtime_factor")
+        "loop_overrun_fraction", "mcap_us_per_sample", "headless_realtime_factor",
+        "sweep_runs_per_s")
+VIEWER_KEYS = ("loop_period_error_us_p50", "loop_period_error_us_p99",
+               "loop_overrun_fraction")
+VIEWER_RATES = ("viewer_stream_hz", "viewer_stream_hz_min", "viewer_scene_hz",
+                "viewer_scene_hz_min")
+LINK_KEYS = ("robot_link_latency_us_p50", "robot_link_latency_us_p99",
+             "robot_link_latency_us_p999", "robot_link_latency_us_max",
+             "robot_link_missed_fraction", "robot_link_late_fraction",
+             "robot_link_unanswered_fraction")
 
 
 @pytest.mark.parametrize("rotating", [True, False])
@@ -46,7 +56,8 @@ def test_reference_and_optimised_steps_agree(rotating: bool) -> None:
 def test_bench_json_prints_every_key() -> None:
     result = subprocess.run(
         [sys.executable, "-m", "server.cli", "bench", "--seconds", "2", "--steps", "200",
-         "--viewers", "1", "--json"], capture_output=True, text=True, timeout=300)
+         "--viewers", "1,0", "--robot-link", "--json"],
+        capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout)
     for key in KEYS:
@@ -55,9 +66,29 @@ def test_bench_json_prints_every_key() -> None:
     assert report["loop_viewer_messages"][0] > 0  # the viewer read the stream
     assert report["loop_viewer_scene_frames"][0] > 0  # and the 3D scene
     assert report["reference_step_us_median"] > 0
+    # Each viewer count, the first also under the keys above.
+    assert report["loop_viewer_counts"] == [1, 0] and report["loop_viewers"] == 1
+    for count in (1, 0):
+        for key in VIEWER_KEYS:
+            assert report[f"{key}_{count}_viewers"] >= 0, (key, count)
+    assert report["loop_overrun_fraction_1_viewers"] == report["loop_overrun_fraction"]
+    for key in VIEWER_RATES:
+        assert report[f"{key}_1_viewers"] > 0, key
+        assert report[f"{key}_0_viewers"] is None, key
+    # The robot link, both ways: the robot saw a second's worth of states and answers.
+    for transport in ("udp", "tcp"):
+        for key in LINK_KEYS:
+            assert isinstance(report[f"{key}_{transport}"], float), (key, transport)
+        assert report[f"robot_link_states_{transport}"] > 500, transport
+        assert 0 <= report[f"robot_link_missed_fraction_{transport}"] <= 1
+        assert report[f"robot_link_latency_us_p50_{transport}"] > 0
+    assert report["sweep_runs"] == 40 and report["sweep_jobs"] >= 1
 
 
-def test_bench_refuses_bad_arguments() -> None:
-    result = subprocess.run([sys.executable, "-m", "server.cli", "bench", "--seconds", "0"],
+@pytest.mark.parametrize(("argument", "value"), [("--seconds", "0"), ("--viewers", "11"),
+                                                ("--viewers", "2,2"), ("--viewers", "-1"),
+                                                ("--viewers", "two")])
+def test_bench_refuses_bad_arguments(argument: str, value: str) -> None:
+    result = subprocess.run([sys.executable, "-m", "server.cli", "bench", argument, value],
                             capture_output=True, text=True, timeout=60)
-    assert result.returncode == 2 and "--seconds" in result.stderr
+    assert result.returncode == 2 and argument in result.stderr, result.stderr
