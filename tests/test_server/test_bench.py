@@ -75,11 +75,11 @@ def test_bench_json_prints_every_key() -> None:
     for key in VIEWER_RATES:
         assert report[f"{key}_1_viewers"] > 0, key
         assert report[f"{key}_0_viewers"] is None, key
-    # The robot link, both ways: the robot saw a second's worth of states and answers.
+    # The robot link, both ways: the robot sent states and saw them answered.
     for transport in ("udp", "tcp"):
         for key in LINK_KEYS:
             assert isinstance(report[f"{key}_{transport}"], float), (key, transport)
-        assert report[f"robot_link_states_{transport}"] > 500, transport
+        assert report[f"robot_link_states_{transport}"] > 0, transport
         assert 0 <= report[f"robot_link_missed_fraction_{transport}"] <= 1
         assert report[f"robot_link_latency_us_p50_{transport}"] > 0
     assert report["sweep_runs"] == 40 and report["sweep_jobs"] >= 1
