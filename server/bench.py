@@ -39,8 +39,10 @@ from controller.twin.plant import advance, observe
 from server.runtime.loop import PERIOD_ERROR_BIN_US
 
 LOOP_PERIOD_S = 0.001
-# How long the viewers' processes may take to start and read their first messages (s).
+# How long the viewers' processes may take to start and read their first messages (s):
+# this, and more for each viewer (on a loaded machine five took over a minute).
 VIEWER_START_TIMEOUT_S = 60.0
+VIEWER_START_EXTRA_S = 20.0
 
 
 def time_calls_us(call: Callable[[], Any], count: int, warmup: int = 50) -> np.ndarray:
@@ -242,6 +244,7 @@ def live_loop(seconds: float, viewers: int, record: bool,
         spawn = multiprocessing.get_context("spawn")
         counts = spawn.Array("l", 2 * viewers)
         recorded: dict[str, Any] = {}
+        start_timeout_s = VIEWER_START_TIMEOUT_S + VIEWER_START_EXTRA_S * viewers
         with contextlib.ExitStack() as stack:
             try:
                 console.start()
@@ -250,14 +253,14 @@ def live_loop(seconds: float, viewers: int, record: bool,
                 ws_url = base.replace("http://", "ws://")
                 for index in range(viewers):
                     viewer = spawn.Process(target=_viewer,
-                                           args=(ws_url, VIEWER_START_TIMEOUT_S + seconds + 30.0,
+                                           args=(ws_url, start_timeout_s + seconds + 30.0,
                                                  counts, index),
                                            daemon=True)
                     viewer.start()
                     processes.append(viewer)
                 # The measurement starts once every viewer reads both (a viewer's
                 # process takes seconds to start on a busy machine).
-                wait_for_viewers(counts, processes, VIEWER_START_TIMEOUT_S)
+                wait_for_viewers(counts, processes, start_timeout_s)
                 loop = console.loop
                 if record:
                     console.recording.start("bench")
