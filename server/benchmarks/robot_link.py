@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import os
 import secrets
 import tempfile
 import time
@@ -35,6 +36,7 @@ ANSWER_GRACE_S = 0.2
 # Before the measurement, how long the link runs in motion (s): pairing, the reset and
 # the preset's first commands are not the steady state.
 SETTLE_S = 0.5
+ROBOT_NICE = -10
 
 
 def _robot(transport: str, key: bytes, faults: Sequence[str], cpus: set[int],
@@ -43,6 +45,10 @@ def _robot(transport: str, key: bytes, faults: Sequence[str], cpus: set[int],
     injected then) and "stop" the measurement, "summary" sends the LinkLatency back."""
     if cpus:
         pin_process(cpus)  # off the loop's CPU, like the console's other processes
+    # A robot's controller runs at a real-time priority; the console's loop gets the
+    # same nice -10 (server.runtime.loop_child). Best effort: refused, nothing changes.
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, ROBOT_NICE)
     timing = LinkTiming()
     robot = FakeRobot(load_scenario(LINK_SCENARIO), 0, transport=transport,
                       period_s=LINK_PERIOD_S, key=key, timing=timing)
