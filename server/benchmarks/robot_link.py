@@ -26,12 +26,14 @@ from server.robot.fake_robot import FakeRobot, parse_fault
 from server.robot.link_timing import LinkLatency, LinkTiming
 from server.robot.network_plant import TRANSPORTS, RobotLink
 from server.runtime.cpus import allowed_cpus, dedicated_cpu, pin_process
+from server.runtime.loop_process import LoopProcess
 
 LINK_PERIOD_S = 0.001
 LINK_SCENARIO = "phantom-sweep"
 # How long the robot's process may take to start, and the link to pair and move (s).
 START_TIMEOUT_S = 60.0
-# After the measurement, how long answers to its last states may still arrive (s).
+# After the measurement, how long answers to its last states may still arrive (s),
+# besides a delay fault's delay.
 ANSWER_GRACE_S = 0.2
 # Before the measurement, how long the link runs in motion (s): pairing, the reset and
 # the preset's first commands are not the steady state.
@@ -77,6 +79,37 @@ def _wait(condition: Callable[[], bool], what: str, timeout_s: float = START_TIM
         time.sleep(0.05)
 
 
+def _measure(loop: LoopProcess, control: Connection, seconds: float, grace_s: float,
+             progress: Callable[[float], None] | None) -> LinkLatency:
+    """Once the console's `loop` is linked: reset, play the sweep, settle, and have the
+    robot measure for `seconds`; its LinkLatency."""
+    _wait(lambda: loop.safety_state["plant"]["connected"], "robot connected")
+
+    def moving() -> bool:
+        # Refused while a trip's cause persists (a loaded machine can starve the robot
+        # for half a second): try again.
+        if not loop.safety_state["motion_enabled"]:
+            loop.request(EStopReset()).exception(timeout=5)
+        return loop.request(PlayPreset("sweep")).exception(timeout=5) is None
+
+    _wait(moving, "reset and preset accepted")
+    time.sleep(SETTLE_S)
+    control.send("start")
+    end = time.monotonic() + seconds
+    while (now := time.monotonic()) < end:
+        time.sleep(min(0.5, end - now))
+        if progress is not None:
+            progress(1.0 - (end - time.monotonic()) / seconds)
+        if loop.status.preset is None and loop.safety_state["motion_enabled"]:
+            loop.request(PlayPreset("sweep"))
+    control.send("stop")
+    time.sleep(grace_s)
+    control.send("summary")
+    if not control.poll(10.0):
+        raise RuntimeError("bench: the fake robot did not report")
+    return control.recv()
+
+
 def robot_link(transport: str, seconds: float, faults: Sequence[str] = (),
                progress: Callable[[float], None] | None = None) -> LinkLatency:
     """The link over `transport` (udp or tcp) for `seconds`, measured by the robot;
@@ -86,11 +119,12 @@ def robot_link(transport: str, seconds: float, faults: Sequence[str] = (),
 
     if transport not in TRANSPORTS:
         raise ValueError(f"transport must be one of {TRANSPORTS}, got {transport!r}")
-    for text in faults:
-        event = parse_fault(text)
-        if event.start_s or event.duration_s is not None:
-            raise ValueError(f"fault {text!r}: the bench injects it for the whole "
-                             f"measurement; give KIND[=VALUE] only")
+    events = [parse_fault(text) for text in faults]
+    if any(event.start_s or event.duration_s is not None for event in events):
+        raise ValueError(f"faults {list(faults)}: the bench injects each for the whole "
+                         f"measurement; give KIND[=VALUE] only")
+    # The answers to the last states sent come a delay fault later.
+    grace_s = ANSWER_GRACE_S + sum(e.value for e in events if e.kind == "delay")
     key = secrets.token_bytes(32)
     loop_cpu = dedicated_cpu()
     allowed = allowed_cpus()
@@ -101,7 +135,6 @@ def robot_link(transport: str, seconds: float, faults: Sequence[str] = (),
                                 allowed - {loop_cpu} if loop_cpu is not None else set(),
                                 theirs))
     robot.start()
-    console = None
     try:
         _wait(lambda: ours.poll() or robot.exitcode is not None, "fake robot started")
         if robot.exitcode is not None:
@@ -111,38 +144,12 @@ def robot_link(transport: str, seconds: float, faults: Sequence[str] = (),
             console = Console(load_scenario(LINK_SCENARIO), period_s=LINK_PERIOD_S,
                               sessions_dir=folder, robot=RobotLink(url, key),
                               loop_cpu=loop_cpu)
-            console.start()
-            loop = console.loop
-            _wait(lambda: loop.safety_state["plant"]["connected"], "robot connected")
-
-            def moving() -> bool:
-                # Refused while a trip's cause persists (a loaded machine can starve the
-                # robot for half a second): try again.
-                if not loop.safety_state["motion_enabled"]:
-                    loop.request(EStopReset()).exception(timeout=5)
-                return loop.request(PlayPreset("sweep")).exception(timeout=5) is None
-
-            _wait(moving, "reset and preset accepted")
-            time.sleep(SETTLE_S)
-            ours.send("start")
-            end = time.monotonic() + seconds
-            while (now := time.monotonic()) < end:
-                time.sleep(min(0.5, end - now))
-                if progress is not None:
-                    progress(1.0 - (end - time.monotonic()) / seconds)
-                if loop.status.preset is None and loop.safety_state["motion_enabled"]:
-                    loop.request(PlayPreset("sweep"))
-            ours.send("stop")
-            time.sleep(ANSWER_GRACE_S)
-            ours.send("summary")
-            if not ours.poll(10.0):
-                raise RuntimeError("bench: the fake robot did not report")
-            latency: LinkLatency = ours.recv()
-            console.stop()
-            console = None
+            try:
+                console.start()
+                return _measure(console.loop, ours, seconds, grace_s, progress)
+            finally:
+                console.stop()
     finally:
-        if console is not None:
-            console.stop()
         if allowed:
             pin_process(allowed)  # the console kept the loop's CPU for itself
         with contextlib.suppress(OSError):  # the robot's process has gone already
@@ -151,4 +158,3 @@ def robot_link(transport: str, seconds: float, faults: Sequence[str] = (),
         if robot.exitcode is None:
             robot.terminate()
             robot.join(5)
-    return latency
