@@ -42,8 +42,10 @@ from controller.twin.plant import PlantParams, PlantState, advance, observe
 from server.runtime.loop import PERIOD_ERROR_BIN_US
 
 LOOP_PERIOD_S = 0.001
-# How long the viewers' processes may take to start and read their first messages (s).
+# How long the viewers' processes may take to start and read their first messages (s):
+# this, and more for each viewer (on a loaded machine five took over a minute).
 VIEWER_START_TIMEOUT_S = 60.0
+VIEWER_START_EXTRA_S = 20.0
 
 
 def time_calls_us(call: Callable[[], Any], count: int, warmup: int = 50) -> np.ndarray:
@@ -333,7 +335,7 @@ def live_loop(seconds: float, viewers: int, record: bool,
     preset playing, adaptive, learning), with its scene publisher, `viewers` viewers
     (stream and scene) and, if asked, a recording through the console's own recording
     path; returns the period error percentiles and the overrun fraction, counted by the
-    loop itself."""
+    loop itself, and each viewer's message rates."""
     from server.runtime.cpus import allowed_cpus, dedicated_cpu, pin_process
     from server.web.app import Console, create_app
     from server.web.serving import bind_listening_socket, serving_in_thread
@@ -346,6 +348,7 @@ def live_loop(seconds: float, viewers: int, record: bool,
         spawn = multiprocessing.get_context("spawn")
         counts = spawn.Array("l", 2 * viewers)
         recorded: dict[str, Any] = {}
+        start_timeout_s = VIEWER_START_TIMEOUT_S + VIEWER_START_EXTRA_S * viewers
         with contextlib.ExitStack() as stack:
             try:
                 console.start()
@@ -354,27 +357,29 @@ def live_loop(seconds: float, viewers: int, record: bool,
                 ws_url = base.replace("http://", "ws://")
                 for index in range(viewers):
                     viewer = spawn.Process(target=_viewer,
-                                           args=(ws_url, VIEWER_START_TIMEOUT_S + seconds + 30.0,
+                                           args=(ws_url, start_timeout_s + seconds + 30.0,
                                                  counts, index),
                                            daemon=True)
                     viewer.start()
                     processes.append(viewer)
                 # The measurement starts once every viewer reads both (a viewer's
                 # process takes seconds to start on a busy machine).
-                wait_for_viewers(counts, processes, VIEWER_START_TIMEOUT_S)
+                wait_for_viewers(counts, processes, start_timeout_s)
                 loop = console.loop
                 if record:
                     console.recording.start("bench")
                 loop.request(PlayPreset("sweep")).result(timeout=5)
-                before = loop.timing()
-                end = time.monotonic() + seconds
+                before, counts_before = loop.timing(), np.array(counts[:])
+                started = time.monotonic()
+                end = started + seconds
                 while (now := time.monotonic()) < end:
                     time.sleep(min(1.0, end - now))
                     if progress is not None:
                         progress(1.0 - (end - time.monotonic()) / seconds)
                     if loop.status.preset is None:
                         loop.request(PlayPreset("sweep"))
-                after = loop.timing()
+                after, counts_after = loop.timing(), np.array(counts[:])
+                measured_s = time.monotonic() - started
                 if record:
                     recorded = console.recording.stop()["last"]
             finally:
@@ -387,6 +392,7 @@ def live_loop(seconds: float, viewers: int, record: bool,
                     pin_process(allowed)  # the console kept its loop's CPU for itself
     ticks = after["ticks"] - before["ticks"]
     counts_per_bin = after["period_error_counts"] - before["period_error_counts"]
+    rates = (counts_after - counts_before) / measured_s
     return {
         "loop_period_error_us_p50": histogram_percentile_us(counts_per_bin, 50),
         "loop_period_error_us_p99": histogram_percentile_us(counts_per_bin, 99),
@@ -396,6 +402,9 @@ def live_loop(seconds: float, viewers: int, record: bool,
         "loop_recording_dropped": int(recorded.get("dropped", 0)),
         "loop_viewer_messages": [int(c) for c in counts[0::2]],
         "loop_viewer_scene_frames": [int(c) for c in counts[1::2]],
+        # Over the measurement only (the totals above include the viewers' start).
+        "loop_viewer_messages_per_s": [float(r) for r in rates[0::2]],
+        "loop_viewer_scene_frames_per_s": [float(r) for r in rates[1::2]],
     }
 
 
