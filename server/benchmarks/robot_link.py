@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
-import os
 import secrets
 import tempfile
 import time
@@ -25,7 +24,7 @@ from controller.scenario import load_scenario
 from server.robot.fake_robot import FakeRobot, parse_fault
 from server.robot.link_timing import LinkLatency, LinkTiming
 from server.robot.network_plant import TRANSPORTS, RobotLink
-from server.runtime.cpus import allowed_cpus, dedicated_cpu, pin_process
+from server.runtime.cpus import allowed_cpus, dedicated_cpu, pin_process, raise_priority
 from server.runtime.loop_process import LoopProcess
 
 LINK_PERIOD_S = 0.001
@@ -38,7 +37,6 @@ ANSWER_GRACE_S = 0.2
 # Before the measurement, how long the link runs in motion (s): pairing, the reset and
 # the preset's first commands are not the steady state.
 SETTLE_S = 0.5
-ROBOT_NICE = -10
 
 
 def _robot(transport: str, key: bytes, faults: Sequence[str], cpus: set[int],
@@ -47,10 +45,7 @@ def _robot(transport: str, key: bytes, faults: Sequence[str], cpus: set[int],
     injected then) and "stop" the measurement, "summary" sends the LinkLatency back."""
     if cpus:
         pin_process(cpus)  # off the loop's CPU, like the console's other processes
-    # A robot's controller runs at a real-time priority; the console's loop gets the
-    # same nice -10 (server.runtime.loop_child). Best effort: refused, nothing changes.
-    with contextlib.suppress(OSError):
-        os.setpriority(os.PRIO_PROCESS, 0, ROBOT_NICE)
+    raise_priority()  # a robot's controller keeps its period, as the console's loop
     timing = LinkTiming()
     robot = FakeRobot(load_scenario(LINK_SCENARIO), 0, transport=transport,
                       period_s=LINK_PERIOD_S, key=key, timing=timing)
