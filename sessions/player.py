@@ -11,7 +11,6 @@ the file); the traces' axis is the recorded twin time `t_s`. Why and how: docs/m
 
 from __future__ import annotations
 
-import bisect
 import logging
 import math
 import threading
@@ -24,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from sessions.catalogue import Catalogue
+from sessions.params_timeline import ParamsTimeline
 from sessions.reader import SessionError
 from sessions.replay import MAX_SPEED, MIN_SPEED, SPEEDS, Replay, ReplayFrame
 from sessions.resim import check_request, prepare
@@ -66,38 +66,6 @@ def trace_start(t_s: np.ndarray, resets_after: np.ndarray, until: int,
     return run_start + int(np.searchsorted(run, t_s[until] - window_s, side="left"))
 
 
-class ParamsTimeline:
-    """The controller parameters in force at each recorded sample: the metadata's,
-    changed by the "params" and "strategy" events in recorded order (kept as the
-    points where they change)."""
-
-    def __init__(self, session: StreamedSession) -> None:
-        params = dict(session.metadata.get("params") or {})
-        self._starts = [0]
-        self._params = [params]
-        for event, position in zip(session.events, session.event_positions, strict=True):
-            data = event.get("data") or {}
-            if event.get("kind") == "params":
-                if isinstance(data.get("params"), dict):
-                    params = dict(data["params"])
-                else:
-                    changes = data.get("changes") if isinstance(data.get("changes"), dict) \
-                        else {k: v for k, v in data.items() if k != "source"}
-                    params = {**params, **changes}
-            elif event.get("kind") == "strategy" and "strategy" in data:
-                params = {**params, "strategy": data["strategy"]}
-            else:
-                continue
-            if self._starts[-1] == position:
-                self._params[-1] = params
-            else:
-                self._starts.append(position)
-                self._params.append(params)
-
-    def __getitem__(self, index: int) -> dict[str, Any]:
-        return self._params[bisect.bisect_right(self._starts, index) - 1]
-
-
 class _Loaded:
     """A session on the player."""
 
@@ -105,7 +73,8 @@ class _Loaded:
         self.session_id = session_id
         self.session = session
         self.replay = replay
-        self.params = ParamsTimeline(session)
+        self.params = ParamsTimeline(session.metadata, session.events,
+                                     session.event_positions)
         self.rerun_force_mN: np.ndarray | None = None
 
 
@@ -128,6 +97,9 @@ class ConsolePlayer:
         self._loaded: _Loaded | None = None
         self.generation = 0
         self._resim: dict[str, Any] = {"status": "idle"}
+        # The latest re-run's traces, thinned (sessions.compare.rerun_traces): not in
+        # resim_state(), which every stream message carries.
+        self._rerun_traces: dict[str, Any] | None = None
         self._resim_running = threading.Lock()
         self._opening = threading.Lock()
         self._error: str | None = None
@@ -388,6 +360,17 @@ class ConsolePlayer:
         with self._lock:
             return dict(self._resim)
 
+    def rerun_comparison(self, session_id: str) -> dict[str, Any]:
+        """The latest re-simulation of `session_id`, done, with its re-run's traces:
+        resim_state() plus "rerun_traces". PlayerError when that session has none."""
+        with self._lock:
+            resim, traces = dict(self._resim), self._rerun_traces
+        if resim.get("session") != session_id or resim.get("status") != "done" \
+                or traces is None:
+            raise PlayerError(f"no re-run of {session_id!r} to compare: replay it and "
+                              "re-simulate it first (the console keeps the latest re-run)")
+        return {**resim, "rerun_traces": traces}
+
     def check_resim(self, strategy: str | None = None, overrides: list[str] | None = None,
                     session_id: str | None = None) -> dict[str, Any]:
         """Check a re-simulation of the replayed session, or of `session_id`, against its
@@ -433,7 +416,9 @@ class ConsolePlayer:
                     self._resim = {"status": "error", **request, "error": str(exc)}
                 raise
             overlay = result.pop("overlay")
+            traces = result.pop("rerun_traces")
             with self._lock:
+                self._rerun_traces = traces
                 if len(overlay["rerun_force_mN"]) == len(loaded.session):
                     loaded.rerun_force_mN = np.array(overlay["rerun_force_mN"], dtype=float)
                 self._resim = {"status": "done", **request, **result}

@@ -332,6 +332,17 @@ class Session:
     def sample_objects(self) -> list[Sample]:
         return [sample_from_dict(d) for d in self.samples]
 
+    @property
+    def event_positions(self) -> list[int]:
+        """How many samples were recorded before each event (it applies from there on)."""
+        positions, samples = [], 0
+        for kind, _ in self.order:
+            if kind == "sample":
+                samples += 1
+            else:
+                positions.append(samples)
+        return positions
+
 
 def load_session(path: str | Path) -> Session:
     """Read a whole session; raises SessionError on any problem with the file (a

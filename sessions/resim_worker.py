@@ -16,14 +16,22 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
+from sessions.compare import rerun_traces
+from sessions.params_timeline import ParamsTimeline
+from sessions.reader import load_session
 from sessions.resim import metrics, resimulate
 
 
 def resim_summary(path: str, strategy: str | None, overrides: list[str]) -> dict[str, Any]:
     """Re-simulate the session at `path`: `sessions.resim.metrics` plus
-    {"overlay": {time_s, original_force_mN, rerun_force_mN}}. Runs in the worker."""
-    result = resimulate(path, strategy, overrides)
-    return {**metrics(result), "overlay": result.force_overlay()}
+    {"overlay": {time_s, original_force_mN, rerun_force_mN}} and "rerun_traces" (the
+    re-run thinned for the comparison page, `sessions.compare.rerun_traces`). Runs in
+    the worker."""
+    session = load_session(path)
+    result = resimulate(session, strategy, overrides)
+    timeline = ParamsTimeline(session.metadata, session.events, session.event_positions)
+    return {**metrics(result), "overlay": result.force_overlay(),
+            "rerun_traces": rerun_traces(result, timeline)}
 
 
 def _ready() -> bool:

@@ -15,7 +15,7 @@ import json
 import re
 import threading
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +31,17 @@ CACHED_BLOCKS = 16
 # A sample's message begins with its step and twin time (`Sample.to_dict` order): the
 # twin time is read without decoding the rest; any other form is decoded whole.
 _HEAD = re.compile(rb'\{"step": -?\d+, "t_s": ([-+0-9.eE]+|-?Infinity|NaN)[,}]')
+
+
+# A sample's |tau|, read without decoding the rest ("kappa_norm" does not match).
+_NORM = re.compile(rb'"norm": ([-+0-9.eE]+|-?Infinity|NaN)[,}]')
+
+
+def _norm(data: bytes) -> float:
+    match = _NORM.search(data)
+    if match is not None:
+        return float(match.group(1))
+    return float(json.loads(data)["force_mN"]["norm"])
 
 
 def _twin_time(data: bytes) -> float:
@@ -137,6 +148,26 @@ class StreamedSession:
         except ValueError as exc:
             raise SessionError(f"{self.path}: undecodable sample near {start}: "
                                f"{exc}") from exc
+
+    def samples_at(self, indices: Sequence[int] | np.ndarray) -> list[dict[str, Any]]:
+        """The samples of `indices` (increasing, within the session), decoded."""
+        out: list[dict[str, Any]] = []
+        for index in indices:
+            out.extend(self.samples(int(index), int(index) + 1))
+        return out
+
+    def norms_mN(self) -> np.ndarray:
+        """Every sample's |tau| (mN), read a block at a time without decoding the
+        samples (SessionError if one is unreadable)."""
+        norms = np.empty(len(self), dtype=float)
+        for first in range(0, len(self), BLOCK_SAMPLES):
+            raw = self._raw(first, min(len(self), first + BLOCK_SAMPLES))
+            try:
+                norms[first:first + len(raw)] = [_norm(data) for data in raw]
+            except (ValueError, KeyError, TypeError) as exc:
+                raise SessionError(f"{self.path}: undecodable sample near {first}: "
+                                   f"{exc}") from exc
+        return norms
 
     def prefetch(self, index: int) -> None:
         """Read the block of sample `index` now (if the session has it), so that a later

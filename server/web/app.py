@@ -5,8 +5,9 @@
 (`ConsoleScene`), the stream hub, the recording and the player. `create_app(console)`
 is the FastAPI app in front of them: `/` the page, `/viser/...` viser through the
 proxy, `/api/...` the loop's routes, the sessions catalogue and recording and replay,
-all behind `RequestGuard` and the operator token. The routes, the access rules and the
-data flow: docs/architecture.md and the README's API section.
+`/compare` the comparison of two runs, all behind `RequestGuard` and the operator
+token. The routes, the access rules and the data flow: docs/architecture.md and the
+README's API section.
 """
 
 from __future__ import annotations
@@ -52,6 +53,7 @@ from server.web.auth import (
     require_operator_for_changes,
 )
 from server.web.close_codes import CLOSE_TRY_AGAIN_LATER
+from server.web.compare_api import make_compare_router
 from server.web.guard import GuardPolicy, RequestGuard, allowed_host_names, document_request_guard
 from server.web.live_api import make_console_router
 from server.web.loop_api import api_router, document_presets
@@ -275,6 +277,8 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),
                                             worker=console.player.worker))
     app.include_router(make_console_router(console.recording, console.player,
                                            on_replay_start=console.hold_still_for_replay))
+    app.include_router(make_compare_router(console.sessions_dir, console.player,
+                                           console.recording.active_paths))
     for router in extra_routers:
         app.include_router(router)
 
@@ -284,6 +288,10 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),
     @app.get("/", include_in_schema=False)
     def index() -> FileResponse:
         return FileResponse(assets / "index.html", media_type="text/html")
+
+    @app.get("/compare", include_in_schema=False)
+    def compare_page() -> FileResponse:
+        return FileResponse(assets / "compare.html", media_type="text/html")
 
     viser_http = ViserHttpProxy(lambda: console.viser_port, console.viser_secret)
 
