@@ -166,7 +166,9 @@
       charts.push(new uPlot({
         title: spec.title, width: size.width, height: size.height,
         scales: { x: { time: false } },
-        legend: { live: false },
+        // B's markers dashed, as its lines are.
+        legend: { live: false, markers: { width: 2,
+          dash: (u, i) => (u.series[i].dash ? "dashed" : "solid") } },
         cursor: { drag: { x: true, y: false } },
         axes: [
           { label: "time since the run's start (s)", labelSize: 14, size: 30,
@@ -202,7 +204,7 @@
       showMetrics(data);
       showCharts(data);
       state.status = "shown";
-      showStatus(`A: ${data.runs[0].title} · B: ${data.runs[1].title}`);
+      showStatus("");
     } catch (err) {
       state.status = "error";
       state.error = err.message;
