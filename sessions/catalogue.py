@@ -20,6 +20,7 @@ import os
 import re
 import threading
 from collections import Counter
+from collections.abc import Iterable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -43,6 +44,10 @@ class SessionNotFoundError(LookupError):
 
 class InvalidSessionIdError(ValueError):
     """An id that is not a plain session name (for example one with `/` or `..`)."""
+
+
+class SessionInUseError(RuntimeError):
+    """A session being recorded or replayed cannot be deleted now (HTTP 409)."""
 
 
 def default_sessions_dir() -> Path:
@@ -183,8 +188,29 @@ class Catalogue:
     def inspect(self, session_id: str) -> dict[str, Any]:
         return inspect_session(self.path(session_id))
 
-    def delete(self, session_id: str) -> Path:
+    def metadata(self, session_id: str) -> dict[str, Any]:
+        """A session's metadata (read through the index: cheap). SessionError for a
+        file that is not a readable session."""
+        with SessionReader(self.path(session_id)) as reader:
+            return reader.metadata
+
+    def check_deletable(self, session_id: str, recording: Iterable[Path] = (),
+                        replaying: str | None = None) -> Path:
+        """The file of a session that may be deleted: SessionInUseError while it is
+        among the files `recording` or is the session `replaying`."""
         path = self.path(session_id)
+        if path.resolve() in {Path(p).resolve() for p in recording}:
+            raise SessionInUseError(f"session {session_id!r} is being recorded; stop the "
+                                    "recording first")
+        if replaying == session_id:
+            raise SessionInUseError(f"session {session_id!r} is being replayed; leave the "
+                                    "replay first")
+        return path
+
+    def delete(self, session_id: str, recording: Iterable[Path] = (),
+               replaying: str | None = None) -> Path:
+        """Remove a session's file, unless `check_deletable` refuses (nothing removed)."""
+        path = self.check_deletable(session_id, recording, replaying)
         path.unlink()
         with self._lock:
             self._cache.pop(path, None)

@@ -81,9 +81,10 @@
     $("pick-b").replaceChildren(option(RERUN, "re-run of A (latest re-simulation)"),
       ...sessions.map((s) => option(s.id, label(s))));
     if (params.a) $("pick-a").value = params.a;
+    const other = sessions.find((s) => s.id !== $("pick-a").value);
     if (params.rerun) $("pick-b").value = RERUN;
     else if (params.b) $("pick-b").value = params.b;
-    else if (sessions.length > 1) $("pick-b").value = sessions[1].id;
+    else if (other) $("pick-b").value = other.id;
   }
 
   function fmt(value, digits) {
@@ -188,7 +189,7 @@
   }
 
   async function compare(params) {
-    if (!params.a) {
+    if (!params.a || !(params.b || params.rerun)) {
       showStatus("choose session A and B (or A's re-run), then Compare");
       return;
     }

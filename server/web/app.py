@@ -274,7 +274,8 @@ def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),
     app.include_router(operator_router())
     app.include_router(make_sessions_router(console.sessions_dir,
                                             active_paths=console.recording.active_paths,
-                                            worker=console.player.worker))
+                                            worker=console.player.worker,
+                                            replaying=lambda: console.player.session_id))
     app.include_router(make_console_router(console.recording, console.player,
                                            on_replay_start=console.hold_still_for_replay))
     app.include_router(make_compare_router(console.sessions_dir, console.player,

@@ -5,8 +5,9 @@
 - GET /api/sessions, GET | DELETE /api/sessions/{id}, GET /api/sessions/{id}/download;
 - POST /api/sessions/{id}/resim (a `ResimRequest`): re-run metrics and a force overlay.
 
-Errors: 400 bad id or override, 404 no such session, 409 deleting a session being recorded,
-422 bad body or unreadable session, 503 re-simulation failed. Details: docs/modules.md.
+Errors: 400 bad id or override, 404 no such session, 409 deleting a session being recorded
+or replayed, 422 bad body or unreadable session, 503 re-simulation failed. Details:
+docs/modules.md.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from sessions.catalogue import (
     SESSION_ID_REGEX,
     Catalogue,
     InvalidSessionIdError,
+    SessionInUseError,
     SessionNotFoundError,
 )
 from sessions.reader import SessionError
@@ -77,11 +79,13 @@ SessionIdPath = Annotated[str, PathParam(
 
 def make_router(sessions_dir: Path,
                 active_paths: Callable[[], Iterable[Path]] | None = None,
-                worker: ResimWorker | None = None) -> APIRouter:
+                worker: ResimWorker | None = None,
+                replaying: Callable[[], str | None] | None = None) -> APIRouter:
     """Routes over the sessions in `sessions_dir` (which need not exist yet).
 
     active_paths: returns the files being recorded right now; they are listed with
     status "recording" and cannot be deleted.
+    replaying: returns the id of the session being replayed (it cannot be deleted).
     worker: where re-simulations run; the live console passes its worker process, so
     that a re-simulation never holds the GIL against its control loop (default: in the
     request's thread).
@@ -132,11 +136,14 @@ def make_router(sessions_dir: Path,
 
     @router.delete("/api/sessions/{session_id}", responses=errors(400, 404, 409))
     def delete(session_id: SessionIdPath) -> dict[str, str]:
-        path = path_of(session_id)
-        if path.resolve() in active():
-            raise HTTPException(status_code=409, detail=f"session {session_id!r} is being "
-                                "recorded; stop the recording first")
-        catalogue.delete(session_id)
+        path_of(session_id)
+        try:
+            catalogue.delete(session_id, recording=active(),
+                             replaying=replaying() if replaying else None)
+        except SessionInUseError as exc:
+            raise HTTPException(status_code=409, detail=str(exc)) from exc
+        except SessionNotFoundError as exc:  # deleted meanwhile
+            raise HTTPException(status_code=404, detail=str(exc)) from exc
         return {"deleted": session_id}
 
     @router.post("/api/sessions/{session_id}/resim", responses=errors(400, 404, 409, 422, 503))

@@ -4,6 +4,7 @@ with other values, both runs' metrics side by side."""
 
 from __future__ import annotations
 
+import html
 import math
 import time
 from collections.abc import Callable
@@ -12,7 +13,7 @@ from typing import Any
 
 import viser
 
-from controller.params import PARAMS, STRATEGIES
+from controller.params import PARAMS, STRATEGIES, ControllerParams
 from controller.requests import SetMaster
 from server.runtime.loop import command_dict
 from server.runtime.loop_process import LoopProcess
@@ -25,11 +26,14 @@ from sessions.replay import SPEEDS
 # so that it cannot overwrite a change whose request is still on its way.
 OPERATOR_HOLD_S = 0.3
 NO_SESSIONS = "(no sessions yet)"
+NO_SESSION_CHOSEN = ("*Choose a session in Sessions (or replay one): its recorded values "
+                     "show here to change.*")
 AS_RECORDED = "as recorded"
 # How often the panel re-reads the sessions directory for its list (s).
 SESSION_LIST_PERIOD_S = 5.0
 # The parameters the panel's re-simulation offers to change.
 RESIM_PARAMS = ("beta_mN", "c_mN", "l_r")
+DEFAULTS = ControllerParams()
 
 
 def resim_label(name: str) -> str:
@@ -84,6 +88,28 @@ def resim_text(resim: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+# The panel's links, aligned with its markdown.
+LINKS_STYLE = "font-size:0.875em;margin:0;padding:0 10px"
+
+
+def session_links_html(session_id: str) -> str:
+    """The chosen session's links: its MCAP file, and the comparison page with it as A
+    (in a new tab: the panel is in the console page's frame)."""
+    sid = html.escape(session_id, quote=True)
+    return (f'<p style="{LINKS_STYLE}">'
+            f'<a href="/api/sessions/{sid}/download" download="{sid}.mcap">Download '
+            f'{sid}.mcap</a> · <a href="/compare?a={sid}" target="_blank" '
+            f'rel="noopener">Compare with another session</a></p>')
+
+
+def rerun_link_html(session_id: str) -> str:
+    """The comparison page with a session and its latest re-run (a new tab)."""
+    sid = html.escape(session_id, quote=True)
+    return (f'<p style="{LINKS_STYLE}"><a href="/compare?a={sid}&amp;rerun=1" '
+            f'target="_blank" rel="noopener">Compare with re-run</a>: every trace and '
+            f'both runs\' metrics</p>')
+
+
 @dataclass(frozen=True)
 class SessionsView:
     """The sessions panel's inputs, read off viser's loop."""
@@ -91,6 +117,9 @@ class SessionsView:
     recording: dict[str, Any]  # LiveRecording.state()
     player: dict[str, Any]  # ConsolePlayer.state()
     labels: dict[str, str] | None  # the dropdown (label -> id), when re-listed
+    # The session a re-simulation would run (the replayed one, else the chosen one) and
+    # its recorded parameters, when the re-simulation inputs do not show them yet.
+    resim_values: tuple[str, dict[str, Any]] | None = None
 
 
 class SessionsPanel:
@@ -118,6 +147,7 @@ class SessionsPanel:
         self._timeline_touched_at = -math.inf
         self._speed_touched_at = -math.inf
         self._resim_filled_for: str | None = None
+        self._delete_asked: str | None = None  # the session "Delete session…" asked for
         self._resim_busy = False
         self._build(gui)
 
@@ -138,6 +168,19 @@ class SessionsPanel:
                 self._start_replay))
             gui.add_button("Refresh list").on_click(
                 lambda event: self._session_action(self._refresh_sessions))
+            # Links, not buttons: a download and a new tab are the browser's to open.
+            self.session_links = gui.add_html("", visible=False)
+            self.delete_button = gui.add_button("Delete session…", hint="remove the "
+                                                "chosen session's file (asks first)")
+            self.delete_button.on_click(lambda event: self._session_action(
+                self._ask_delete))
+            self.delete_md = gui.add_markdown("", visible=False)
+            self.delete_confirm = gui.add_button("Yes, delete it", color="red",
+                                                 visible=False)
+            self.delete_confirm.on_click(lambda event: self._session_action(self._delete))
+            self.delete_cancel = gui.add_button("Keep it", visible=False)
+            self.delete_cancel.on_click(lambda event: self._session_action(
+                self._cancel_delete))
             self.replay_md = gui.add_markdown("", visible=False)
             self.replay_play = gui.add_button("Play replay", visible=False)
             self.replay_play.on_click(lambda event: self._session_action(
@@ -154,17 +197,21 @@ class SessionsPanel:
         with gui.add_folder("Re-simulate", expand_by_default=False):
             gui.add_markdown("Re-run the replayed (or chosen) session's operator inputs "
                              "with other values; the page overlays the re-run's |tau|.")
+            self.resim_hint = gui.add_markdown(NO_SESSION_CHOSEN)
             self.resim_strategy = gui.add_dropdown("strategy (re-run)",
                                                    (AS_RECORDED, *STRATEGIES),
                                                    initial_value=AS_RECORDED)
-            self.resim_inputs = {key: gui.add_number(resim_label(key), 0.0,
+            # Hidden until a session is chosen: then they show its recorded values.
+            self.resim_inputs = {key: gui.add_number(resim_label(key),
+                                                     float(getattr(DEFAULTS, key)),
                                                      min=PARAMS[key].low,
                                                      max=PARAMS[key].high,
-                                                     step=PARAMS[key].step)
+                                                     step=PARAMS[key].step, visible=False)
                                  for key in RESIM_PARAMS}
-            self.resim_button = gui.add_button("Re-simulate")
+            self.resim_button = gui.add_button("Re-simulate", visible=False)
             self.resim_button.on_click(lambda event: self._session_action(self._resimulate))
             self.resim_md = gui.add_markdown("")
+            self.resim_links = gui.add_html("", visible=False)
         self._refresh_sessions()
 
     def _session_action(self, action: Callable[[], Any]) -> None:
@@ -187,6 +234,29 @@ class SessionsPanel:
         if chosen is None:
             raise ValueError("choose a session first (record one, or Refresh list)")
         return chosen
+
+    def _chosen_id(self) -> str | None:
+        return self._session_labels.get(str(self.session_dropdown.value))
+
+    def _ask_delete(self) -> None:
+        """Ask before deleting the chosen session (refused at once while it is
+        replayed)."""
+        session_id = self._chosen_session()
+        self.player.catalogue.check_deletable(session_id, self.recording.active_paths(),
+                                              self.player.session_id)
+        self._delete_asked = session_id
+
+    def _delete(self) -> None:
+        asked, self._delete_asked = self._delete_asked, None
+        if asked is None or asked != self._chosen_id():
+            raise ValueError("choose the session again, then Delete session…")
+        self.player.catalogue.delete(asked, self.recording.active_paths(),
+                                     self.player.session_id)
+        self._refresh_sessions()
+        self.viser.run(self.show_notice, f"Deleted session **{asked}**.")
+
+    def _cancel_delete(self) -> None:
+        self._delete_asked = None
 
     def _start_replay(self) -> None:
         self.player.start(self._chosen_session())
@@ -270,7 +340,19 @@ class SessionsPanel:
         recording = self.recording.state()
         due = time.monotonic() - self._sessions_listed_at > SESSION_LIST_PERIOD_S
         labels = self._list_sessions() if due else None
-        return SessionsView(recording, self.player.state(), labels)
+        player = self.player.state()
+        target = player["session"] if player["active"] else self._chosen_id()
+        values = None
+        if target is not None and target != self._resim_filled_for:
+            if player["active"]:
+                values = (target, (player["recorded"] or {}).get("params") or {})
+            else:
+                try:
+                    values = (target, self.player.catalogue.metadata(target).get("params")
+                              or {})
+                except (LookupError, ValueError):  # gone or damaged since listed
+                    values = None
+        return SessionsView(recording, player, labels, values)
 
     def show(self, view: SessionsView) -> None:
         """On viser's loop: recording and replay controls from `view`."""
@@ -319,12 +401,47 @@ class SessionsPanel:
                 self.replay_time.value = round(min(position, slider_max), 2)
             if time.monotonic() - self._speed_touched_at > OPERATOR_HOLD_S:
                 self.replay_speed.value = speed_label(state["speed"])
-            if self._resim_filled_for != state["session"]:
-                self._resim_filled_for = state["session"]
-                recorded = (state["recorded"] or {}).get("params") or {}
-                for key, handle in self.resim_inputs.items():
-                    if isinstance(recorded.get(key), int | float):
-                        handle.value = float(recorded[key])
+        self._show_resim_values(view.resim_values,
+                                state["session"] if active else self._chosen_id())
+        self._show_session_links(state)
         self.resim_button.disabled = self._resim_busy
         if not self._resim_busy:
             self.resim_md.content = resim_text(state["resim"])
+
+    def _show_resim_values(self, values: tuple[str, dict[str, Any]] | None,
+                           target: str | None) -> None:
+        """The re-simulation inputs show the recorded values of `target`, the session a
+        re-simulation would run; hidden while there is none."""
+        shown = target is not None
+        for handle in (*self.resim_inputs.values(), self.resim_button):
+            handle.visible = shown
+        self.resim_hint.visible = not shown
+        if not shown:
+            self._resim_filled_for = None
+        elif values is not None and values[0] == target:
+            self._resim_filled_for = target
+            for key, handle in self.resim_inputs.items():
+                if isinstance(values[1].get(key), int | float):
+                    handle.value = float(values[1][key])
+
+    def _show_session_links(self, state: dict[str, Any]) -> None:
+        """Download and compare links of the chosen session, the delete confirmation,
+        and after a re-simulation, the comparison with the re-run."""
+        chosen = self._chosen_id()
+        self.session_links.visible = chosen is not None
+        if chosen is not None:
+            self.session_links.content = session_links_html(chosen)
+        asking = self._delete_asked is not None and self._delete_asked == chosen
+        if not asking:
+            self._delete_asked = None
+        self.delete_button.visible = chosen is not None and not asking
+        for handle in (self.delete_md, self.delete_confirm, self.delete_cancel):
+            handle.visible = asking
+        if asking:
+            self.delete_md.content = (f"Delete **{chosen}** for good? Its file is removed "
+                                      "from the sessions folder.")
+        resim = state["resim"]
+        rerun_of = resim.get("session") if resim.get("status") == "done" else None
+        self.resim_links.visible = rerun_of is not None
+        if rerun_of is not None:
+            self.resim_links.content = rerun_link_html(rerun_of)

@@ -6,13 +6,14 @@ folder, and to $RCM_SCREENSHOTS_DIR (docs/figures for the README) when it is set
 from __future__ import annotations
 
 import os
+import re
 import shutil
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from support.browser import BROWSER_TESTS, VIEWPORT, wait_for
+from support.browser import BROWSER_TESTS, VIEWPORT, console_page, scene_frame, wait_for
 from support.console import Served, served_console
 from support.sessions import scripted_session
 
@@ -43,8 +44,8 @@ def page(browser: Any) -> Iterator[Any]:
 
 def shown(page: Any) -> dict[str, Any]:
     """Wait for the page to show a comparison; the API's answer it shows."""
-    wait_for(lambda: page.evaluate("window.rcmCompare.status") in ("shown", "error"), 30,
-             what="the comparison")
+    wait_for(lambda: page.evaluate("window.rcmCompare && window.rcmCompare.status")
+             in ("shown", "error"), 30, what="the comparison")
     assert page.evaluate("window.rcmCompare.status") == "shown", \
         page.locator("#status").inner_text()
     return page.evaluate("window.rcmCompare.data")
@@ -53,6 +54,13 @@ def shown(page: Any) -> dict[str, Any]:
 def metric_cells(page: Any, label: str) -> list[str]:
     """The A and B cells of the metrics table's row `label`."""
     return page.locator(f'#metrics tr[data-metric="{label}"] td').all_inner_texts()[1:]
+
+
+def panel_input(page: Any, label: str) -> Any:
+    """The input of the panel control labelled `label` (viser labels the input)."""
+    frame = scene_frame(page)
+    target = frame.locator("label").get_by_text(label, exact=True).get_attribute("for")
+    return frame.locator(f'[id="{target}"]')
 
 
 def legend(page: Any) -> list[str]:
@@ -128,3 +136,49 @@ def test_a_pair_that_cannot_be_compared_says_why(served: Served, page: Any) -> N
     wait_for(lambda: page.evaluate("window.rcmCompare.status") == "error", 30,
              what="the refusal")
     assert "re-simulate it first" in page.locator("#status").inner_text()
+
+
+def test_the_console_panel_leads_to_the_comparison(served: Served, tmp_path: Path) -> None:
+    """From the console: the chosen session's download and compare links, and after a
+    re-simulation from the panel, "Compare with re-run" opens the full comparison."""
+    def sessions_panel(panel: Any) -> Any:
+        return panel.get_by_role("button", name="Start recording")
+
+    served.http.post("/api/replay/stop").raise_for_status()
+    with console_page(served.url + "/", sessions_panel) as page:
+        frame = scene_frame(page)
+        download = frame.get_by_role("link", name=re.compile(r"^Download "))
+        download.wait_for(timeout=10000)
+        chosen = download.inner_text().removeprefix("Download ").removesuffix(".mcap")
+        assert chosen in (FIXED, ADAPTIVE)
+        assert download.get_attribute("href") == f"/api/sessions/{chosen}/download"
+        fetched = served.http.get(download.get_attribute("href"))
+        assert fetched.status_code == 200 and fetched.content.startswith(b"\x89MCAP")
+        compare = frame.get_by_role("link", name="Compare with another session")
+        assert compare.get_attribute("href") == f"/compare?a={chosen}"
+        assert compare.get_attribute("target") == "_blank"
+
+        # The re-simulation inputs show the chosen session's values, not zeros.
+        frame.get_by_text("Re-simulate", exact=True).first.click()  # open the folder
+        beta = panel_input(page, "beta (re-run, mN)")
+        beta.wait_for(timeout=10000)
+        wait_for(lambda: beta.input_value() == "100", 10, what="the recorded beta")
+        beta.fill("50")
+        beta.press("Enter")
+        button = frame.get_by_role("button", name="Re-simulate", exact=True)
+        button.scroll_into_view_if_needed()
+        button.click()
+        wait_for(lambda: served.http.get("/api/replay/resim").json()["status"] == "done",
+                 60, what="the re-simulation")
+        link = frame.get_by_role("link", name="Compare with re-run")
+        link.wait_for(timeout=10000)
+        assert link.get_attribute("href") == f"/compare?a={chosen}&rerun=1"
+        save_screenshot(page, tmp_path, "console_panel_compare_link.png")
+        with page.context.expect_page() as opened:
+            link.click()
+        comparison = opened.value
+        data = shown(comparison)
+        assert data["runs"][1]["kind"] == "rerun"
+        assert data["runs"][1]["changes"] == {"beta_mN": 50.0}
+        assert metric_cells(comparison, "mean |τ| (mN)")[1] == \
+            f"{data['runs'][1]['metrics']['mean_force_mN']:.1f}"

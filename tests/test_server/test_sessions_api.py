@@ -181,6 +181,19 @@ def test_active_recordings_are_marked_and_protected(sessions_dir):
         assert active.exists()
 
 
+def test_the_session_being_replayed_is_not_deleted(sessions_dir):
+    replayed: list[str | None] = ["20250101-110000-live"]
+    app = FastAPI()
+    app.include_router(make_router(sessions_dir, replaying=lambda: replayed[0]))
+    with TestClient(app) as client:
+        refused = client.delete("/api/sessions/20250101-110000-live")
+        assert refused.status_code == 409 and "being replayed" in refused.text
+        assert (sessions_dir / "20250101-110000-live.mcap").exists()
+        replayed[0] = None  # the replay left
+        assert client.delete("/api/sessions/20250101-110000-live").status_code == 200
+        assert not (sessions_dir / "20250101-110000-live.mcap").exists()
+
+
 def test_resim_endpoint_overlays_force_traces(client):
     same = client.post("/api/sessions/20250101-110000-live/resim", json={})
     assert same.status_code == 200
