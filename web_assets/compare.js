@@ -1,5 +1,5 @@
 // The comparison page: two recorded sessions, or a session and the console's latest
-// re-run of it, from GET /api/compare. Both runs' metrics side by side and every trace
+// re-run of it, from GET /api/compare (or /api/compare/rerun). Both runs' metrics side by side and every trace
 // overlaid (A solid, B dashed), each run with its own beta lines. The pair comes from
 // the URL (?a=ID&b=ID or ?a=ID&rerun=1) or the two dropdowns. Read-only: no request
 // here changes anything.
@@ -195,12 +195,14 @@
     }
     const search = new URLSearchParams({ a: params.a });
     if (params.rerun) search.set("rerun", "1");
-    else if (params.b) search.set("b", params.b);
+    else search.set("b", params.b);
     history.replaceState(null, "", `/compare?${search}`);
     state.status = "loading";
     showStatus("reading both runs…");
     try {
-      const data = await getJson(`/api/compare?${search}`);
+      const data = await getJson(params.rerun
+        ? `/api/compare/rerun?${new URLSearchParams({ a: params.a })}`
+        : `/api/compare?${search}`);
       state.data = data;
       showMetrics(data);
       showCharts(data);

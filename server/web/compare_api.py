@@ -1,7 +1,7 @@
 """The comparison page's read-only route (web_assets/compare.html):
 
-    GET /api/compare?a=ID&b=ID      two recorded sessions
-    GET /api/compare?a=ID&rerun=1   a session and the console's latest re-run of it
+    GET /api/compare?a=ID&b=ID       two recorded sessions
+    GET /api/compare/rerun?a=ID      a session and the console's latest re-run of it
 
 Both runs' traces, thinned (`sessions.compare`), and metrics: a session's as the
 catalogue inspects them, a re-run's as the re-simulation computed them; the run that
@@ -9,8 +9,8 @@ is not the reference also gets the force reduction and angle range against it (t
 reference: the fixed strategy's run when exactly one of them is, else A). Reading a
 long session takes seconds: it runs on the server's threads, at most
 MAX_COMPARISONS at once (more are answered 409), and the result is kept per file
-version. Errors: 400 bad id or query, 404 no such session, 409 busy, being recorded or
-no re-run, 422 unreadable session.
+version. Errors: 400 bad id, 404 no such session, 409 busy, being recorded or no
+re-run, 422 unreadable session or query.
 """
 
 from __future__ import annotations
@@ -113,22 +113,14 @@ def make_compare_router(sessions_dir: Path, player: ConsolePlayer,
                 "identical": resim.get("identical"), "metrics": resim.get("rerun"),
                 "traces": resim["rerun_traces"]}
 
-    @router.get("/compare", summary="two runs' traces and metrics, for the comparison page",
-                responses=errors(400, 404, 409, 422))
-    def compare(a: Annotated[str, SessionIdQuery],
-                b: Annotated[str | None, SessionIdQuery] = None,
-                rerun: Annotated[bool, Query(description="compare A with the console's "
-                                             "latest re-run of it (in place of b)")] = False,
-                ) -> dict[str, Any]:
-        if (b is None) == (not rerun):
-            raise HTTPException(400, "give b (a second session) or rerun=1 (A's re-run), "
-                                "not both")
+    def compared(first_of: Callable[[], dict[str, Any]],
+                 second_of: Callable[[dict[str, Any]], dict[str, Any]]) -> dict[str, Any]:
         if not slots.acquire(blocking=False):
             raise HTTPException(409, f"{MAX_COMPARISONS} comparisons are being read; "
                                 "try again when they are done")
         try:
-            first = recorded_run(a)
-            second = rerun_run(a, first) if rerun else recorded_run(str(b))
+            first = first_of()
+            second = second_of(first)
         except InvalidSessionIdError as exc:
             raise HTTPException(400, str(exc)) from exc
         except SessionNotFoundError as exc:
@@ -145,5 +137,16 @@ def make_compare_router(sessions_dir: Path, player: ConsolePlayer,
             run["relative"] = None if k == ref else relative_to(run["metrics"],
                                                                   runs[ref]["metrics"])
         return finite({"runs": runs, "reference": ref})
+
+    @router.get("/compare", summary="two sessions' traces and metrics, for the comparison "
+                "page", responses=errors(400, 404, 409, 422))
+    def compare(a: Annotated[str, SessionIdQuery],
+                b: Annotated[str, SessionIdQuery]) -> dict[str, Any]:
+        return compared(lambda: recorded_run(a), lambda first: recorded_run(b))
+
+    @router.get("/compare/rerun", summary="a session and the console's latest re-run of "
+                "it, for the comparison page", responses=errors(400, 404, 409, 422))
+    def compare_rerun(a: Annotated[str, SessionIdQuery]) -> dict[str, Any]:
+        return compared(lambda: recorded_run(a), lambda first: rerun_run(a, first))
 
     return router

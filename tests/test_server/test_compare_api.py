@@ -45,6 +45,9 @@ class Served:
     def get(self, **params: Any) -> Any:
         return self.client.get("/api/compare", params=params)
 
+    def rerun(self, **params: Any) -> Any:
+        return self.client.get("/api/compare/rerun", params=params)
+
 
 @pytest.fixture(scope="module")
 def served(sessions_dir: Path) -> Iterator[Served]:
@@ -104,11 +107,11 @@ def test_a_long_session_is_thinned_and_keeps_its_peak(served: Served,
 
 
 def test_a_session_and_its_rerun(served: Served) -> None:
-    refused = served.get(a=LIVE, rerun=1)
+    refused = served.rerun(a=LIVE)
     assert refused.status_code == 409 and "re-simulate it first" in refused.text
     served.player.start(LIVE)
     served.player.resimulate(None, ["beta_mN=20"])
-    response = served.get(a=LIVE, rerun=1)
+    response = served.rerun(a=LIVE)
     assert response.status_code == 200, response.text
     recorded, rerun = response.json()["runs"]
     resim = served.player.resim_state()
@@ -124,17 +127,16 @@ def test_a_session_and_its_rerun(served: Served) -> None:
     # The recorded run's numbers are those the stream's replay state does not carry.
     assert "rerun_traces" not in served.player.state()["resim"]
     # Another session has no re-run.
-    assert served.get(a=FIXED, rerun=1).status_code == 409
+    assert served.rerun(a=FIXED).status_code == 409
     served.player.stop()
 
 
 @pytest.mark.parametrize(("params", "status", "words"), [
-    ({"a": ADAPTIVE}, 400, "give b"),
-    ({"a": ADAPTIVE, "b": FIXED, "rerun": 1}, 400, "not both"),
+    ({"a": ADAPTIVE}, 422, "missing"),
     ({"a": "../etc", "b": FIXED}, 400, "invalid session id"),
     ({"a": ADAPTIVE, "b": "nope"}, 404, "no session"),
     ({"a": ADAPTIVE, "b": "20250101-120000-broken"}, 422, "broken"),
-    ({"a": ADAPTIVE, "b": FIXED, "rerun": "maybe"}, 422, "rerun"),
+    ({"a": ADAPTIVE, "b": "x" * 201}, 422, "string_too_long"),
 ])
 def test_requests_that_cannot_be_answered(served: Served, params: dict[str, Any],
                                           status: int, words: str) -> None:
