@@ -49,19 +49,30 @@ def console_page(url: str, panel_ready: Callable[[Any], Any]) -> Iterator[Any]:
     with playwright_sync.sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
-            page = browser.new_page(viewport=VIEWPORT)
-            page.goto(url)
-            # The panel only takes a client's input after its first camera message,
-            # which is also when the server counts it as connected.
-            wait_for(lambda: api(url, "/api/health")["viser_clients"] >= 1, 60,
-                     "the viser client to connect")
-            panel_ready(scene_frame(page)).wait_for(timeout=90000)
-            wait_for(lambda: page.evaluate("window.rcmConsole.messages") > 5, 20,
-                     "the stream")
-            dismiss_software_rendering_notice(page)
-            yield page
+            with console_page_in(browser, url, panel_ready) as page:
+                yield page
         finally:
             browser.close()
+
+
+@contextlib.contextmanager
+def console_page_in(browser: Any, url: str, panel_ready: Callable[[Any], Any]
+                    ) -> Iterator[Any]:
+    """`console_page` in a browser already launched (a module's `browser` fixture)."""
+    page = browser.new_page(viewport=VIEWPORT)
+    try:
+        page.goto(url)
+        # The panel only takes a client's input after its first camera message,
+        # which is also when the server counts it as connected.
+        wait_for(lambda: api(url, "/api/health")["viser_clients"] >= 1, 60,
+                 "the viser client to connect")
+        panel_ready(scene_frame(page)).wait_for(timeout=90000)
+        wait_for(lambda: page.evaluate("window.rcmConsole.messages") > 5, 20,
+                 "the stream")
+        dismiss_software_rendering_notice(page)
+        yield page
+    finally:
+        page.close()
 
 
 def dismiss_software_rendering_notice(page: Any) -> None:

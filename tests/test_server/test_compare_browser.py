@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from support.browser import BROWSER_TESTS, VIEWPORT, console_page, scene_frame, wait_for
+from support.browser import BROWSER_TESTS, VIEWPORT, console_page_in, scene_frame, wait_for
 from support.console import Served, served_console
 from support.sessions import scripted_session
 
@@ -138,14 +138,15 @@ def test_a_pair_that_cannot_be_compared_says_why(served: Served, page: Any) -> N
     assert "re-simulate it first" in page.locator("#status").inner_text()
 
 
-def test_the_console_panel_leads_to_the_comparison(served: Served, tmp_path: Path) -> None:
+def test_the_console_panel_leads_to_the_comparison(served: Served, browser: Any,
+                                                   tmp_path: Path) -> None:
     """From the console: the chosen session's download and compare links, and after a
     re-simulation from the panel, "Compare with re-run" opens the full comparison."""
     def sessions_panel(panel: Any) -> Any:
         return panel.get_by_role("button", name="Start recording")
 
     served.http.post("/api/replay/stop").raise_for_status()
-    with console_page(served.url + "/", sessions_panel) as page:
+    with console_page_in(browser, served.url + "/", sessions_panel) as page:
         frame = scene_frame(page)
         download = frame.get_by_role("link", name=re.compile(r"^Download "))
         download.wait_for(timeout=10000)
@@ -163,15 +164,23 @@ def test_the_console_panel_leads_to_the_comparison(served: Served, tmp_path: Pat
         beta = panel_input(page, "beta (re-run, mN)")
         beta.wait_for(timeout=10000)
         wait_for(lambda: beta.input_value() == "100", 10, what="the recorded beta")
-        beta.fill("50")
+        beta.fill("40")
         beta.press("Enter")
         button = frame.get_by_role("button", name="Re-simulate", exact=True)
         button.scroll_into_view_if_needed()
         button.click()
-        wait_for(lambda: served.http.get("/api/replay/resim").json()["status"] == "done",
-                 60, what="the re-simulation")
+        wait_for(lambda: (r := served.http.get("/api/replay/resim").json())["status"]
+                 == "done" and r["changes"] == {"beta_mN": 40.0}, 60,
+                 what="the re-simulation")
         link = frame.get_by_role("link", name="Compare with re-run")
         link.wait_for(timeout=10000)
+        # The panel's own table shows both runs' force numbers (a bare | of "mean |tau|"
+        # once ended the cell, as viser renders markdown).
+        resim = served.http.get("/api/replay/resim").json()
+        row = frame.locator("tr", has=frame.locator("td", has_text="mean |tau| (mN)"))
+        assert row.locator("td").all_inner_texts() == [
+            "mean |tau| (mN)", f"{resim['original']['mean_force_mN']:.0f}",
+            f"{resim['rerun']['mean_force_mN']:.0f}"]
         assert link.get_attribute("href") == f"/compare?a={chosen}&rerun=1"
         save_screenshot(page, tmp_path, "console_panel_compare_link.png")
         with page.context.expect_page() as opened:
@@ -179,6 +188,6 @@ def test_the_console_panel_leads_to_the_comparison(served: Served, tmp_path: Pat
         comparison = opened.value
         data = shown(comparison)
         assert data["runs"][1]["kind"] == "rerun"
-        assert data["runs"][1]["changes"] == {"beta_mN": 50.0}
+        assert data["runs"][1]["changes"] == {"beta_mN": 40.0}
         assert metric_cells(comparison, "mean |τ| (mN)")[1] == \
             f"{data['runs'][1]['metrics']['mean_force_mN']:.1f}"
