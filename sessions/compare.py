@@ -1,11 +1,11 @@
 """Two runs side by side, for the console's comparison page: each run's traces thinned
 to a bounded number of points, and what one run's metrics are relative to the other's.
 
-`session_traces(path)` reads a recorded session (two cheap passes and one decode of the
-kept samples); `rerun_traces(result)` thins a re-simulation's re-run, with the values
-the re-run held; `relative_to(metrics, reference)` is the paper's force reduction and
-angle range of one run against another. Why the thinning keeps each bucket's lowest
-and highest |tau|: docs/modules.md.
+`session_traces(path)` reads a recorded session (one pass for the index and |tau|, one
+that decodes only the kept samples); `rerun_traces(result, timeline)` thins a
+re-simulation's re-run, with the values the re-run held; `relative_to(metrics,
+reference)` is the paper's force reduction and angle range of one run against another.
+Why the thinning keeps each bucket's lowest and highest |tau|: docs/modules.md.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ def session_traces(path: str | Path, max_points: int = MAX_COMPARE_POINTS) -> di
     session = StreamedSession.open(path)
     try:
         timeline = ParamsTimeline(session.metadata, session.events, session.event_positions)
-        indices = thinned_indices(session.norms_mN(), max_points)
+        indices = thinned_indices(session.sample_norm_mN, max_points)
         samples = session.samples_at(indices)
     finally:
         session.close()

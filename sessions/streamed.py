@@ -1,7 +1,7 @@
 """A session read on demand, for replay: an index in memory, the samples from the file.
 
 `StreamedSession.open(path)` checks the file and reads it once, keeping per sample only
-its session time, log time, step and twin time, and keeping every event. Samples are
+its session time, log time, twin time and |tau|, and keeping every event. Samples are
 read back from the file when asked for (`sample`, `samples`), a block at a time
 through MCAP's chunk index, and only a few blocks are held, undecoded. So replaying a
 session costs memory in proportion to its length in numbers, not in samples.
@@ -55,14 +55,14 @@ class StreamedSession:
     """A session file held open for replay. Build it with `open`; `close()` ends it.
 
     sample_times_s: session time of each sample (s, non-decreasing); sample_t_s: its
-    twin time (s; it falls back at a recorded reset). events: decoded
-    {kind, step, t_s, data} dicts with event_times_s; event_positions: how many
+    twin time (s; it falls back at a recorded reset); sample_norm_mN: its |tau| (mN).
+    events: decoded {kind, step, t_s, data} dicts with event_times_s; event_positions: how many
     samples were recorded before each event (an event at position p applies to the
     samples from p on)."""
 
     def __init__(self, reader: SessionReader, log_times_ns: np.ndarray, t_s: np.ndarray,
-                 events: list[dict[str, Any]], event_log_times_ns: list[int],
-                 event_positions: list[int]) -> None:
+                 norm_mN: np.ndarray, events: list[dict[str, Any]],
+                 event_log_times_ns: list[int], event_positions: list[int]) -> None:
         self._reader = reader
         self._lock = threading.Lock()
         self._blocks: OrderedDict[int, list[bytes]] = OrderedDict()
@@ -71,6 +71,7 @@ class StreamedSession:
         self.sample_log_times_ns = log_times_ns
         self.sample_times_s = (log_times_ns - reader.start_ns) / 1e9
         self.sample_t_s = t_s
+        self.sample_norm_mN = norm_mN
         self.events = events
         self.event_times_s = [(ns - reader.start_ns) / 1e9 for ns in event_log_times_ns]
         self.event_positions = event_positions
@@ -86,6 +87,7 @@ class StreamedSession:
             reader.verify()
             log_times: list[int] = []
             t_s: list[float] = []
+            norms: list[float] = []
             events: list[dict[str, Any]] = []
             event_log_times: list[int] = []
             positions: list[int] = []
@@ -93,11 +95,13 @@ class StreamedSession:
                 if topic == SAMPLE_TOPIC:
                     try:
                         time_s = _twin_time(message.data)
+                        norm = _norm(message.data)
                     except (ValueError, KeyError, TypeError) as exc:
                         raise SessionError(f"{reader.path}: undecodable sample at log time "
                                            f"{message.log_time}: {exc}") from exc
                     log_times.append(message.log_time)
                     t_s.append(time_s)
+                    norms.append(norm)
                 else:
                     events.append(reader.decode(topic, message).data)
                     event_log_times.append(message.log_time)
@@ -110,8 +114,8 @@ class StreamedSession:
             if np.any(np.diff(times) <= 0):
                 raise SessionError(f"{reader.path}: two samples share a log time or are "
                                    "out of order; it was not written by rcm-console")
-            return cls(reader, times, np.array(t_s, dtype=float), events, event_log_times,
-                       positions)
+            return cls(reader, times, np.array(t_s, dtype=float),
+                       np.array(norms, dtype=float), events, event_log_times, positions)
         except BaseException:
             reader.close()
             raise
@@ -155,19 +159,6 @@ class StreamedSession:
         for index in indices:
             out.extend(self.samples(int(index), int(index) + 1))
         return out
-
-    def norms_mN(self) -> np.ndarray:
-        """Every sample's |tau| (mN), read a block at a time without decoding the
-        samples (SessionError if one is unreadable)."""
-        norms = np.empty(len(self), dtype=float)
-        for first in range(0, len(self), BLOCK_SAMPLES):
-            raw = self._raw(first, min(len(self), first + BLOCK_SAMPLES))
-            try:
-                norms[first:first + len(raw)] = [_norm(data) for data in raw]
-            except (ValueError, KeyError, TypeError) as exc:
-                raise SessionError(f"{self.path}: undecodable sample near {first}: "
-                                   f"{exc}") from exc
-        return norms
 
     def prefetch(self, index: int) -> None:
         """Read the block of sample `index` now (if the session has it), so that a later

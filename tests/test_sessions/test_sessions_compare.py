@@ -44,7 +44,7 @@ def test_session_traces_read_the_norms_without_decoding(tmp_path: Path) -> None:
     samples, _ = hand_driven_session(path, steps=60)
     session = StreamedSession.open(path)
     try:
-        assert session.norms_mN().tolist() == [s.tau_norm_mN for s in samples]
+        assert session.sample_norm_mN.tolist() == [s.tau_norm_mN for s in samples]
         assert session.samples_at([0, 5, 59]) == [samples[i].to_dict() for i in (0, 5, 59)]
     finally:
         session.close()
