@@ -1,7 +1,8 @@
 """The comparison page (web_assets/compare.html) in headless Chromium: two recorded
 sessions, then a session and its re-run, chosen by URL and by the dropdowns; both runs'
-metrics shown side by side and every trace overlaid. The screenshot goes to the test's
-folder, and to $RCM_SCREENSHOTS_DIR (docs/figures for the README) when it is set."""
+metrics shown side by side and every trace overlaid. The screenshots go to the test's
+folder, the README's (console_compare.png) also to $RCM_SCREENSHOTS_DIR (docs/figures)
+when it is set."""
 
 from __future__ import annotations
 
@@ -67,10 +68,11 @@ def legend(page: Any) -> list[str]:
     return [text.strip() for text in page.locator(".u-legend .u-label").all_inner_texts()]
 
 
-def save_screenshot(page: Any, folder: Path, name: str) -> Path:
+def save_screenshot(page: Any, folder: Path, name: str, readme: bool = False) -> Path:
+    """The page's screenshot in `folder`; the README's also in $RCM_SCREENSHOTS_DIR."""
     shot = folder / name
     page.screenshot(path=str(shot), full_page=True)
-    if os.environ.get(SCREENSHOTS_ENV):
+    if readme and os.environ.get(SCREENSHOTS_ENV):
         target = Path(os.environ[SCREENSHOTS_ENV])
         target.mkdir(parents=True, exist_ok=True)
         shutil.copy(shot, target / name)
@@ -128,7 +130,7 @@ def test_a_session_and_its_rerun_chosen_in_the_dropdowns(served: Served, page: A
     # The re-run's beta line is its own: 50 mN, where A's is the recorded one.
     assert set(rerun["traces"]["columns"]["beta"]) == {50.0}
     assert set(recorded["traces"]["columns"]["beta"]) != {50.0}
-    save_screenshot(page, tmp_path, "console_compare.png")
+    save_screenshot(page, tmp_path, "console_compare.png", readme=True)
 
 
 def test_a_pair_that_cannot_be_compared_says_why(served: Served, page: Any) -> None:
