@@ -26,10 +26,14 @@ from sessions.scene import (
     EYE_COLOUR,
     EYE_LINE_COLOUR,
     EYE_OPACITY,
+    LABEL_HEIGHT_MM,
+    LEADER_THICKNESS_MM,
     MM_PER_M,
     TOOL_COLOUR,
     TOOL_RADIUS_MM,
+    Arrow,
     Colour,
+    Label,
     Sphere,
     circle_points,
     twin_markers,
@@ -81,6 +85,31 @@ def _line(points_mm: Iterable[Iterable[float]], thickness_mm: float, rgb: Colour
             "colors": [], "indices": []}
 
 
+def _arrow(arrow: Arrow) -> list[dict[str, Any]]:
+    """An arrow along Foxglove's x, its head inside its length; none of no length."""
+    if arrow.length_mm <= 1e-9:
+        return []
+    head_mm = min(ARROW_HEAD_LENGTH_MM, arrow.length_mm)
+    return [{
+        "pose": {"position": _vector3(arrow.start_mm),
+                 "orientation": _rotation_from(np.array([1.0, 0.0, 0.0]),
+                                               (arrow.end_mm - arrow.start_mm)
+                                               / arrow.length_mm)},
+        "shaft_length": (arrow.length_mm - head_mm) / MM_PER_M,
+        "shaft_diameter": 2 * ARROW_SHAFT_RADIUS_MM / MM_PER_M,
+        "head_length": head_mm / MM_PER_M,
+        "head_diameter": 2 * ARROW_HEAD_RADIUS_MM / MM_PER_M,
+        "color": colour(arrow.colour)}]
+
+
+def _text(label: Label) -> dict[str, Any]:
+    """A label's text, in its marker's colour (Foxglove has no anchor: it stands at the
+    leader line's end)."""
+    return {"pose": {"position": _vector3(label.text_mm), "orientation": _IDENTITY},
+            "billboard": True, "font_size": LABEL_HEIGHT_MM / MM_PER_M,
+            "scale_invariant": False, "color": colour(label.colour), "text": label.text}
+
+
 def _entity(entity_id: str, stamp: dict[str, int], frame_id: str = "base",
             **primitives: list[dict[str, Any]]) -> dict[str, Any]:
     entity: dict[str, Any] = {
@@ -128,20 +157,6 @@ class SceneGeometry:
             eye_centre_mm=self.eye_centre_mm, gimbal_a_mm=sample["gimbal_a_mm"],
             tool_axis=sample["tool_axis"], force_xyz_mN=(force["x"], force["y"], force["z"]),
             force_norm_mN=float(force["norm"]), beta_mN=self.beta_mN, c_mN=self.c_mN)
-        arrow = markers.force
-        arrows = []
-        if arrow.length_mm > 1e-9:
-            head_mm = min(ARROW_HEAD_LENGTH_MM, arrow.length_mm)
-            arrows.append({
-                "pose": {"position": _vector3(arrow.start_mm),
-                         "orientation": _rotation_from(
-                             np.array([1.0, 0.0, 0.0]),
-                             (arrow.end_mm - arrow.start_mm) / arrow.length_mm)},
-                "shaft_length": (arrow.length_mm - head_mm) / MM_PER_M,
-                "shaft_diameter": 2 * ARROW_SHAFT_RADIUS_MM / MM_PER_M,
-                "head_length": head_mm / MM_PER_M,
-                "head_diameter": 2 * ARROW_HEAD_RADIUS_MM / MM_PER_M,
-                "color": colour(arrow.colour)})
         r = self.eye_radius_mm * 1.002
         cannula_d = 2 * CANNULA_RADIUS_MM / MM_PER_M
         return {"deletions": [], "entities": [
@@ -165,10 +180,9 @@ class SceneGeometry:
             _entity("rcm_point", stamp, spheres=[_sphere(markers.rcm)]),
             _entity("pivot", stamp, spheres=[] if markers.pivot is None else [
                 _sphere(markers.pivot)]),
-            _entity("force", stamp, arrows=arrows, texts=[{
-                "pose": {"position": _vector3(np.add(markers.trocar_mm, (0.0, 0.0, 2.0))),
-                         "orientation": _IDENTITY},
-                "billboard": True, "font_size": 14.0, "scale_invariant": True,
-                "color": colour((255, 255, 255)),
-                "text": f"|tau| {force['norm']:.0f} mN  {sample['module']}"}]),
+            _entity("force", stamp, arrows=_arrow(markers.force)),
+            _entity("force_scale", stamp, arrows=_arrow(markers.force_scale)),
+            _entity("labels", stamp, texts=[_text(label) for label in markers.labels],
+                    lines=[_line((label.at_mm, label.text_mm), LEADER_THICKNESS_MM,
+                                 label.colour) for label in markers.labels]),
         ]}

@@ -1,6 +1,6 @@
-"""The viser control panel: e-stop and status first, then strategy and parameters,
-the virtual master and its presets, the eye rotation, run controls, the sessions
-folders (`SessionsPanel`) and the legend.
+"""The viser control panel: e-stop and status first, then where to start (the presets
+and the camera views), strategy and parameters, the virtual master, the eye rotation,
+run controls, the sessions folders (`SessionsPanel`) and the legend.
 
 Every control sends its change to the loop and is re-synchronised from the loop's
 state, so a change made through the API shows here and a refused change springs back.
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any
@@ -38,6 +38,8 @@ from controller.simulation import Sample
 from server.runtime.loop import LoopStatus
 from server.runtime.loop_process import LoopProcess
 from server.web.auth import OPEN_ACCESS, OperatorAccess
+from server.web.camera_views import CameraView, point_camera
+from server.web.confirm_click import ConfirmClick
 from server.web.panel_access import PanelAccess
 from server.web.sessions_panel import OPERATOR_HOLD_S, SessionsPanel, SessionsView
 from server.web.viser_loop import ViserLoop
@@ -64,6 +66,10 @@ class _Binding:
     pending: Future[Any] | None = field(default=None)
 
 
+START_HERE = ("**Start here:** play a preset, or drive the master (arrows, W / S); "
+              "*Trocar close-up* shows the markers by name.")
+PRESET_LABELS = {"signal-set": "Paper signal set", "sweep": "Sweep"}
+
 KEYBOARD = ("**Keyboard** (console page): arrows: theta1 / theta2; W / S: insert / retract; "
             "release to stop; Esc: emergency stop.")
 
@@ -71,13 +77,16 @@ KEYBOARD = ("**Keyboard** (console page): arrows: theta1 / theta2; W / S: insert
 class ConsolePanel:
     """Builds the panel on `server`'s GUI; `read` (any thread) then `show` (viser's
     loop) bring it up to date. viser calls the controls' callbacks on its threads and
-    they only queue requests on the loop."""
+    they only queue requests on the loop. camera_views: the 3D view's camera presets by
+    name (`TwinView.camera_views`); a click moves that browser's camera only."""
 
     def __init__(self, server: viser.ViserServer, viser_loop: ViserLoop, loop: LoopProcess,
                  recording: LiveRecording | None = None,
                  player: ConsolePlayer | None = None,
-                 access: OperatorAccess = OPEN_ACCESS) -> None:
+                 access: OperatorAccess = OPEN_ACCESS,
+                 camera_views: Callable[[], Mapping[str, CameraView]] | None = None) -> None:
         self.server = server
+        self.camera_views = camera_views
         self.viser = viser_loop
         self.loop = loop
         self.recording = recording
@@ -91,9 +100,12 @@ class ConsolePanel:
         self.param_controls: dict[str, Any] = {}
         self._notice_until = 0.0
         self._build()
-        # With an operator token, every control but the e-stop is locked for viewers
-        # until they enter the token in the panel.
-        self.panel_access = PanelAccess(server, access, open_controls=[self.estop_button],
+        # With an operator token, every control but the e-stop (and the camera views,
+        # which move no robot) is locked for viewers until they enter the token.
+        open_controls = [self.estop_button]
+        if self.view_group is not None:
+            open_controls.append(self.view_group)
+        self.panel_access = PanelAccess(server, access, open_controls=open_controls,
                                         place_after=self.estop_reset_button)
 
     def _build(self) -> None:
@@ -111,8 +123,22 @@ class ConsolePanel:
         self.status_md = gui.add_markdown("waiting for the first sample")
         self.notice_md = gui.add_markdown("", visible=False)
         self.estop_button.on_click(self._clicked(lambda: EStop(source="panel")))
-        self.estop_reset_button.on_click(
-            self._clicked(lambda: EStopReset(source="panel")))
+        # Resets ask for a second click; the stop itself never does.
+        self._confirmed(self.estop_reset_button, lambda: EStopReset(source="panel"))
+
+        # Where to start, above the fold at 1280x800: the presets and the camera views.
+        gui.add_markdown(START_HERE)
+        names = sorted(self.loop.presets)
+        if names:
+            group = gui.add_button_group("presets", [PRESET_LABELS.get(n, n) for n in names])
+            by_label = {PRESET_LABELS.get(n, n): n for n in names}
+            group.on_click(lambda event: self._report(
+                self.loop.request(PlayPreset(by_label[event.target.value], source="panel"))))
+            self._motion_groups.append(group)  # button groups cannot be disabled
+        self.view_group = None
+        if self.camera_views is not None:
+            self.view_group = gui.add_button_group("view", tuple(self.camera_views()))
+            self.view_group.on_click(self._view_clicked)
 
         with gui.add_folder("Strategy and parameters"):
             strategy = gui.add_dropdown("strategy", STRATEGIES, initial_value=params.strategy)
@@ -144,14 +170,6 @@ class ConsolePanel:
                 handle.on_update(self._master_changed(binding))
             stop = gui.add_button("Stop master")
             stop.on_click(self._clicked(lambda: SetMaster(source="panel")))
-            names = sorted(self.loop.presets)
-            if names:
-                labels = {"signal-set": "Paper signal set", "sweep": "Sweep"}
-                group = gui.add_button_group("presets", [labels.get(n, n) for n in names])
-                by_label = {labels.get(n, n): n for n in names}
-                group.on_click(lambda event: self._report(
-                    self.loop.request(PlayPreset(by_label[event.target.value], source="panel"))))
-                self._motion_groups.append(group)  # button groups cannot be disabled
             self._motion_controls.extend(self.master_sliders)
 
         with gui.add_folder("Eye"):
@@ -171,19 +189,32 @@ class ConsolePanel:
             self.pause_button.on_click(self._clicked(lambda: (
                 Resume if self.loop.status.paused else Pause)(source="panel")))
             reset = gui.add_button("Reset twin")
-            reset.on_click(self._clicked(lambda: Reset(source="panel")))
+            self._confirmed(reset, lambda: Reset(source="panel"))
             self._motion_controls.append(reset)
-            gui.add_button("Reset learning").on_click(
-                self._clicked(lambda: ResetLearning(source="panel")))
+            self._confirmed(gui.add_button("Reset learning"),
+                            lambda: ResetLearning(source="panel"))
 
         self.sessions: SessionsPanel | None = None
         if self.recording is not None and self.player is not None:
             self.sessions = SessionsPanel(gui, self.viser, self.loop, self.recording,
                                           self.player, self._motion_controls,
-                                          self._motion_groups, self._show_notice)
+                                          self._motion_groups, self._show_notice,
+                                          self.server)
 
         with gui.add_folder("Legend", expand_by_default=False):
             gui.add_markdown(LEGEND + "\n\n" + KEYBOARD)
+
+    def _view_clicked(self, event: viser.GuiEvent) -> None:
+        """A camera view for the browser that asked (viser's thread pool)."""
+        if event.client is None or self.camera_views is None:
+            return
+        view = self.camera_views()[str(event.target.value)]
+        self.viser.run(point_camera, event.client.camera, view)
+
+    def _confirmed(self, button: Any, request: Callable[[], Request]) -> None:
+        """`button` sends `request` on a confirmed click (`ConfirmClick`)."""
+        ConfirmClick(self.server, button, self.viser,
+                     lambda: self._report(self.loop.request(request())))
 
     def _show_notice(self, text: str) -> None:
         """On viser's loop: a notice shown for a few seconds."""

@@ -52,7 +52,8 @@ class ConsoleScene:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.view = TwinView(server, robot, eye)
-        self.panel = ConsolePanel(server, self.viser, loop, recording, player, access)
+        self.panel = ConsolePanel(server, self.viser, loop, recording, player, access,
+                                  self.view.camera_views)
 
     def start(self) -> None:
         if self._thread is not None:

@@ -16,6 +16,7 @@ from controller.params import PARAMS, STRATEGIES
 from controller.requests import SetMaster
 from server.runtime.loop import command_dict
 from server.runtime.loop_process import LoopProcess
+from server.web.client_text import ClientText
 from server.web.viser_loop import ViserLoop
 from sessions.live import LiveRecording
 from sessions.player import ConsolePlayer
@@ -99,13 +100,15 @@ class SessionsPanel:
     motion_controls, motion_groups: the panel's inputs that move the live twin, disabled
     (or hidden, for button groups, which viser cannot disable) during a replay.
     show_notice: shows a refusal in the panel (on viser's loop).
+    server: the viser server, for the fields each browser has its own of (`ClientText`).
     Callbacks run on viser's threads and may block briefly; `show` runs on viser's loop.
     """
 
     def __init__(self, gui: Any, viser_loop: ViserLoop, loop: LoopProcess,
                  recording: LiveRecording, player: ConsolePlayer,
                  motion_controls: list[Any], motion_groups: list[Any],
-                 show_notice: Callable[[str], None]) -> None:
+                 show_notice: Callable[[str], None], server: viser.ViserServer) -> None:
+        self.server = server
         self.viser = viser_loop
         self.loop = loop
         self.recording = recording
@@ -122,13 +125,15 @@ class SessionsPanel:
         self._build(gui)
 
     def _build(self, gui: Any) -> None:
-        with gui.add_folder("Sessions"):
-            self.record_label = gui.add_text("recording label", "",
-                                             hint="added to the file name (optional)")
-            self.record_button = gui.add_button("Start recording", color="red",
+        with gui.add_folder("Sessions") as folder:
+            # Each browser types its own label: it is not sent to the others.
+            self.record_label = ClientText(self.server, self.viser, folder,
+                                           "recording label", folder.order + 0.5,
+                                           hint="added to the file name (optional)")
+            self.record_button = gui.add_button("Start recording",
                                                 hint="record the live loop to MCAP")
             self.record_button.on_click(lambda event: self._session_action(
-                self._toggle_recording))
+                lambda: self._toggle_recording(event.client)))
             self.record_md = gui.add_markdown("not recording")
             self.session_dropdown = gui.add_dropdown("session", (NO_SESSIONS,),
                                                      initial_value=NO_SESSIONS)
@@ -175,12 +180,12 @@ class SessionsPanel:
             self.viser.run(self.show_notice, f"**Rejected:** {exc}")
         self.viser.run(self.show, self.read())
 
-    def _toggle_recording(self) -> None:
+    def _toggle_recording(self, client: viser.ClientHandle | None) -> None:
         if self.recording.recording:
             self.recording.stop()
             self._refresh_sessions()
         else:
-            self.recording.start(str(self.record_label.value))
+            self.recording.start(self.record_label.value(client))
 
     def _chosen_session(self) -> str:
         chosen = self._session_labels.get(str(self.session_dropdown.value))

@@ -4,8 +4,10 @@ The HPSM stages and tool (the package's URDF through ViserUrdf, scaled from metr
 the eye (a translucent sphere with an equator and a meridian, so that its rotation
 shows), the trocar cannula, the RCM point in use, the true trocar centre, the effective
 pivot (while the axis rotates), the force on the tool at the trocar as an arrow coloured
-by beta and beta + c, a trail of where the tool axis passed the trocar, and the path of
-the RCM point in use (which moves in the rcm-shift module). `LEGEND` says so in the panel.
+by beta and beta + c, a reference arrow of 100 mN beside it, a trail of where the tool
+axis passed the trocar, and the path of the RCM point in use (which moves in the
+rcm-shift module). The markers and the scale carry labels (sessions.scene `Label`) laid
+out for the trocar close-up (`camera_views`); `LEGEND` says the rest in the panel.
 """
 
 from __future__ import annotations
@@ -24,6 +26,14 @@ from viser.extras import ViserUrdf
 from controller.kinematics import HpsmKinematics
 from controller.simulation import Sample
 from controller.twin.eye import EyeParams
+from server.web.camera_views import (
+    TROCAR_CLOSE_UP,
+    WHOLE_VIEW,
+    CameraView,
+    point_camera,
+    trocar_close_up,
+    whole_view,
+)
 from sessions.player import PlayerFrame
 from sessions.reader import sample_from_dict
 from sessions.scene import (
@@ -35,6 +45,7 @@ from sessions.scene import (
     CANNULA_OPACITY,
     CANNULA_RADIUS_MM,
     COLOUR_BELOW_BETA,
+    COLOUR_FORCE_SCALE,
     COLOUR_PIVOT,
     COLOUR_RCM,
     COLOUR_TRAIL,
@@ -42,9 +53,11 @@ from sessions.scene import (
     EYE_COLOUR,
     EYE_LINE_COLOUR,
     EYE_OPACITY,
+    LABEL_HEIGHT_MM,
     MARKER_RADIUS_MM,
     MM_PER_M,
     PIVOT_RADIUS_MM,
+    Label,
     axis_point_nearest,
     circle_points,
     twin_markers,
@@ -56,6 +69,9 @@ TRAIL_POINTS = 600
 # move to make a new one.
 RCM_PATH_POINTS = 600
 RCM_PATH_STEP_MM = 1e-3
+# viser draws a label's text dark on a light box, in no colour of its own: the leader
+# line carries the marker's colour (on screen: 3 px, thicker than Foxglove's in mm).
+LEADER_THICKNESS_PX = 3.0
 
 
 def rotation_z_to(direction: np.ndarray) -> np.ndarray:
@@ -107,6 +123,10 @@ class TwinView:
         self.displayed_q_mm: np.ndarray | None = None
         # (session id, sample index) of the replayed pose on display; None when live.
         self.displayed_replay: tuple[str, int] | None = None
+        # Where the trocar is drawn (mm): the close-up looks at it.
+        self.displayed_trocar_mm = np.asarray(eye.trocar_mm, dtype=float)
+        # The labels on display, by `Label.name`.
+        self.labels: dict[str, Any] = {}
         self._build_scene()
 
     def _build_scene(self) -> None:
@@ -114,11 +134,8 @@ class TwinView:
         scene.set_up_direction("+z")
         trocar = np.asarray(self.eye.trocar_mm, dtype=float)
         centre = self.eye.centre_mm
-        camera = self.server.initial_camera
-        camera.look_at = tuple(trocar)
-        camera.position = tuple(trocar + np.array([27.0, -37.0, 14.0]))
-        camera.near = 0.5
-        camera.far = 5000.0
+        point_camera(self.server.initial_camera,
+                     whole_view(centre, self.eye.radius_mm, trocar))
 
         self.urdf = ViserUrdf(self.server, load_urdf_for_display(self.robot.urdf_path),
                               scale=MM_PER_M, root_node_name="/hpsm")
@@ -151,12 +168,47 @@ class TwinView:
             "/markers/force", np.array([[trocar, trocar + np.array([1e-3, 0, 0])]]),
             COLOUR_BELOW_BETA, shaft_radius=ARROW_SHAFT_RADIUS_MM,
             head_radius=ARROW_HEAD_RADIUS_MM, head_length=ARROW_HEAD_LENGTH_MM)
+        self.force_scale = scene.add_arrows(
+            "/markers/force_scale", np.array([[trocar, trocar + np.array([1.5, 0, 0])]]),
+            COLOUR_FORCE_SCALE, shaft_radius=ARROW_SHAFT_RADIUS_MM,
+            head_radius=ARROW_HEAD_RADIUS_MM, head_length=ARROW_HEAD_LENGTH_MM)
+        self.leaders = scene.add_line_segments(
+            "/labels/leaders", np.zeros((1, 2, 3)) + trocar, COLOUR_FORCE_SCALE,
+            thickness=LEADER_THICKNESS_PX, thickness_units="screen")
         self.trail = scene.add_line_segments(
             "/markers/trail", np.zeros((1, 2, 3)) + trocar, COLOUR_TRAIL, thickness=3.0,
             thickness_units="screen")
         self.rcm_path = scene.add_line_segments(
             "/markers/rcm_path", np.zeros((1, 2, 3)) + trocar, COLOUR_RCM, thickness=2.0,
             thickness_units="screen")
+
+    def camera_views(self) -> dict[str, CameraView]:
+        """The camera presets, by the panel's names, at the trocar on display."""
+        return {TROCAR_CLOSE_UP: trocar_close_up(self.displayed_trocar_mm),
+                WHOLE_VIEW: whole_view(self.eye.centre_mm, self.eye.radius_mm,
+                                       self.eye.trocar_mm)}
+
+    def _show_labels(self, labels: tuple[Label, ...]) -> None:
+        """The labels and their leader lines (each in its marker's colour); a label not
+        in `labels` (the pivot's, while it is not drawn) is hidden."""
+        shown = {label.name for label in labels}
+        for name, handle in self.labels.items():
+            handle.visible = name in shown
+        for label in labels:
+            handle = self.labels.get(label.name)
+            if handle is None:
+                self.labels[label.name] = self.server.scene.add_label(
+                    f"/labels/{label.name}", label.text, position=tuple(label.text_mm),
+                    font_size_mode="scene", font_scene_height=LABEL_HEIGHT_MM,
+                    anchor=label.anchor)  # type: ignore[arg-type]
+                continue
+            if handle.text != label.text:
+                handle.text = label.text
+            handle.position = tuple(label.text_mm)
+        self.leaders.points = np.array([[label.at_mm, label.text_mm] for label in labels],
+                                       dtype=np.float32)
+        self.leaders.colors = np.array([[label.colour, label.colour] for label in labels],
+                                       dtype=np.uint8)
 
     def show_live(self, samples: list[Sample], beta_mN: float, c_mN: float) -> None:
         """Pose the twin with the newest live samples (the trail takes all of them);
@@ -241,9 +293,14 @@ class TwinView:
             self.pivot_marker.visible = markers.pivot is not None
             self.force_arrow.points = np.array([[start, end]], dtype=np.float32)
             self.force_arrow.colors = np.array(force.colour, dtype=np.uint8)
+            scale = markers.force_scale
+            self.force_scale.points = np.array([[scale.start_mm, scale.end_mm]],
+                                               dtype=np.float32)
+            self._show_labels(markers.labels)
             self.trail.points = trail
             self.rcm_path.points = rcm_path
         self.displayed_q_mm = sample.q_mm
+        self.displayed_trocar_mm = markers.trocar_mm
 
 
 def _segments(points: deque[np.ndarray], only: np.ndarray) -> np.ndarray:

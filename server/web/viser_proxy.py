@@ -1,11 +1,13 @@
 """viser through the console's origin: its page and assets from its internal port
-(cached), and its websocket relayed both ways with each browser message checked
-first (`server.web.browser_messages.viser_message_refusal`)."""
+(cached; the page loads the console's `viser_labels.js` too), and its websocket relayed
+both ways with each browser message checked first
+(`server.web.browser_messages.viser_message_refusal`)."""
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import gzip
 import logging
 import urllib.error
 import urllib.request
@@ -27,6 +29,8 @@ log = logging.getLogger(__name__)
 
 # viser's client is one file (index.html); a few more entries leave room for others.
 MAX_CACHED_VISER_ASSETS = 32
+# Added to viser's page: names the panel sliders' thumbs (web_assets/viser_labels.js).
+PAGE_SCRIPT = b'<script src="/static/viser_labels.js" defer></script>'
 
 
 class ViserHttpProxy:
@@ -49,9 +53,10 @@ class ViserHttpProxy:
         key = (plain, gzip_ok)
         if key in self.cache:
             return self.cache[key]
+        page = plain in ("", "index.html")  # changed here: asked for as it is
         request = urllib.request.Request(
             f"http://127.0.0.1:{self.port()}/{plain}",
-            headers={"Accept-Encoding": "gzip" if gzip_ok else "identity",
+            headers={"Accept-Encoding": "gzip" if gzip_ok and not page else "identity",
                      PROXY_HEADER: self.secret})
         try:
             with self.opener.open(request, timeout=10) as response:
@@ -60,6 +65,11 @@ class ViserHttpProxy:
                            if k.lower() in ("content-type", "content-encoding")}
         except urllib.error.HTTPError as exc:
             return exc.code, exc.read(), {"Content-Type": "text/plain"}
+        if page and status == 200 and b"</head>" in body:
+            body = body.replace(b"</head>", PAGE_SCRIPT + b"</head>", 1)
+            if gzip_ok:
+                body = gzip.compress(body)
+                headers["Content-Encoding"] = "gzip"
         if status == 200 and len(self.cache) < MAX_CACHED_VISER_ASSETS:
             self.cache[key] = (status, body, headers)
         return status, body, headers

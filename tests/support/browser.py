@@ -13,6 +13,7 @@ from typing import Any
 import playwright.sync_api as playwright_sync
 import pytest
 
+from server.web.confirm_click import confirm_label
 from server.web.guard import CHANGE_HEADERS
 from support import polling
 
@@ -76,8 +77,31 @@ def scene_frame(page: Any) -> Any:
     return page.frame_locator("#scene")
 
 
+def panel_input(page: Any, label: str) -> Any:
+    """The panel's input labelled `label` (viser points the label at it)."""
+    frame = scene_frame(page)
+    target = frame.locator("label").get_by_text(label, exact=True).get_attribute("for")
+    return frame.locator(f'[id="{target}"]')
+
+
+def panel_text_input(page: Any, label: str) -> Any:
+    """The panel text input labelled `label`: the input in the label's row (viser's
+    label points at an id the input does not carry)."""
+    label_element = scene_frame(page).locator("label").get_by_text(label, exact=True)
+    return label_element.locator(
+        "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input")
+
+
 def slider_thumb(page: Any, label: str) -> Any:
     """The thumb of the panel slider labelled `label` (viser labels the slider's root)."""
     frame = scene_frame(page)
     target = frame.locator("label").get_by_text(label, exact=True).get_attribute("for")
     return frame.locator(f'[id="{target}"] [role="slider"]')
+
+
+def click_confirmed(page: Any, name: str) -> None:
+    """Click the panel button `name` that asks for a second click (its label then says
+    so in this browser: server.web.confirm_click `ConfirmClick`), and confirm."""
+    frame = scene_frame(page)
+    frame.get_by_role("button", name=name, exact=True).click()
+    frame.get_by_role("button", name=confirm_label(name), exact=True).click()

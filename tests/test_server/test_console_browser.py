@@ -14,6 +14,7 @@ from support.browser import (
     BROWSER_TESTS,
     VIEWPORT,
     api,
+    click_confirmed,
     console_page,
     dismiss_software_rendering_notice,
     scene_frame,
@@ -146,7 +147,7 @@ def test_emergency_stop_from_the_page(console: RunningConsole, page: Any) -> Non
     assert api(console.url, "/api/master")["theta1_rad_s"] == 0.0  # refused while latched
     # ... and the page says so, not only the browser's console.
     page.locator("#refusal", has_text="409").wait_for(timeout=5000)
-    scene_frame(page).get_by_role("button", name="Reset E-stop").click()
+    click_confirmed(page, "Reset E-stop")
     wait_for(lambda: not api(console.url, "/api/state")["estop"], what="the panel's reset")
     wait_for(lambda: not page.locator("#chip-estop").is_visible(), what="banner to go")
 

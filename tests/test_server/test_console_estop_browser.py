@@ -18,6 +18,7 @@ from support.browser import (
     VIEWPORT,
     api,
     dismiss_software_rendering_notice,
+    panel_input,
     playwright_sync,
     scene_frame,
     slider_thumb,
@@ -60,13 +61,6 @@ def fresh_page(browser: Any, url: str,
         yield page
     finally:
         page.close()
-
-
-def panel_input(page: Any, label: str) -> Any:
-    """The panel's input labelled `label` (viser points the label at it)."""
-    frame = scene_frame(page)
-    target = frame.locator("label").get_by_text(label, exact=True).get_attribute("for")
-    return frame.locator(f'[id="{target}"]')
 
 
 def click_scene(page: Any) -> None:

@@ -1,6 +1,7 @@
 """One scene, two renderers: a recording of the paper signal set, opened as Foxglove's
 `SceneUpdate`, draws every marker where, as large and in the colour the console's viser
-view (server.web.twin_view `TwinView`) draws it for the same sample."""
+view (server.web.twin_view `TwinView`) draws it for the same sample, and the same labels
+and force scale."""
 
 from __future__ import annotations
 
@@ -55,6 +56,21 @@ def _entity(scene: dict[str, Any], entity_id: str) -> dict[str, Any]:
     return next(e for e in scene["entities"] if e["id"] == entity_id)
 
 
+def _same_arrow(arrow: dict[str, Any], handle: Any) -> None:
+    """A Foxglove arrow (along its x) and a viser one: same start, end, size, colour."""
+    (start, end), = handle.points
+    pose = arrow["pose"]
+    q = pose["orientation"]
+    rotation = pin.Quaternion(q["w"], q["x"], q["y"], q["z"]).toRotationMatrix()
+    length_mm = (arrow["shaft_length"] + arrow["head_length"]) * MM_PER_M
+    np.testing.assert_allclose(_mm(pose["position"]), start, atol=1e-4)
+    np.testing.assert_allclose(_mm(pose["position"]) + rotation[:, 0] * length_mm, end,
+                               atol=1e-4)
+    assert arrow["shaft_diameter"] * MM_PER_M == pytest.approx(2 * handle.shaft_radius)
+    assert arrow["head_diameter"] * MM_PER_M == pytest.approx(2 * handle.head_radius)
+    assert _rgb(arrow["color"]) == tuple(int(v) for v in np.ravel(handle.colors)[:3])
+
+
 def test_a_recorded_signal_set_looks_in_foxglove_as_in_the_console(
         tmp_path: Path, view: TwinView) -> None:
     path = tmp_path / "signal-set.mcap"
@@ -79,6 +95,24 @@ def test_a_recorded_signal_set_looks_in_foxglove_as_in_the_console(
             np.testing.assert_allclose(_mm(pivots[0]["pose"]["position"]),
                                        view.pivot_marker.position, atol=1e-6)
             assert _rgb(pivots[0]["color"]) == tuple(view.pivot_marker.color)
+        # The labels: the same texts at the same places, leader lines to the same markers.
+        texts = _entity(scene, "labels")["texts"]
+        shown = {name: handle for name, handle in view.labels.items() if handle.visible}
+        assert sorted(t["text"] for t in texts) == sorted(h.text for h in shown.values())
+        assert {"RCM point in use", "true trocar centre"} <= {t["text"] for t in texts}
+        assert bool(pivots) == ("pivot" in shown)
+        by_text = {h.text: h for h in shown.values()}
+        for text in texts:
+            handle = by_text[text["text"]]
+            np.testing.assert_allclose(_mm(text["pose"]["position"]), handle.position,
+                                       atol=1e-4)
+            assert text["font_size"] * MM_PER_M == pytest.approx(handle.font_scene_height)
+        leaders = [[_mm(p) for p in line["points"]] for line in
+                   _entity(scene, "labels")["lines"]]
+        np.testing.assert_allclose(np.array(leaders), view.leaders.points, atol=1e-4)
+        # The force scale: the same reference arrow.
+        (scale,) = _entity(scene, "force_scale")["arrows"]
+        _same_arrow(scale, view.force_scale)
         # The force arrow: same start, end and colour (Foxglove's points along its x).
         arrows = _entity(scene, "force")["arrows"]
         (start, end), = view.force_arrow.points
@@ -86,18 +120,7 @@ def test_a_recorded_signal_set_looks_in_foxglove_as_in_the_console(
             assert np.linalg.norm(end - start) <= 1.001e-3
             continue
         (arrow,) = arrows
-        pose = arrow["pose"]
-        q = pose["orientation"]
-        rotation = pin.Quaternion(q["w"], q["x"], q["y"], q["z"]).toRotationMatrix()
-        length_mm = (arrow["shaft_length"] + arrow["head_length"]) * MM_PER_M
-        np.testing.assert_allclose(_mm(pose["position"]), start, atol=1e-4)
-        np.testing.assert_allclose(_mm(pose["position"]) + rotation[:, 0] * length_mm, end,
-                                   atol=1e-4)
-        assert arrow["shaft_diameter"] * MM_PER_M == pytest.approx(
-            2 * view.force_arrow.shaft_radius)
-        assert arrow["head_diameter"] * MM_PER_M == pytest.approx(
-            2 * view.force_arrow.head_radius)
-        assert _rgb(arrow["color"]) == tuple(int(v) for v in view.force_arrow.colors)
+        _same_arrow(arrow, view.force_arrow)
         colours_seen.add(_rgb(arrow["color"]))
         # The cannula: at the trocar, as wide and as long.
         (cylinder,) = _entity(scene, "cannula")["cylinders"]

@@ -15,7 +15,9 @@ import pytest
 from support.browser import (
     BROWSER_TESTS,
     VIEWPORT,
+    click_confirmed,
     dismiss_software_rendering_notice,
+    panel_text_input,
     scene_frame,
     slider_thumb,
     wait_for,
@@ -59,14 +61,6 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningConsole
         yield running
     finally:
         running.stop()
-
-
-def panel_input(page: Any, label: str) -> Any:
-    """The panel text input labelled `label`: the input in the label's row (viser's
-    label points at an id the input does not carry)."""
-    label_element = scene_frame(page).locator("label").get_by_text(label, exact=True)
-    return label_element.locator(
-        "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input")
 
 
 def open_console(browser: Any, console: RunningConsole) -> Any:
@@ -135,7 +129,7 @@ def test_panel_is_locked_until_the_token_is_entered(console: RunningConsole, bro
         viewer.screenshot(path=str(tmp_path / "panel-locked.png"))
 
         frame = scene_frame(operator)
-        field = panel_input(operator, "operator token")
+        field = panel_text_input(operator, "operator token")
         field.fill(TOKEN)
         field.press("Tab")  # commit the field's value
         frame.get_by_role("button", name="Unlock controls").click()
@@ -146,12 +140,12 @@ def test_panel_is_locked_until_the_token_is_entered(console: RunningConsole, bro
         assert slider_thumb(operator, "beta (mN)").get_attribute("aria-disabled") != "true"
         assert scene_frame(viewer).get_by_role("button", name="Reset twin").is_disabled()
         assert slider_thumb(viewer, "beta (mN)").get_attribute("aria-disabled") == "true"
-        assert panel_input(operator, "operator token").count() == 0 or \
-            not panel_input(operator, "operator token").is_visible()
+        assert panel_text_input(operator, "operator token").count() == 0 or \
+            not panel_text_input(operator, "operator token").is_visible()
         operator.screenshot(path=str(tmp_path / "panel-unlocked.png"))
 
         before = get_json(console.url, "/api/state")["step"]
-        frame.get_by_role("button", name="Reset twin").click()
+        click_confirmed(operator, "Reset twin")
         wait_for(lambda: get_json(console.url, "/api/state")["step"] < before, 10,
                  "the operator's reset")
         # The viewer's e-stop still works, and the operator releases it from the panel.
@@ -160,7 +154,7 @@ def test_panel_is_locked_until_the_token_is_entered(console: RunningConsole, bro
         assert scene_frame(viewer).get_by_role("button", name="Reset E-stop").is_disabled()
         reset = frame.get_by_role("button", name="Reset E-stop")
         wait_for(reset.is_enabled, 10, "Reset E-stop for the operator")
-        reset.click()
+        click_confirmed(operator, "Reset E-stop")
         wait_for(lambda: not get_json(console.url, "/api/state")["estop"], 10, "the release")
         assert post_status(console.url, "/api/reset") == 401
         print(f"\nscreenshots: {tmp_path}")

@@ -101,7 +101,8 @@ def test_a_locked_browser_changes_nothing_whatever_it_sends(
     try:
         client.set_value(beta, beta_before + 77.0)        # a slider it cannot touch
         client.set_value(scene.panel.master_sliders[0], 0.05)   # the virtual master
-        client.set_value(handle_by_label(served, "Reset twin"), True)
+        for _ in range(2):  # a confirmed reset
+            client.set_value(handle_by_label(served, "Reset twin"), True)
         client.set_value(handle_by_label(served, "Rotate eye"), True)
         client.set_value(scene.panel.pause_button, True)
         client.set_value(handle_by_label(served, "Start recording"), True)
@@ -118,6 +119,7 @@ def test_a_locked_browser_changes_nothing_whatever_it_sends(
         client.set_value(scene.panel.estop_button, True)
         wait_for(lambda: served.console.loop.status.estop, 5, "the e-stop")
         client.set_value(scene.panel.estop_reset_button, True)
+        client.set_value(scene.panel.estop_reset_button, True)  # even confirmed
         settle()
         assert served.console.loop.status.estop
         assert [kind for kind, _ in events] == ["estop"]
@@ -172,6 +174,7 @@ def test_the_token_unlocks_one_browser_only(
                  "Reset E-stop enabled for the operator")
         assert set(viewer.disabled_updates(reset_uuid)) == {True}
         operator.set_value(scene.panel.estop_reset_button, True)
+        operator.set_value(scene.panel.estop_reset_button, True)  # confirmed
         wait_for(lambda: not served.console.loop.status.estop, 5, "the release")
 
         # Locking again.
