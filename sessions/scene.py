@@ -164,16 +164,16 @@ def close_up_axes() -> tuple[np.ndarray, np.ndarray]:
 
 def _labels(trocar: Sphere, rcm: Sphere, pivot: Sphere | None, force: Arrow,
             force_text: str, scale: Arrow) -> tuple[Label, ...]:
-    """The markers' names, to the left of the trocar (the pivot's to its right), the
-    force's value above the arrow's head, the scale's beside its head."""
+    """The markers' names, to the left of the trocar; the pivot's, the force's value and
+    the scale's to the right (the pivot's above, the scale's below)."""
     right, up = close_up_axes()
     labels = [
         Label("rcm_point", "RCM point in use", rcm.centre_mm,
               rcm.centre_mm - 3.2 * right + 1.4 * up, rcm.colour, "center-right"),
         Label("trocar_centre", "true trocar centre", trocar.centre_mm,
               trocar.centre_mm - 3.2 * right - 1.4 * up, trocar.colour, "center-right"),
-        Label("force", force_text, force.end_mm, force.end_mm + 0.8 * up,
-              force.colour, "bottom-center"),
+        Label("force", force_text, force.end_mm, force.end_mm + 2.2 * right + 0.3 * up,
+              force.colour, "center-left"),
         Label("force_scale", f"scale {FORCE_SCALE_MN:.0f} mN", scale.end_mm,
               scale.end_mm + 0.3 * right, scale.colour, "center-left"),
     ]
