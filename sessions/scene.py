@@ -65,8 +65,9 @@ COLOUR_FORCE_SCALE: Colour = (90, 90, 100)
 LEGEND = (
     "**Scene** (mm): orange: RCM point in use; green: true trocar centre; magenta: "
     "effective pivot; arrow: force on the tool at the trocar, 1 N = 15 mm (green < beta "
-    "< amber < beta + c < red); blue: trail of the tool axis at the trocar; orange line: "
-    "path of the RCM point in use (it moves in the rcm-shift module)."
+    "< amber < beta + c < red), beside a grey 100 mN scale; blue: trail of the tool axis "
+    "at the trocar; orange line: path of the RCM point in use (it moves in the rcm-shift "
+    "module). The labels read best in the *Trocar close-up* view."
 )
 
 
