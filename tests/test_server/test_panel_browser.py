@@ -151,4 +151,5 @@ def test_a_recording_label_typed_in_one_browser_stays_in_it(console: RunningCons
         assert "mine" in api(console.url, "/api/recording")["file"]
     finally:
         other.close()
-        api(console.url, "/api/recording/stop", method="POST")
+        if api(console.url, "/api/recording")["recording"]:
+            api(console.url, "/api/recording/stop", method="POST")
