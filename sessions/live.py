@@ -14,6 +14,7 @@ import contextlib
 import logging
 import threading
 import time
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Protocol
@@ -117,7 +118,10 @@ class _Active:
 
 
 class LiveRecording:
-    """Start and stop recordings of `loop` into `sessions_dir` (thread-safe)."""
+    """Start and stop recordings of `loop` into `sessions_dir` (thread-safe).
+
+    listeners: called (recording, source) after a recording started (True) or stopped
+    (False); source: who asked (api, panel, ...)."""
 
     def __init__(self, loop: ControlLoopLike, sessions_dir: str | Path) -> None:
         self.loop = loop
@@ -125,10 +129,11 @@ class LiveRecording:
         self._lock = threading.Lock()  # held while starting or stopping
         self._active: _Active | None = None
         self.last: dict[str, Any] | None = None  # what the previous recording wrote
+        self.listeners: list[Callable[[bool, str], None]] = []
 
     # ---- requests ----------------------------------------------------------------
 
-    def start(self, label: str = "") -> dict[str, Any]:
+    def start(self, label: str = "", source: str = "api") -> dict[str, Any]:
         """Start recording now; the state. RecordingStateError if one is on already,
         RecordingError if the file cannot be written (nothing is left behind then)."""
         if not isinstance(label, str):
@@ -150,11 +155,12 @@ class LiveRecording:
                 with contextlib.suppress(OSError):
                     path.unlink()
                 raise
+            self._tell(True, source)
             return self.state()
         finally:
             self._lock.release()
 
-    def stop(self) -> dict[str, Any]:
+    def stop(self, source: str = "api") -> dict[str, Any]:
         """Stop the recording and close its file; the state (with `last` describing the
         file). RecordingStateError if none is on."""
         if not self._lock.acquire(blocking=False):
@@ -179,6 +185,7 @@ class LiveRecording:
                 "events_left_out": active.tap.skipped_events, "error": error,
             }
             self._active = None
+            self._tell(False, source)
             return self.state()
         finally:
             self._lock.release()
@@ -187,7 +194,7 @@ class LiveRecording:
         """Stop a recording that is still on (when the console shuts down)."""
         if self._active is not None:
             try:
-                self.stop()
+                self.stop(source="loop")
             except (RecordingStateError, RecordingError):
                 log.exception("stopping the recording at shutdown failed")
 
@@ -220,6 +227,13 @@ class LiveRecording:
                 "dropped": 0 if recorder is None else recorder.dropped, "error": error}
 
     # ---- inside --------------------------------------------------------------------
+
+    def _tell(self, recording: bool, source: str) -> None:
+        for listener in self.listeners:
+            try:
+                listener(recording, source)
+            except Exception:  # a listener must not undo a recording's start or stop
+                log.exception("recording listener %r failed", listener)
 
     def _begin(self, path: Path, label: str) -> _Active:
         tap = _Tap()

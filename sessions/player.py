@@ -260,8 +260,9 @@ class ConsolePlayer:
 
     def state(self) -> dict[str, Any]:
         """The player: {active, session, position_s, duration_s, index, samples, playing,
-        speed, ended, generation, speeds, recorded {...}, resim {...}, error (why the
-        last replay stopped by itself, or None)}."""
+        end_t_s (the last sample's twin time), speed, ended, generation, speeds,
+        recorded {...}, resim {...}, error (why the last replay stopped by itself, or
+        None)}."""
         with self._lock:
             loaded = self._loaded
             base = {"active": loaded is not None, "generation": self.generation,
@@ -271,6 +272,7 @@ class ConsolePlayer:
             if loaded is None:
                 return {**base, "session": None, "position_s": None, "duration_s": None,
                         "index": None, "samples": 0, "playing": False, "speed": None,
+                        "end_t_s": None,
                         "ended": False, "recorded": None}
             self._settle(loaded)
             clock = loaded.replay.clock
@@ -280,6 +282,7 @@ class ConsolePlayer:
                     "duration_s": clock.duration_s,
                     "index": loaded.session.index_at(position),
                     "samples": len(loaded.session), "playing": clock.playing,
+                    "end_t_s": float(loaded.session.sample_t_s[-1]),
                     "speed": clock.speed, "ended": clock.at_end,
                     "recorded": {key: meta.get(key) for key in (
                         "scenario", "strategy", "created", "label", "source", "seed")}
@@ -331,6 +334,18 @@ class ConsolePlayer:
         return {"sample": sample, "params": loaded.params[index],
                 "rerun_force_mN": None if rerun is None else float(rerun[index]),
                 "replay": state}
+
+    def events(self) -> dict[str, Any]:
+        """The replayed session's events: {session, generation, events ({kind, step,
+        t_s, data}), log_times_ns, times_s (session time of each)}. PlayerError when no
+        replay is on."""
+        with self._lock:
+            loaded = self._require()
+            generation = self.generation
+        session = loaded.session
+        return {"session": loaded.session_id, "generation": generation,
+                "events": session.events, "times_s": session.event_times_s,
+                "log_times_ns": session.event_log_times_ns}
 
     def trace(self, until_index: int | None = None,
               window_s: float = TRACE_WINDOW_S) -> dict[str, Any]:

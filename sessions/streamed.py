@@ -45,7 +45,8 @@ class StreamedSession:
 
     sample_times_s: session time of each sample (s, non-decreasing); sample_t_s: its
     twin time (s; it falls back at a recorded reset). events: decoded
-    {kind, step, t_s, data} dicts with event_times_s; event_positions: how many
+    {kind, step, t_s, data} dicts with event_times_s (and event_log_times_ns, Unix ns);
+    event_positions: how many
     samples were recorded before each event (an event at position p applies to the
     samples from p on)."""
 
@@ -61,6 +62,7 @@ class StreamedSession:
         self.sample_times_s = (log_times_ns - reader.start_ns) / 1e9
         self.sample_t_s = t_s
         self.events = events
+        self.event_log_times_ns = event_log_times_ns
         self.event_times_s = [(ns - reader.start_ns) / 1e9 for ns in event_log_times_ns]
         self.event_positions = event_positions
         # Where the twin time falls back (a reset): sample r + 1 starts a new run.

@@ -31,12 +31,22 @@
   window.rcmConsole = state;
 
   // ---- traces ----------------------------------------------------------------------
+  // Four uPlot charts on one time base (twin time): the cursor and the x zoom are
+  // shared (drag to zoom, double-click to reset), each legend reads the values at the
+  // cursor. Pausing freezes what is drawn (a copy of the columns) while the stream
+  // goes on filling the live columns; a zoom pauses too, and resuming shows the live
+  // window again. The |τ| chart's y range is the β band, full, or log; it has the
+  // safety supervisor's force limit as a line, and every chart the events as markers.
 
   const columns = {
     t: [], norm: [], beta: [], betaC: [], a: [], b: [], c: [],
     q1: [], q2: [], q3: [], q4: [], q5: [], th1: [], th2: [], rerun: [],
   };
   state.columns = columns;
+  // paused: the view is frozen on `frozen` (a copy of the columns); zoom: [min, max] of
+  // twin time or null; yMode: band | full | log; forceLimit: mN (from the stream).
+  const view = { paused: false, frozen: null, zoom: null, yMode: "band", forceLimit: null };
+  state.view = view;
 
   const PALETTE = ["#1f5eea", "#e8590c", "#2f9e44", "#ae3ec9", "#0c8599"];
   const charts = [];
@@ -44,21 +54,18 @@
   // The smallest y span a trace shows, in its unit: flat data (the twin at rest) would
   // otherwise get uPlot's default 0..100, which reads as 100 mm or 100 rad.
   const MIN_SPAN = { mN: 20, mm: 1, rad: 0.05 };
+  // Digits of a value read at the cursor, by unit.
+  const DIGITS = { mN: 1, mm: 3, rad: 4 };
+  // Which events mark the traces, and how (colour, one letter on the |τ| chart).
+  const MARKS = {
+    "eye-rotation": ["#0c8599", "E"], master: ["#2f9e44", "P"], params: ["#7048e8", "p"],
+    strategy: ["#7048e8", "S"], estop: ["#d72828", "X"], "estop-reset": ["#868e96", "r"],
+    "safety-trip": ["#d72828", "T"], "safety-reset": ["#868e96", "r"],
+    reset: ["#1d232b", "R"],
+  };
 
   function chartSpec(el, title, unit, series, dataKeys) {
     return { el, title, unit, series, dataKeys };
-  }
-
-  function yRange(span) {
-    return (u, min, max) => {
-      if (min == null || max == null) return [-span / 2, span / 2];
-      if (max - min < span) {
-        const mid = (min + max) / 2;
-        return [mid - span / 2, mid + span / 2];
-      }
-      const pad = 0.05 * (max - min);
-      return [min - pad, max + pad];
-    };
   }
 
   const specs = [
@@ -86,56 +93,260 @@
     return (u, v) => (v == null ? "–" : v.toFixed(digits));
   }
 
-  function chartSize(el) {
-    // Title and legend sit outside uPlot's height; leave room for them.
-    return { width: Math.max(200, el.clientWidth), height: Math.max(80, el.clientHeight - 52) };
+  // What the charts draw: the frozen copy while paused, else the live columns.
+  function shown() {
+    return view.frozen || columns;
+  }
+
+  // The indices of the samples of `cols` within twin time [min, max].
+  function within(cols, min, max) {
+    const t = cols.t;
+    let lo = 0;
+    while (lo < t.length && t[lo] < min) lo++;
+    let hi = t.length;
+    while (hi > lo && t[hi - 1] > max) hi--;
+    return [lo, hi];
+  }
+
+  function visibleX(plot) {
+    const x = plot.scales.x;
+    const t = shown().t;
+    return [x.min == null ? t[0] : x.min, x.max == null ? t[t.length - 1] : x.max];
+  }
+
+  function spanRange(span) {
+    return (u, min, max) => {
+      if (min == null || max == null) return [-span / 2, span / 2];
+      if (max - min < span) {
+        const mid = (min + max) / 2;
+        return [mid - span / 2, mid + span / 2];
+      }
+      const pad = 0.05 * (max - min);
+      return [min - pad, max + pad];
+    };
+  }
+
+  // The |τ| chart's y range over the visible samples, in the chosen mode.
+  function forceRange(u) {
+    const cols = shown();
+    const [xmin, xmax] = visibleX(u);
+    const [lo, hi] = within(cols, xmin, xmax);
+    let top = 0, bottom = Infinity, beta = 0, betaC = 0;
+    for (let i = lo; i < hi; i++) {
+      for (const v of [cols.norm[i], cols.rerun[i]]) {
+        if (v != null) { top = Math.max(top, v); bottom = Math.min(bottom, v); }
+      }
+      beta = Math.max(beta, cols.beta[i] || 0);
+      betaC = Math.max(betaC, cols.betaC[i] || 0);
+    }
+    if (view.yMode === "log") {
+      return uPlot.rangeLog(Math.max(1, bottom === Infinity ? 1 : bottom),
+        Math.max(10, top, betaC, view.forceLimit || 0), 10, true);
+    }
+    if (view.yMode === "full") {
+      const max = Math.max(top, betaC, view.forceLimit || 0, MIN_SPAN.mN);
+      return [0, max * 1.05];
+    }
+    // The β band: from β - c to β + 2c, so that a spike far above leaves the band
+    // readable (it is clipped at the top).
+    const c = Math.max(betaC - beta, MIN_SPAN.mN / 2);
+    return [Math.max(0, beta - c), betaC + c];
+  }
+
+  // Twin-time markers of the events (state.events, the log), as drawn on each chart.
+  state.markersDrawn = [];
+  function drawMarkers(u, index) {
+    const [xmin, xmax] = [u.scales.x.min, u.scales.x.max];
+    const ctx = u.ctx;
+    const { top, height } = u.bbox;
+    const drawn = [];
+    ctx.save();
+    ctx.lineWidth = Math.max(1, devicePixelRatio);
+    ctx.setLineDash([3 * devicePixelRatio, 3 * devicePixelRatio]);
+    ctx.font = `${10 * devicePixelRatio}px system-ui`;
+    ctx.textAlign = "center";
+    for (const e of markerEvents()) {
+      if (!(e.t_s >= xmin && e.t_s <= xmax)) continue;
+      const [colour, letter] = MARKS[e.kind];
+      const x = Math.round(u.valToPos(e.t_s, "x", true)) + 0.5;
+      ctx.strokeStyle = colour;
+      ctx.beginPath();
+      ctx.moveTo(x, top);
+      ctx.lineTo(x, top + height);
+      ctx.stroke();
+      if (index === 0) {
+        ctx.fillStyle = colour;
+        ctx.fillText(letter, x, top + 10 * devicePixelRatio);
+      }
+      drawn.push({ kind: e.kind, t_s: e.t_s, x_px: x / devicePixelRatio });
+    }
+    ctx.restore();
+    state.markersDrawn[index] = drawn;
+  }
+
+  // The force limit of the safety supervisor on the |τ| chart: a line, or when above
+  // the range shown, a note at the top.
+  state.forceLimitLine = null;
+  function drawForceLimit(u) {
+    const limit = view.forceLimit;
+    if (limit == null) return;
+    const ctx = u.ctx;
+    const { left, top, width } = u.bbox;
+    const inRange = limit <= u.scales.y.max && limit >= u.scales.y.min;
+    const y = inRange ? Math.round(u.valToPos(limit, "y", true)) + 0.5 : top;
+    ctx.save();
+    ctx.strokeStyle = "#d72828";
+    ctx.fillStyle = "#d72828";
+    ctx.lineWidth = 2 * devicePixelRatio;
+    ctx.font = `bold ${10 * devicePixelRatio}px system-ui`;
+    ctx.textAlign = "right";
+    if (inRange) {
+      ctx.beginPath();
+      ctx.moveTo(left, y);
+      ctx.lineTo(left + width, y);
+      ctx.stroke();
+    }
+    ctx.fillText(`limit ${limit.toFixed(0)} mN${inRange ? "" : " ↑"}`, left + width - 4,
+      inRange ? y - 3 * devicePixelRatio : top + 11 * devicePixelRatio);
+    ctx.restore();
+    state.forceLimitLine = { limit_mN: limit, drawn: inRange, y_px: y / devicePixelRatio };
+  }
+
+  function chartData(spec, cols) {
+    const data = [cols.t, ...spec.dataKeys.map((k) => cols[k])];
+    // A log scale has no place for 0 (the twin at rest).
+    if (spec === specs[0] && view.yMode === "log") {
+      return data.map((col, i) => (i === 0 ? col : col.map((v) => (v > 0 ? v : null))));
+    }
+    return data;
+  }
+
+  function makeChart(spec, index) {
+    const force = index === 0;
+    const digits = DIGITS[spec.unit] || 2;
+    const opts = {
+      title: spec.title,
+      width: Math.max(200, spec.el.clientWidth),
+      height: 80,
+      scales: {
+        x: { time: false },
+        y: force ? { distr: view.yMode === "log" ? 3 : 1, range: forceRange }
+          : { range: spanRange(MIN_SPAN[spec.unit] || 1) },
+      },
+      legend: { live: true },
+      cursor: {
+        sync: { key: "rcm-traces", setSeries: false },
+        drag: { x: true, y: false, setScale: false },
+      },
+      hooks: {
+        setSelect: [(u) => {
+          if (u.select.width > 3) {
+            setZoom([u.posToVal(u.select.left, "x"),
+              u.posToVal(u.select.left + u.select.width, "x")]);
+          }
+          u.setSelect({ left: 0, top: 0, width: 0, height: 0 }, false);
+        }],
+        draw: [(u) => {
+          drawMarkers(u, index);
+          if (force) drawForceLimit(u);
+        }],
+      },
+      axes: [
+        { label: "t (s)", labelSize: 14, size: 30, font: "11px system-ui",
+          labelFont: "11px system-ui" },
+        { label: spec.unit, labelSize: 14, size: 48, font: "11px system-ui",
+          labelFont: "11px system-ui" },
+      ],
+      series: [{ label: "t (s)", value: fmt(2) },
+        ...spec.series.map((s) => ({ width: 1.5, value: fmt(digits), ...s }))],
+    };
+    const plot = new uPlot(opts, chartData(spec, shown()), spec.el);
+    plot.over.addEventListener("dblclick", () => setZoom(null));
+    charts[index] = { spec, plot };
+    fitChart(charts[index]);
+  }
+
+  // Title and legend sit outside uPlot's height: the plot gets what they leave.
+  function fitChart({ spec, plot }) {
+    const chrome = [".u-title", ".u-legend"].reduce((h, sel) => {
+      const el = plot.root.querySelector(sel);
+      return h + (el ? el.offsetHeight : 0);
+    }, 0);
+    plot.setSize({ width: Math.max(200, spec.el.clientWidth),
+      height: Math.max(60, spec.el.clientHeight - chrome - 2) });
   }
 
   function buildCharts() {
-    for (const spec of specs) {
-      const size = chartSize(spec.el);
-      const opts = {
-        title: spec.title,
-        width: size.width,
-        height: size.height,
-        scales: { x: { time: false }, y: { range: yRange(MIN_SPAN[spec.unit] || 1) } },
-        legend: { live: false },
-        cursor: { drag: { x: false, y: false } },
-        axes: [
-          { label: "t (s)", labelSize: 14, size: 30, font: "11px system-ui",
-            labelFont: "11px system-ui" },
-          { label: spec.unit, labelSize: 14, size: 48, font: "11px system-ui",
-            labelFont: "11px system-ui" },
-        ],
-        series: [{ label: "t (s)", value: fmt(2) },
-          ...spec.series.map((s) => ({ width: 1.5, value: fmt(2), ...s }))],
-      };
-      const data = [columns.t, ...spec.dataKeys.map((k) => columns[k])];
-      charts.push({ spec, plot: new uPlot(opts, data, spec.el) });
-    }
-    // For tests: each trace's title and y range as drawn.
+    specs.forEach(makeChart);
+    // Once laid out (the legends' height is known then).
+    requestAnimationFrame(() => charts.forEach(fitChart));
+    // For tests: each trace's title and y range as drawn, and its x range.
     state.traceRanges = () => charts.map((c) => ({
       title: c.spec.title, unit: c.spec.unit,
-      min: c.plot.scales.y.min, max: c.plot.scales.y.max }));
+      min: c.plot.scales.y.min, max: c.plot.scales.y.max,
+      xMin: c.plot.scales.x.min, xMax: c.plot.scales.x.max }));
+    state.charts = charts;
+  }
+
+  function redrawAll() {
+    const cols = shown();
+    // The re-run series shows only when there is a re-run to show.
+    const force = charts[0];
+    const rerun = cols.rerun.some((v) => v != null);
+    const rerunIndex = force.spec.dataKeys.indexOf("rerun") + 1;
+    if (rerun !== force.plot.series[rerunIndex].show) {
+      force.plot.setSeries(rerunIndex, { show: rerun });
+    }
+    for (const { spec, plot } of charts) {
+      plot.batch(() => {
+        plot.setData(chartData(spec, cols), view.zoom === null);
+        if (view.zoom !== null) plot.setScale("x", { min: view.zoom[0], max: view.zoom[1] });
+      });
+    }
   }
 
   let redrawQueued = false;
-  let rerunShown = false;
   function queueRedraw() {
     if (redrawQueued) return;
     redrawQueued = true;
     requestAnimationFrame(() => {
       redrawQueued = false;
-      // The re-run series shows only when there is a re-run to show.
-      const rerun = columns.rerun.some((v) => v != null);
-      if (rerun !== rerunShown) {
-        rerunShown = rerun;
-        charts[0].plot.setSeries(charts[0].spec.dataKeys.indexOf("rerun") + 1, { show: rerun });
-      }
-      for (const { spec, plot } of charts) {
-        plot.setData([columns.t, ...spec.dataKeys.map((k) => columns[k])]);
-      }
+      redrawAll();
     });
+  }
+
+  function copyColumns() {
+    const copy = {};
+    for (const key of Object.keys(columns)) copy[key] = columns[key].slice();
+    return copy;
+  }
+
+  function setPaused(paused) {
+    view.paused = paused;
+    view.frozen = paused ? copyColumns() : null;
+    if (!paused) view.zoom = null; // resume: the live window again
+    $("traces-pause").textContent = paused ? "Resume" : "Pause";
+    $("traces-pause").title = paused ? "show the live traces again (the stream was kept)"
+      : "freeze the traces (the stream is kept)";
+    $("traces-paused").hidden = !paused;
+    document.body.classList.toggle("traces-frozen", paused);
+    redrawAll();
+  }
+
+  // A zoom freezes the view (live data would scroll out of it); null resets the zoom.
+  function setZoom(range) {
+    if (range !== null && !(range[1] > range[0])) return;
+    if (range !== null && !view.paused) setPaused(true);
+    view.zoom = range;
+    redrawAll();
+  }
+  state.setZoom = setZoom;
+
+  function setYMode(mode) {
+    view.yMode = mode;
+    charts[0].plot.destroy();
+    makeChart(specs[0], 0);
+    redrawAll();
   }
 
   function clearColumns() {
@@ -165,11 +376,197 @@
     let drop = 0;
     while (drop < t.length && t[t.length - 1] - t[drop] > TRACE_WINDOW_S) drop++;
     if (drop > 0) for (const key of Object.keys(columns)) columns[key].splice(0, drop);
-    queueRedraw();
+    const limit = s.safety && s.safety.limits ? s.safety.limits.force_limit_mN : null;
+    if (limit !== view.forceLimit) {
+      view.forceLimit = limit;
+      if (view.paused) redrawAll();
+    }
+    if (!view.paused) queueRedraw();
   }
 
   window.addEventListener("resize", () => {
-    for (const { spec, plot } of charts) plot.setSize(chartSize(spec.el));
+    for (const chart of charts) fitChart(chart);
+  });
+
+  // ---- export ----------------------------------------------------------------------
+
+  function download(name, blob) {
+    const a = document.createElement("a");
+    a.href = URL.createObjectURL(blob);
+    a.download = name;
+    document.body.append(a);
+    a.click();
+    a.remove();
+    setTimeout(() => URL.revokeObjectURL(a.href), 1000);
+  }
+
+  // What the charts show as CSV: a header row with units, then every sample within the
+  // visible twin time, each series that is shown.
+  function tracesCsv() {
+    const cols = shown();
+    const [xmin, xmax] = visibleX(charts[0].plot);
+    const [lo, hi] = within(cols, xmin, xmax);
+    const keys = [], header = ["t (s)"];
+    for (const { spec, plot } of charts) {
+      spec.dataKeys.forEach((key, i) => {
+        if (!plot.series[i + 1].show) return;
+        keys.push(key);
+        header.push(`${spec.series[i].label} (${spec.unit})`);
+      });
+    }
+    const quote = (text) => (/[",]/.test(text) ? `"${text.replace(/"/g, '""')}"` : text);
+    const lines = [header.map(quote).join(",")];
+    for (let i = lo; i < hi; i++) {
+      lines.push([cols.t[i], ...keys.map((k) => cols[k][i])]
+        .map((v) => (v == null ? "" : String(v))).join(","));
+    }
+    return { text: `${lines.join("\n")}\n`, range: [xmin, xmax], rows: hi - lo };
+  }
+  state.tracesCsv = tracesCsv;
+
+  function exportName(ext) {
+    const [xmin, xmax] = visibleX(charts[0].plot);
+    const where = state.replay ? `replay-${state.replay.session}` : "live";
+    return `rcm-traces-${where}-t${xmin.toFixed(2)}-${xmax.toFixed(2)}.${ext}`;
+  }
+
+  // The four charts side by side as one PNG, each with its title.
+  function exportPng() {
+    const canvases = charts.map((c) => c.plot.ctx.canvas);
+    const titleH = 18 * devicePixelRatio;
+    const out = document.createElement("canvas");
+    out.width = canvases.reduce((w, c) => w + c.width, 0);
+    out.height = Math.max(...canvases.map((c) => c.height)) + titleH;
+    const ctx = out.getContext("2d");
+    ctx.fillStyle = "#fff";
+    ctx.fillRect(0, 0, out.width, out.height);
+    ctx.fillStyle = "#1d232b";
+    ctx.font = `600 ${12 * devicePixelRatio}px system-ui`;
+    let x = 0;
+    charts.forEach((c, i) => {
+      ctx.fillText(c.spec.title, x + 6 * devicePixelRatio, 13 * devicePixelRatio);
+      ctx.drawImage(canvases[i], x, titleH);
+      x += canvases[i].width;
+    });
+    out.toBlob((blob) => download(exportName("png"), blob), "image/png");
+  }
+
+  $("traces-pause").addEventListener("click", () => setPaused(!view.paused));
+  $("traces-ymode").addEventListener("change", (e) => setYMode(e.target.value));
+  $("traces-csv").addEventListener("click", () =>
+    download(exportName("csv"), new Blob([tracesCsv().text], { type: "text/csv" })));
+  $("traces-png").addEventListener("click", exportPng);
+
+  // ---- event log -------------------------------------------------------------------
+  // Live: GET /api/events after the newest entry the page has, whenever a stream
+  // message says there is a newer one (events_seq). Replay: the recorded session's
+  // events (GET /api/replay/events), once per session.
+
+  const eventLog = { seq: 0, entries: [], fetching: false, replaySession: null };
+  state.events = eventLog;
+  const MAX_LOG_ROWS = 500;
+
+  function markerEvents() {
+    // After a reset the twin time starts again: the earlier events are off the traces.
+    let from = 0;
+    eventLog.entries.forEach((e, i) => { if (e.kind === "reset") from = i; });
+    return eventLog.entries.slice(from).filter((e) => e.kind in MARKS &&
+      (e.kind !== "master" || e.data.preset || e.data.preset_ended));
+  }
+
+  function clock(wall_s) {
+    return new Date(wall_s * 1000).toLocaleTimeString([], { hour12: false });
+  }
+
+  function showLog() {
+    const list = $("event-list");
+    list.replaceChildren(...eventLog.entries.slice(-MAX_LOG_ROWS).reverse().map((e) => {
+      const row = document.createElement("li");
+      row.className = `event event-${e.kind}`;
+      row.dataset.kind = e.kind;
+      const twin = document.createElement("span");
+      twin.className = "event-t";
+      twin.textContent = `t ${e.t_s.toFixed(2)}`;
+      twin.title = "twin time (s)";
+      const wall = document.createElement("span");
+      wall.className = "event-wall";
+      wall.textContent = clock(e.wall_s);
+      const source = document.createElement("span");
+      source.className = "event-source";
+      source.textContent = e.source;
+      source.title = "who made it";
+      const text = document.createElement("span");
+      text.className = "event-text";
+      text.textContent = e.text;
+      text.title = e.text;
+      row.append(twin, wall, source, text);
+      return row;
+    }));
+    $("event-count").textContent = String(eventLog.entries.length);
+    queueRedraw();
+    if (view.paused) redrawAll();
+  }
+
+  function fetchLiveEvents() {
+    if (eventLog.fetching) return;
+    eventLog.fetching = true;
+    fetch(`/api/events?since=${eventLog.seq}`).then((r) => r.json()).then((answer) => {
+      if (state.replay) return;
+      if (answer.seq < eventLog.seq) { eventLog.seq = 0; eventLog.entries = []; } // restarted
+      for (const e of answer.events) if (e.seq > eventLog.seq) eventLog.entries.push(e);
+      eventLog.entries = eventLog.entries.slice(-MAX_LOG_ROWS);
+      eventLog.seq = answer.seq;
+      showLog();
+    }).catch(() => {}).finally(() => { eventLog.fetching = false; });
+  }
+
+  function fetchReplayEvents(r) {
+    eventLog.replaySession = r.session;
+    eventLog.entries = [];
+    eventLog.seq = 0;
+    showLog();
+    fetch("/api/replay/events").then((res) => res.json()).then((answer) => {
+      if (!state.replay || answer.session !== eventLog.replaySession) return;
+      eventLog.entries = answer.events;
+      showLog();
+      showReplayMarks(r);
+    }).catch(() => {});
+  }
+
+  function onEventsMessage(s) {
+    if (s.replay) {
+      if (s.replay.session !== eventLog.replaySession) fetchReplayEvents(s.replay);
+      return;
+    }
+    if (eventLog.replaySession !== null) { // back from a replay: the live log afresh
+      eventLog.replaySession = null;
+      eventLog.entries = [];
+      eventLog.seq = 0;
+      $("replay-marks").replaceChildren();
+    }
+    if (s.events_seq !== undefined && s.events_seq !== eventLog.seq) fetchLiveEvents();
+  }
+
+  // The replayed session's events as ticks on the timeline (at their session time,
+  // where the slider is), each titled with its twin time.
+  function showReplayMarks(r) {
+    const marks = $("replay-marks");
+    marks.replaceChildren(...markerEvents().filter((e) => e.session_s != null).map((e) => {
+      const tick = document.createElement("span");
+      tick.className = "replay-mark";
+      tick.dataset.kind = e.kind;
+      tick.style.left = `${(100 * e.session_s / Math.max(r.duration_s, 1e-9)).toFixed(3)}%`;
+      tick.style.background = MARKS[e.kind][0];
+      tick.title = `t ${e.t_s.toFixed(2)} s: ${e.text} (${e.source})`;
+      return tick;
+    }));
+  }
+
+  $("event-toggle").addEventListener("click", () => {
+    const panel = $("event-log");
+    panel.classList.toggle("collapsed");
+    $("event-toggle").setAttribute("aria-expanded",
+      String(!panel.classList.contains("collapsed")));
   });
 
   // ---- status header ---------------------------------------------------------------
@@ -208,7 +605,7 @@
       $("chip-rec").textContent = `● REC ${rec.elapsed_s.toFixed(0)} s`;
       $("chip-rec").title = `recording the live loop to ${rec.file}`;
     }
-    showReplay(s.replay);
+    showReplay(s.replay, s.t_s);
   }
 
   // ---- replay ----------------------------------------------------------------------
@@ -235,7 +632,9 @@
       `${o.peak_force_mN.toFixed(0)} → ${r.peak_force_mN.toFixed(0)} mN`;
   }
 
-  function showReplay(r) {
+  // The replay's clock is in twin time, as the traces' axis (the timeline slider moves
+  // through the session in the order it was recorded).
+  function showReplay(r, t_s) {
     state.replay = r;
     document.body.classList.toggle("replaying", !!r);
     $("replay-bar").hidden = !r;
@@ -243,7 +642,9 @@
     $("replay-label").textContent = `REPLAY · ${r.session}`;
     $("replay-label").title = `showing recorded session ${r.session}, not the live twin`;
     $("replay-play").textContent = r.playing ? "Pause" : "Play";
-    $("replay-clock").textContent = `${fmtS(r.position_s)} / ${fmtS(r.duration_s)} s`;
+    $("replay-clock").textContent = `t ${fmtS(t_s)} / ${fmtS(r.end_t_s)} s`;
+    $("replay-clock").title = `twin time; ${fmtS(r.position_s)} of ${fmtS(r.duration_s)} s ` +
+      "of the session's recording";
     const timeline = $("replay-time");
     timeline.max = String(r.duration_s);
     if (!scrubbing) timeline.value = String(r.position_s);
@@ -333,6 +734,7 @@
       showState(s);
       if (s.replay) onReplayState(s);
       else onLiveState(s);
+      onEventsMessage(s);
     };
     socket.onclose = () => {
       state.connected = false;

@@ -52,6 +52,7 @@ from server.web.auth import (
     require_operator_for_changes,
 )
 from server.web.close_codes import CLOSE_TRY_AGAIN_LATER
+from server.web.event_log import EventLog
 from server.web.guard import GuardPolicy, RequestGuard, allowed_host_names, document_request_guard
 from server.web.live_api import make_console_router
 from server.web.loop_api import api_router, document_presets
@@ -144,6 +145,11 @@ class Console:
         self.sessions_dir = Path(sessions_dir).expanduser() if sessions_dir is not None \
             else default_sessions_dir()
         self.recording = LiveRecording(self.loop, self.sessions_dir)
+        # The page's event log: the loop's events, its module changes, the recordings.
+        self.events = EventLog()
+        self.loop.add_event_listener(self.events.event)
+        self.loop.add_sink(self.events)
+        self.recording.listeners.append(self.events.recording)
         self.player = ConsolePlayer(self.sessions_dir, is_recording=self._is_recording)
         self.hub = StreamHub(StreamFeed(self.loop, self.loop.subscribe("stream", maxlen=64),
                                          self.player),
@@ -184,7 +190,7 @@ class Console:
             state = self.loop.state_dict(sample)
             if state is None:
                 return encode_json({"replay": None, "recording": self.recording_summary()})
-            return encode_json({**state, "replay": None,
+            return encode_json({**state, "replay": None, "events_seq": self.events.seq,
                                 "recording": self.recording_summary()})
         latest = self.loop.latest
         return encode_json({

@@ -2,7 +2,7 @@
 
 - Recording (sessions.live): GET /api/recording; POST /api/recording/start | stop.
 - Replay (sessions.player): GET /api/replay; POST /api/replay/start | play | pause |
-  stop | speed | seek; GET /api/replay/trace; POST | GET /api/replay/resim (re-run).
+  stop | speed | seek; GET /api/replay/trace | events; POST | GET /api/replay/resim (re-run).
 
 Errors (`http_errors`): 400 bad session id or override, 404 no such session, 409 not
 possible now, 422 bad value, body or session file, 500 recording not written, 503
@@ -20,6 +20,7 @@ from fastapi import APIRouter, HTTPException
 from pydantic import ConfigDict, Field
 
 from server.web.bodies import Number, RequestBody
+from server.web.event_log import session_entries
 from server.web.responses import errors
 from server.web.sessions_api import ResimRequest
 from sessions.catalogue import SESSION_ID_REGEX, InvalidSessionIdError, SessionNotFoundError
@@ -167,6 +168,16 @@ def make_console_router(recording: LiveRecording, player: ConsolePlayer,
     def trace(until_index: int | None = None) -> dict[str, Any]:
         with http_errors():
             return finite(player.trace(until_index))
+
+    @router.get("/replay/events", summary="the replayed session's event log",
+                 responses=errors(409))
+    def replay_events() -> dict[str, Any]:
+        with http_errors():
+            recorded = player.events()
+        return finite({"session": recorded["session"], "generation": recorded["generation"],
+                       "events": session_entries(recorded["events"],
+                                                 recorded["log_times_ns"],
+                                                 recorded["times_s"])})
 
     @router.post("/replay/resim", summary="re-simulate the replayed (or given) session",
                  responses=errors(400, 404, 409, 422, 503))

@@ -38,6 +38,7 @@ from server.web.auth import OperatorAccess
 from server.web.bodies import RequestBody, body_for, to_request
 from server.web.browser_messages import stream_message_refusal
 from server.web.close_codes import CLOSE_TRY_AGAIN_LATER
+from server.web.event_log import EventLog
 from server.web.responses import amend_openapi, errors
 from server.web.slots import ConnectionSlots
 from server.web.sockets import log_unexpected, sender
@@ -54,6 +55,7 @@ class LiveConsole(Protocol):
     access: OperatorAccess
     loop: LoopProcess
     player: ConsolePlayer
+    events: EventLog
     hub: StreamHub
     stream_slots: ConnectionSlots
     viser_slots: ConnectionSlots
@@ -153,6 +155,10 @@ def api_router(console: LiveConsole) -> APIRouter:
                 "period_s": loop.period_s, "strategies": list(STRATEGIES),
                 "presets": {name: p.description for name, p in loop.presets.items()},
                 "operator_token_required": console.access.required}
+
+    @router.get("/events", summary="the event log's entries after `since` (its seq)")
+    def events(since: int = 0) -> dict[str, Any]:
+        return json_safe(console.events.since(since))
 
     @router.get("/state", summary="the latest sample, estop, params and loop stats")
     def state() -> Response:

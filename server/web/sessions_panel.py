@@ -177,10 +177,10 @@ class SessionsPanel:
 
     def _toggle_recording(self) -> None:
         if self.recording.recording:
-            self.recording.stop()
+            self.recording.stop(source="panel")
             self._refresh_sessions()
         else:
-            self.recording.start(str(self.record_label.value))
+            self.recording.start(str(self.record_label.value), source="panel")
 
     def _chosen_session(self) -> str:
         chosen = self._session_labels.get(str(self.session_dropdown.value))
