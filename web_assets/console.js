@@ -347,6 +347,7 @@
     charts[0].plot.destroy();
     makeChart(specs[0], 0);
     redrawAll();
+    requestAnimationFrame(() => fitChart(charts[0]));
   }
 
   function clearColumns() {

@@ -1,0 +1,155 @@
+"""The console's traces as instruments and its event log, in headless Chromium as a
+user drives them: hover read-out, drag zoom and double-click reset across the four
+charts, pause, CSV export of what is shown, the force limit's line, event markers and
+the event log's rows."""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from support.browser import BROWSER_TESTS, api, console_page, scene_frame, wait_for
+from support.cli import RunningConsole
+
+pytestmark = BROWSER_TESTS
+
+
+@pytest.fixture(scope="module")
+def page(console: RunningConsole) -> Iterator[Any]:
+    with console_page(console.url, lambda panel: panel.get_by_text("beta (mN)")) as page:
+        wait_for(lambda: page.evaluate("window.rcmConsole.columns.t.length") > 50,
+                 what="a few samples on the traces")
+        yield page
+
+
+@pytest.fixture(autouse=True)
+def live_view(page: Any) -> Iterator[None]:
+    """Each test starts on the live traces, the beta band, the cursor off them."""
+    if page.evaluate("window.rcmConsole.view.paused"):
+        page.locator("#traces-pause").click()
+    page.locator("#traces-ymode").select_option("band")
+    page.mouse.move(5, 5)
+    yield
+
+
+def over(page: Any, chart: str) -> Any:
+    return page.locator(f"#{chart} .u-over")
+
+
+def drag_across(page: Any, chart: str, start: float, end: float) -> None:
+    box = over(page, chart).bounding_box()
+    y = box["y"] + box["height"] / 2
+    page.mouse.move(box["x"] + start * box["width"], y)
+    page.mouse.down()
+    page.mouse.move(box["x"] + end * box["width"], y, steps=8)
+    page.mouse.up()
+
+
+def x_ranges(page: Any) -> list[tuple[float, float]]:
+    return [(r["xMin"], r["xMax"]) for r in page.evaluate("window.rcmConsole.traceRanges()")]
+
+
+def test_hover_reads_every_series_of_every_chart_at_the_cursor(page: Any) -> None:
+    page.locator("#traces-pause").click()  # still data under the cursor
+    box = over(page, "trace-force").bounding_box()
+    for fraction in (0.45, 0.5):
+        over(page, "trace-force").hover(position={"x": box["width"] * fraction,
+                                                  "y": box["height"] * 0.5})
+    for chart in ("trace-force", "trace-abc", "trace-q", "trace-theta"):
+        values = wait_for(lambda c=chart: (v := page.locator(
+            f"#{c} .u-legend .u-series:not(.u-off) .u-value").all_inner_texts())
+            and all(t.strip() not in ("", "–") for t in v) and v,
+            what=f"the values at the cursor in {chart}: " + str(page.locator(
+                f"#{chart} .u-legend").all_inner_texts()))
+        assert all(float(t) == float(t) for t in values)
+    # The time read-out is the same in all four: one cursor.
+    times = {page.locator(f"#{c} .u-legend .u-series").first.locator(".u-value").inner_text()
+             for c in ("trace-force", "trace-abc", "trace-q", "trace-theta")}
+    assert len(times) == 1
+
+
+def test_drag_zooms_all_four_charts_and_double_click_resets(page: Any) -> None:
+    full = x_ranges(page)[0]
+    drag_across(page, "trace-abc", 0.3, 0.6)
+    zoomed = x_ranges(page)
+    assert len(set(zoomed)) == 1, zoomed  # the four charts agree
+    lo, hi = zoomed[0]
+    assert full[0] < lo < hi < full[1] and hi - lo < 0.5 * (full[1] - full[0])
+    assert page.evaluate("window.rcmConsole.view.paused")  # a zoom freezes the view
+    time.sleep(0.3)
+    assert x_ranges(page)[0] == zoomed[0]
+    over(page, "trace-q").dblclick()
+    reset = x_ranges(page)
+    assert len(set(reset)) == 1 and reset[0][1] - reset[0][0] > 1.5 * (hi - lo)
+
+
+def test_pause_freezes_the_view_while_the_stream_is_kept_and_resume_catches_up(
+        page: Any) -> None:
+    page.locator("#traces-pause").click()
+    assert page.locator("#traces-paused").is_visible()
+    drawn = page.evaluate("window.rcmConsole.charts[0].plot.data[0].at(-1)")
+    live = page.evaluate("window.rcmConsole.columns.t.at(-1)")
+    wait_for(lambda: page.evaluate("window.rcmConsole.columns.t.at(-1)") > live + 0.3,
+             what="the stream to go on while paused")
+    assert page.evaluate("window.rcmConsole.charts[0].plot.data[0].at(-1)") == drawn
+    page.locator("#traces-pause").click()
+    assert page.locator("#traces-pause").inner_text() == "Pause"
+    wait_for(lambda: page.evaluate("window.rcmConsole.charts[0].plot.data[0].at(-1)")
+             > drawn + 0.3, what="the view to catch up")
+
+
+def test_csv_export_of_the_zoomed_traces_has_the_samples_shown(page: Any) -> None:
+    drag_across(page, "trace-force", 0.2, 0.7)
+    lo, hi = x_ranges(page)[0]
+    shown = page.evaluate("""([lo, hi]) => {
+        const plot = window.rcmConsole.charts[0].plot;
+        const out = [];
+        plot.data[0].forEach((t, i) => { if (t >= lo && t <= hi) out.push([t, plot.data[1][i]]); });
+        return out; }""", [lo, hi])
+    assert len(shown) > 10
+    with page.expect_download() as info:
+        page.locator("#traces-csv").click()
+    download = info.value
+    assert download.suggested_filename.endswith(".csv")
+    rows = list(csv.reader(io.StringIO(Path(download.path()).read_text(encoding="utf-8"))))
+    header, body = rows[0], rows[1:]
+    assert header[:4] == ["t (s)", "|τ| (mN)", "β (mN)", "β + c (mN)"]
+    assert {"θ1 (rad)", "q5 (mm)", "τa (mN)"} <= set(header)
+    assert [(float(r[0]), float(r[1])) for r in body] == [(t, v) for t, v in shown]
+
+
+def test_the_force_limit_is_a_line_on_the_force_chart(console: RunningConsole,
+                                                       page: Any) -> None:
+    limit = api(console.url, "/api/state")["safety"]["limits"]["force_limit_mN"]
+    band = page.evaluate("window.rcmConsole.traceRanges()[0]")
+    assert band["max"] < limit  # the beta band: the limit is above it, noted at the top
+    page.locator("#traces-ymode").select_option("full")
+    line = wait_for(lambda: (x := page.evaluate("window.rcmConsole.forceLimitLine"))
+                    and x["drawn"] and x, what="the limit line")
+    assert line["limit_mN"] == limit
+    pixel = page.evaluate("""(y) => {
+        const u = window.rcmConsole.charts[0].plot;
+        const x = u.bbox.left + u.bbox.width / 2;
+        return Array.from(u.ctx.getImageData(x, Math.round(y * devicePixelRatio), 1, 1).data);
+        }""", line["y_px"])
+    assert pixel[0] > 180 and pixel[1] < 90 and pixel[2] < 90, pixel  # red
+    page.locator("#traces-ymode").select_option("log")
+    assert page.evaluate("window.rcmConsole.charts[0].plot.scales.y.distr") == 3
+
+
+def test_an_eye_rotation_from_the_panel_is_a_marker_and_a_log_row_with_its_source(
+        page: Any) -> None:
+    scene_frame(page).get_by_role("button", name="Rotate eye").click()
+    row = page.locator('#event-list li[data-kind="eye-rotation"]').first
+    row.wait_for(timeout=10000)
+    assert row.locator(".event-source").inner_text() == "panel"
+    assert "rad" in row.locator(".event-text").inner_text()
+    t_s = float(row.locator(".event-t").inner_text().removeprefix("t "))
+    marks = wait_for(lambda: [m for m in page.evaluate("window.rcmConsole.markersDrawn")[0]
+                              if m["kind"] == "eye-rotation"], what="the eye-rotation marker")
+    assert abs(marks[-1]["t_s"] - t_s) < 0.01

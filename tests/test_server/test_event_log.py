@@ -1,0 +1,133 @@
+"""The console's event log: what an entry keeps of an event, the module changes it
+derives from the samples, the bounded ring, and GET /api/events and
+/api/replay/events on a running console."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+
+from support.browser import api, wait_for
+from support.cli import RunningConsole
+
+from controller.events import EventKind
+from server.web.event_log import MODULE_HOLD_S, EventLog, session_entries
+
+
+@dataclass(frozen=True)
+class FakeSample:
+    t_s: float
+    module: str
+
+
+def feed(log: EventLog, modules: list[str], step_s: float = 0.01, t0_s: float = 0.0) -> None:
+    for k, module in enumerate(modules):
+        log.sample(FakeSample(t0_s + k * step_s, module))
+
+
+def test_an_entry_keeps_time_source_text_and_only_whitelisted_data() -> None:
+    log = EventLog(clock=lambda: 1700000000.5)
+    log.event(EventKind.EYE_ROTATION, 12, 0.12, {"angle_rad": 0.17453, "axis": [0, 1, 0],
+                                                  "duration_s": 0.5, "source": "panel"})
+    log.event(EventKind.PLANT_LINK, 13, 0.13, {"connected": False, "detail": "timeout",
+                                                "robot_session": "secret-id", "source": "plant"})
+    log.event(EventKind.PARAMS, 14, 0.14, {"changes": {"beta_mN": 120.0},
+                                            "params": {"beta_mN": 120.0, "c_mN": 100.0},
+                                            "source": "keyboard"})
+    entries = log.since(0)["events"]
+    eye, link, params = entries
+    assert eye == {"seq": 1, "kind": "eye-rotation", "t_s": 0.12, "wall_s": 1700000000.5,
+                   "source": "panel", "text": "eye rotation 0.175 rad over 0.5 s",
+                   "data": {"angle_rad": 0.17453, "axis": [0, 1, 0], "duration_s": 0.5}}
+    assert "robot_session" not in link["data"] and "secret-id" not in json.dumps(link)
+    assert link["text"] == "robot link DOWN" and link["source"] == "plant"
+    assert params["data"] == {"changes": {"beta_mN": 120.0}}
+    assert params["text"] == "params beta_mN 120" and params["source"] == "keyboard"
+
+
+def test_plain_master_commands_are_left_out_presets_are_in() -> None:
+    log = EventLog()
+    log.event(EventKind.MASTER, 1, 0.01, {"theta1_rad_s": 0.05, "source": "keyboard"})
+    log.event(EventKind.MASTER, 2, 0.02, {"theta1_rad_s": 0.0, "preset": "signal-set",
+                                          "source": "api"})
+    log.event(EventKind.MASTER, 3, 9.0, {"preset_ended": "signal-set", "reason": "finished",
+                                         "source": "loop"})
+    texts = [e["text"] for e in log.since(0)["events"]]
+    assert texts == ["preset signal-set started", "preset signal-set ended (finished)"]
+
+
+def test_a_module_is_entered_once_it_holds_and_a_flicker_is_not_logged() -> None:
+    log = EventLog()
+    hold_steps = round(MODULE_HOLD_S / 0.01)
+    feed(log, ["idle"] * 10 + ["human-caused", "idle"] * 20
+         + ["robot-caused"] * (hold_steps + 5) + ["idle"] * (hold_steps + 1))
+    entries = log.since(0)["events"]
+    assert [(e["data"]["left"], e["data"]["entered"]) for e in entries] == [
+        ("idle", "robot-caused"), ("robot-caused", "idle")]
+    # At the twin time it was entered, not when it had held.
+    assert abs(entries[0]["t_s"] - 0.50) < 1e-9
+    assert all(e["kind"] == "module" and e["source"] == "loop" for e in entries)
+
+
+def test_the_ring_is_bounded_and_since_gives_the_newer_entries() -> None:
+    log = EventLog(maxlen=5)
+    for k in range(12):
+        log.event(EventKind.RESET_LEARNING, k, k * 0.1, {"source": "api"})
+    answer = log.since(0)
+    assert answer["seq"] == 12 and [e["seq"] for e in answer["events"]] == [8, 9, 10, 11, 12]
+    assert [e["seq"] for e in log.since(10)["events"]] == [11, 12]
+    assert log.since(12)["events"] == []
+
+
+def test_recordings_are_entries_at_the_last_twin_time() -> None:
+    log = EventLog()
+    feed(log, ["idle"] * 3, t0_s=4.0)
+    log.recording(True, "panel")
+    log.recording(False, "api")
+    started, stopped = log.since(0)["events"]
+    assert (started["text"], started["source"], started["t_s"]) == \
+        ("recording started", "panel", 4.02)
+    assert (stopped["text"], stopped["source"]) == ("recording stopped", "api")
+
+
+def test_session_entries_carry_the_session_time_and_drop_plain_master() -> None:
+    events = [{"kind": "master", "step": 1, "t_s": 0.01, "data": {"theta1_rad_s": 0.1}},
+              {"kind": "estop", "step": 5, "t_s": 0.05, "data": {"source": "keyboard"}}]
+    entries = session_entries(events, [1_000_000_000, 3_500_000_000], [0.0, 2.5])
+    assert entries == [{"seq": 1, "kind": "estop", "t_s": 0.05, "wall_s": 3.5,
+                        "source": "keyboard", "text": "E-STOP latched", "data": {},
+                        "session_s": 2.5}]
+
+
+def test_the_console_logs_requests_with_their_source_and_replays_a_session_s_log(
+        console: RunningConsole) -> None:
+    url = console.url
+    before = api(url, "/api/events")["seq"]
+    api(url, "/api/recording/start", {"label": "log"})
+    api(url, "/api/eye-rotation", {"angle_rad": 0.05, "axis": [0, 1, 0], "duration_s": 0.2})
+    api(url, "/api/params", {"beta_mN": 110.0}, method="PUT")
+    time.sleep(0.3)
+    api(url, "/api/params", {"beta_mN": 100.0}, method="PUT")
+    stopped = api(url, "/api/recording/stop", {})
+    entries = wait_for(lambda: (e := api(url, f"/api/events?since={before}")["events"])
+                       and any(x["text"] == "recording stopped" for x in e) and e,
+                       what="the recording's stop in the log")
+    texts = [(e["text"], e["source"]) for e in entries if e["kind"] != "module"]
+    assert texts[:4] == [("recording started", "api"),
+                         ("eye rotation 0.050 rad over 0.2 s", "api"),
+                         ("params beta_mN 110", "api"), ("params beta_mN 100", "api")]
+    times = [e["t_s"] for e in entries]
+    assert times == sorted(times)
+    assert api(url, "/api/events")["seq"] >= entries[-1]["seq"]
+
+    api(url, "/api/replay/start", {"session": stopped["last"]["id"]})
+    try:
+        replayed = api(url, "/api/replay/events")
+        kinds = [(e["kind"], e["source"]) for e in replayed["events"]]
+        assert ("eye-rotation", "api") in kinds and ("params", "api") in kinds
+        eye = next(e for e in replayed["events"] if e["kind"] == "eye-rotation")
+        assert eye["session_s"] >= 0 and eye["text"] == "eye rotation 0.050 rad over 0.2 s"
+        assert api(url, "/api/replay")["end_t_s"] > eye["t_s"]
+    finally:
+        api(url, "/api/replay/stop", {})
