@@ -1000,13 +1000,26 @@
   const SCENE_KEYS = "__rcmConsoleKeys";
   state.sceneKeys = 0; // documents of the scene frame that have the listeners (tests)
 
+  // viser's camera takes its keys (arrows, W A S D Q E) at the scene's document unless a
+  // form field has the focus; a panel slider is no form field, so the keys that move it
+  // would orbit the camera too. They stop at the body, after the slider had them.
+  const SCENE_CAMERA_KEYS = new Set(["KeyW", "KeyA", "KeyS", "KeyD", "KeyQ", "KeyE",
+    "ArrowUp", "ArrowDown", "ArrowLeft", "ArrowRight"]);
+
+  function keepSliderKeysFromTheCamera(event) {
+    const target = event.target;
+    if (target && target.getAttribute && target.getAttribute("role") === "slider" &&
+        SCENE_CAMERA_KEYS.has(event.code)) event.stopPropagation();
+  }
+
   function listenInScene() {
     try {
       const win = $("scene").contentWindow;
       const doc = win && win.document;
-      if (!doc || doc.URL === "about:blank" || doc[SCENE_KEYS]) return;
+      if (!doc || doc.URL === "about:blank" || doc[SCENE_KEYS] || !doc.body) return;
       doc[SCENE_KEYS] = true;
       listenForKeys(win);
+      doc.body.addEventListener("keydown", keepSliderKeysFromTheCamera);
       state.sceneKeys += 1;
     } catch (err) {
       console.warn("keyboard master unavailable inside the scene frame", err);

@@ -155,13 +155,14 @@ class ConsolePanel:
             self._motion_controls.extend(self.master_sliders)
 
         with gui.add_folder("Eye"):
-            self.eye_angle = gui.add_slider("angle (deg)", -30.0, 30.0, 1.0, 10.0)
+            # In rad, as the traces' angles and the event log (the paper's 10 deg: 0.17).
+            self.eye_angle = gui.add_slider("angle (rad)", -0.5, 0.5, 0.01, 0.17)
             self.eye_axis = gui.add_vector3("axis (base frame)", (0.0, 1.0, 0.0), step=0.1)
             self.eye_duration = gui.add_number("duration (s)", 0.5, min=0.0, max=30.0,
                                                step=0.1)
             rotate = gui.add_button("Rotate eye")
             rotate.on_click(self._clicked(lambda: RotateEye(
-                math.radians(float(self.eye_angle.value)),
+                float(self.eye_angle.value),
                 tuple(float(v) for v in self.eye_axis.value),
                 float(self.eye_duration.value), source="panel")))
             self._motion_controls.append(rotate)

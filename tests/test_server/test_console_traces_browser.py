@@ -13,7 +13,14 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from support.browser import BROWSER_TESTS, api, console_page, scene_frame, wait_for
+from support.browser import (
+    BROWSER_TESTS,
+    api,
+    console_page,
+    scene_frame,
+    slider_thumb,
+    wait_for,
+)
 from support.cli import RunningConsole
 
 pytestmark = BROWSER_TESTS
@@ -153,3 +160,45 @@ def test_an_eye_rotation_from_the_panel_is_a_marker_and_a_log_row_with_its_sourc
     marks = wait_for(lambda: [m for m in page.evaluate("window.rcmConsole.markersDrawn")[0]
                               if m["kind"] == "eye-rotation"], what="the eye-rotation marker")
     assert abs(marks[-1]["t_s"] - t_s) < 0.01
+
+
+def test_arrow_keys_on_a_panel_slider_move_it_and_not_the_camera(
+        console: RunningConsole, page: Any) -> None:
+    # viser's camera listens for its keys on the scene's document (bubbling): a listener
+    # there stands for it.
+    page.evaluate("""() => {
+        const doc = document.getElementById("scene").contentWindow.document;
+        window.sceneDocumentKeys = [];
+        doc.addEventListener("keydown", (e) => window.sceneDocumentKeys.push(e.code));
+        }""")
+    before = api(console.url, "/api/params")["beta_mN"]
+    thumb = slider_thumb(page, "beta (mN)")
+    thumb.focus()
+    thumb.press("ArrowRight")
+    thumb.press("ArrowLeft")
+    thumb.press("ArrowRight")
+    wait_for(lambda: api(console.url, "/api/params")["beta_mN"] != before,
+             what="the slider to move beta")
+    assert page.evaluate("window.sceneDocumentKeys") == []
+    assert api(console.url, "/api/master")["theta1_rad_s"] == 0.0
+    api(console.url, "/api/params", {"beta_mN": before}, method="PUT")
+    # Off the sliders the scene's keys still reach its document (the camera's W, ...).
+    scene_frame(page).locator("canvas[data-engine]").click(position={"x": 400, "y": 300})
+    page.keyboard.press("KeyA")
+    assert page.evaluate("window.sceneDocumentKeys") == ["KeyA"]
+
+
+def test_a_keyboard_motion_refused_during_an_e_stop_says_so_on_the_page(
+        console: RunningConsole, page: Any) -> None:
+    api(console.url, "/api/estop", {})
+    try:
+        page.locator("#traces-csv").focus()
+        page.evaluate("document.activeElement.blur()")
+        page.keyboard.down("ArrowRight")
+        page.keyboard.up("ArrowRight")
+        refusal = page.locator("#refusal")
+        refusal.wait_for(state="visible", timeout=5000)
+        assert "emergency stop" in refusal.inner_text()
+        assert refusal.bounding_box()["width"] > 100  # not squeezed out of the footer
+    finally:
+        api(console.url, "/api/estop/reset", {})
