@@ -508,9 +508,13 @@
     if (view.paused) redrawAll();
   }
 
+  const EVENTS_FETCH_MIN_MS = 200; // at most five asks a second, even if they fail
+  let lastEventsFetch = -Infinity;
+
   function fetchLiveEvents() {
-    if (eventLog.fetching) return;
+    if (eventLog.fetching || performance.now() - lastEventsFetch < EVENTS_FETCH_MIN_MS) return;
     eventLog.fetching = true;
+    lastEventsFetch = performance.now();
     fetch(`/api/events?since=${eventLog.seq}`).then((r) => r.json()).then((answer) => {
       if (state.replay) return;
       if (answer.seq < eventLog.seq) { eventLog.seq = 0; eventLog.entries = []; } // restarted
