@@ -467,12 +467,15 @@
   state.events = eventLog;
   const MAX_LOG_ROWS = 500;
 
+  function markable(e) {
+    return e.kind in MARKS && (e.kind !== "master" || e.data.preset || e.data.preset_ended);
+  }
+
   function markerEvents() {
     // After a reset the twin time starts again: the earlier events are off the traces.
     let from = 0;
     eventLog.entries.forEach((e, i) => { if (e.kind === "reset") from = i; });
-    return eventLog.entries.slice(from).filter((e) => e.kind in MARKS &&
-      (e.kind !== "master" || e.data.preset || e.data.preset_ended));
+    return eventLog.entries.slice(from).filter(markable);
   }
 
   function clock(wall_s) {
@@ -556,7 +559,8 @@
   // where the slider is), each titled with its twin time.
   function showReplayMarks(r) {
     const marks = $("replay-marks");
-    marks.replaceChildren(...markerEvents().filter((e) => e.session_s != null).map((e) => {
+    marks.replaceChildren(...eventLog.entries.filter((e) => markable(e) &&
+        e.session_s != null).map((e) => {
       const tick = document.createElement("span");
       tick.className = "replay-mark";
       tick.dataset.kind = e.kind;

@@ -202,3 +202,27 @@ def test_a_keyboard_motion_refused_during_an_e_stop_says_so_on_the_page(
         assert refusal.bounding_box()["width"] > 100  # not squeezed out of the footer
     finally:
         api(console.url, "/api/estop/reset", {})
+
+
+def test_a_replay_shows_its_events_on_the_timeline_and_its_clock_in_twin_time(
+        console: RunningConsole, page: Any) -> None:
+    api(console.url, "/api/recording/start", {"label": "marks"})
+    api(console.url, "/api/eye-rotation", {"angle_rad": 0.05, "axis": [0, 1, 0],
+                                           "duration_s": 0.2})
+    time.sleep(1.0)
+    session = api(console.url, "/api/recording/stop", {})["last"]["id"]
+    api(console.url, "/api/replay/start", {"session": session})
+    try:
+        tick = page.locator('#replay-marks .replay-mark[data-kind="eye-rotation"]')
+        tick.wait_for(timeout=10000)
+        assert "eye rotation 0.050 rad" in tick.get_attribute("title")
+        row = page.locator('#event-list li[data-kind="eye-rotation"]')
+        assert row.count() == 1 and row.locator(".event-source").inner_text() == "api"
+        end_t_s = api(console.url, "/api/replay")["end_t_s"]
+        clock = page.locator("#replay-clock").inner_text()
+        assert clock.startswith("t ") and clock.endswith(f"/ {end_t_s:.2f} s")
+        # The same twin time as the traces' axis: the replayed sample is their last.
+        shown = float(clock.split()[1])
+        assert abs(page.evaluate("window.rcmConsole.columns.t.at(-1)") - shown) < 0.02
+    finally:
+        api(console.url, "/api/replay/stop", {})
