@@ -198,6 +198,7 @@
     ctx.strokeStyle = "#d72828";
     ctx.fillStyle = "#d72828";
     ctx.lineWidth = 2 * devicePixelRatio;
+    ctx.setLineDash([]); // solid: the dashed red line is β + c
     ctx.font = `bold ${10 * devicePixelRatio}px system-ui`;
     ctx.textAlign = "right";
     if (inRange) {

@@ -69,15 +69,18 @@ def test_hover_reads_every_series_of_every_chart_at_the_cursor(page: Any) -> Non
                                                   "y": box["height"] * 0.5})
     for chart in ("trace-force", "trace-abc", "trace-q", "trace-theta"):
         values = wait_for(lambda c=chart: (v := page.locator(
-            f"#{c} .u-legend .u-series:not(.u-off) .u-value").all_inner_texts())
+            f"#{c} .u-legend .u-series:not(.u-off):not(:first-child) .u-value")
+            .all_inner_texts())
             and all(t.strip() not in ("", "–") for t in v) and v,
             what=f"the values at the cursor in {chart}: " + str(page.locator(
                 f"#{chart} .u-legend").all_inner_texts()))
         assert all(float(t) == float(t) for t in values)
-    # The time read-out is the same in all four: one cursor.
-    times = {page.locator(f"#{c} .u-legend .u-series").first.locator(".u-value").inner_text()
-             for c in ("trace-force", "trace-abc", "trace-q", "trace-theta")}
-    assert len(times) == 1
+    # One cursor: the four charts read the same sample, whose time the |τ| legend shows.
+    times = page.evaluate("window.rcmConsole.charts.map((c) => "
+                          "c.plot.data[0][c.plot.cursor.idx])")
+    assert len(set(times)) == 1
+    shown = page.locator("#trace-force .u-legend .u-series").first.locator(".u-value")
+    assert float(shown.inner_text()) == pytest.approx(times[0], abs=0.005)
 
 
 def test_drag_zooms_all_four_charts_and_double_click_resets(page: Any) -> None:
