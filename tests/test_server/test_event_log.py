@@ -117,7 +117,9 @@ def test_the_console_logs_requests_with_their_source_and_replays_a_session_s_log
     assert texts[:4] == [("recording started", "api"),
                          ("eye rotation 0.050 rad over 0.2 s", "api"),
                          ("params beta_mN 110", "api"), ("params beta_mN 100", "api")]
-    times = [e["t_s"] for e in entries]
+    # (A module entry is dated when the module was entered, which may precede a request
+    # logged while the module was still holding.)
+    times = [e["t_s"] for e in entries if e["kind"] != "module"]
     assert times == sorted(times)
     assert api(url, "/api/events")["seq"] >= entries[-1]["seq"]
 
