@@ -229,10 +229,10 @@ class SessionsPanel:
 
     def _toggle_recording(self, client: viser.ClientHandle | None) -> None:
         if self.recording.recording:
-            self.recording.stop()
+            self.recording.stop(source="panel")
             self._refresh_sessions()
         else:
-            self.recording.start(self.record_label.value(client))
+            self.recording.start(self.record_label.value(client), source="panel")
 
     def _chosen_session(self) -> str:
         chosen = self._session_labels.get(str(self.session_dropdown.value))
