@@ -289,9 +289,14 @@ class Simulation:
 def run_scenario(scenario: Scenario, strategy: str | None = None,
                  seed: int | None = None) -> list[Sample]:
     """Run a scripted scenario to its end and return every sample."""
-    sim = Simulation.from_scenario(scenario, strategy, seed)
+    return run_to_end(Simulation.from_scenario(scenario, strategy, seed))
+
+
+def run_to_end(sim: Simulation) -> list[Sample]:
+    """Step `sim` through its scenario's master (script or sweep) to the end; every
+    sample. The simulation is left as the run ends (its learning state, for one)."""
     samples: list[Sample] = []
-    master = scenario.master
+    master = sim.scenario.master
     if master.kind == "script":
         script = MasterScript(list(master.segments))
         while not script.done(sim.plant_state.t_s):

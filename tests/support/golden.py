@@ -19,10 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from controller.clock import TIME_TOLERANCE_S
-from controller.master import Feedback, MasterScript, SweepOperator
 from controller.scenario import load_scenario
-from controller.simulation import Sample, Simulation
+from controller.simulation import Sample, Simulation, run_to_end
 from controller.step import MODULES
 
 GOLDEN_PATH = Path(__file__).resolve().parent.parent / "test_controller" / "golden_runs.npz"
@@ -96,21 +94,7 @@ def trace(run: GoldenRun) -> dict[str, np.ndarray]:
     """Every quantity of every step of `run` (rows: steps), and the final W and b."""
     scenario = load_scenario(run.scenario, list(run.overrides))
     sim = Simulation.from_scenario(scenario, run.strategy)
-    samples: list[Sample] = []
-    master = scenario.master
-    # The headless runner's loop (controller.simulation.run_scenario), kept here so that
-    # the learning state after the run can be read too.
-    if master.kind == "script":
-        script = MasterScript(list(master.segments))
-        while not script.done(sim.plant_state.t_s):
-            samples.append(sim.step(script.command(sim.plant_state.t_s)))
-    else:
-        sweep = SweepOperator(master.theta_rad_s, master.legs)
-        while not sweep.done() and \
-                sim.plant_state.t_s < master.max_duration_s - TIME_TOLERANCE_S:
-            sample = sim.step(sweep.command())
-            samples.append(sample)
-            sweep.observe(Feedback(sample.at_limit, sample.theta_rate_rad_s))
+    samples = run_to_end(sim)
     values = {name: np.stack([_row(s, name, _WIDTHS.get(name, 0)) for s in samples])
               for name in QUANTITIES}
     values["weights"] = sim.learning.weights
