@@ -1,8 +1,10 @@
-"""What the console's websocket routes share: a sender that takes uvicorn's own close
-for a disconnect, and the one log line for a pump that ends unexpectedly."""
+"""What the console's websocket routes share: a sender that takes uvicorn's own close,
+or a client that stopped reading, for a disconnect, and the one log line for a pump
+that ends unexpectedly."""
 
 from __future__ import annotations
 
+import asyncio
 import logging
 from collections.abc import Awaitable, Callable
 
@@ -15,17 +17,29 @@ from fastapi import (
 
 log = logging.getLogger(__name__)
 
+# A send that waits this long (s) for the client to read is taken for a client gone.
+# uvicorn's own keepalive does not end such a connection: its sans-I/O protocol (the
+# default from uvicorn 0.5x) closes it after an unanswered ping with a close that waits
+# for the write buffer to drain, so a client that stopped reading kept its connection
+# slot, and its place in the stream's fan-out, for good.
+STALLED_SEND_S = 10.0
+
 
 def sender(websocket: WebSocket) -> Callable[[str | bytes], Awaitable[None]]:
     """Send one message to the client; a client uvicorn has already closed (its
-    keepalive ping went unanswered) ends the sender as a disconnect. uvicorn refuses a
-    send after its own close with a RuntimeError, not with a disconnect."""
+    keepalive ping went unanswered), or one that has read nothing for STALLED_SEND_S,
+    ends the sender as a disconnect. uvicorn refuses a send after its own close with a
+    RuntimeError, not with a disconnect."""
     async def send(message: str | bytes) -> None:
         try:
-            if isinstance(message, bytes):
-                await websocket.send_bytes(message)
-            else:
-                await websocket.send_text(message)
+            async with asyncio.timeout(STALLED_SEND_S):  # in this task, not a new one
+                if isinstance(message, bytes):
+                    await websocket.send_bytes(message)
+                else:
+                    await websocket.send_text(message)
+        except TimeoutError as exc:
+            raise WebSocketDisconnect(code=1011, reason="the client stopped reading") \
+                from exc
         except RuntimeError as exc:
             if "after sending 'websocket.close'" not in str(exc):
                 raise

@@ -146,8 +146,9 @@ def test_a_client_dropped_by_the_keepalive_leaves_without_an_error(
         try:
             wait_for(lambda: hub.clients >= 1 and scene.frames > 0, 15, "both clients")
             scene.stop_reading()
-            wait_for(lambda: hub.clients == 0, 15, "the keepalive to drop the stream client")
-            wait_for(lambda: served.console.viser_clients() == 0, 15,
+            # (uvicorn's keepalive, or the sender's bound on a send: STALLED_SEND_S)
+            wait_for(lambda: hub.clients == 0, 30, "the keepalive to drop the stream client")
+            wait_for(lambda: served.console.viser_clients() == 0, 30,
                      "the keepalive to drop the scene client")
         finally:
             stream.socket.close()

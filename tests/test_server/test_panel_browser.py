@@ -126,7 +126,7 @@ def test_start_recording_is_not_the_emergency_stops_red(page: Any) -> None:
 
 
 def test_slider_thumbs_are_named_after_their_labels(page: Any) -> None:
-    for label in ("beta (mN)", "c (mN)", "theta1 rate (rad/s)", "angle (deg)"):
+    for label in ("beta (mN)", "c (mN)", "theta1 rate (rad/s)", "angle (rad)"):
         thumb = slider_thumb(page, label)
         wait_for(lambda t=thumb, name=label: t.get_attribute("aria-label") == name, 10,
                  f"the {label} thumb's name")
