@@ -213,17 +213,24 @@ def test_a_session_without_samples_is_refused(tmp_path: Path) -> None:
         StreamedSession.open(empty)
 
 
+def _player_in_blocks_of_8(tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                           ) -> tuple[ConsolePlayer, list[float]]:
+    """A player on a 400-sample session "run" (1 ms apart in session time) read in
+    blocks of 8, and the clock it plays by (`now[0]`, s)."""
+    monkeypatch.setattr(streamed, "BLOCK_SAMPLES", 8)
+    monkeypatch.setattr(replay, "BLOCK_SAMPLES", 8)
+    _write(tmp_path / "run.mcap", [0.01 * k for k in range(400)])
+    now = [0.0]
+    player = ConsolePlayer(tmp_path, worker=_NoWorker(),  # type: ignore[arg-type]
+                           clock=lambda: now[0])
+    return player, now
+
+
 def test_the_stream_finds_its_samples_read_ahead(tmp_path: Path,
                                                  monkeypatch: pytest.MonkeyPatch) -> None:
     # The stream asks for the current sample on the web server's event loop: the scene's
     # frames and a seek read the file ahead of it, so that it does not wait for the file.
-    monkeypatch.setattr(streamed, "BLOCK_SAMPLES", 8)
-    monkeypatch.setattr(replay, "BLOCK_SAMPLES", 8)
-    path = tmp_path / "run.mcap"
-    _write(path, [0.01 * k for k in range(400)])
-    now = [0.0]
-    player = ConsolePlayer(tmp_path, worker=_NoWorker(),  # type: ignore[arg-type]
-                           clock=lambda: now[0])
+    player, now = _player_in_blocks_of_8(tmp_path, monkeypatch)
     try:
         player.start("run")
         session = player._require().session
@@ -261,14 +268,8 @@ def test_a_long_trace_leaves_the_replays_blocks_in_the_cache(
     """A 20 s trace at 1 kHz reads 40 blocks: it used to push out the 16 kept, the block
     read ahead among them, and the stream's next read, on the web server's event loop,
     waited for the file."""
-    monkeypatch.setattr(streamed, "BLOCK_SAMPLES", 8)
-    monkeypatch.setattr(replay, "BLOCK_SAMPLES", 8)
     monkeypatch.setattr(streamed, "CACHED_BLOCKS", 2)
-    path = tmp_path / "run.mcap"
-    _write(path, [0.01 * k for k in range(400)])
-    now = [0.0]
-    player = ConsolePlayer(tmp_path, worker=_NoWorker(),  # type: ignore[arg-type]
-                           clock=lambda: now[0])
+    player, now = _player_in_blocks_of_8(tmp_path, monkeypatch)
     try:
         player.start("run")
         player.seek(0.3)  # sample 300 (1 ms apart), in block 37 of 8 samples
