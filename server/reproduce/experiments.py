@@ -77,6 +77,8 @@ class RunSpec:
 
     experiment: "fig4", "fig6" or "table1"; config: the configuration's label within
     the experiment ("fixed", "adaptive", "l_r=2,beta_mN=50", ...).
+    step_s, human_caused_mode: the run's step and human-caused mode when the spec sets
+    them (applied after the overrides), None for the scenario's own.
     """
 
     experiment: str
@@ -86,6 +88,19 @@ class RunSpec:
     strategy: str
     seed: int
     keep_trace: bool
+    step_s: float | None = None
+    human_caused_mode: str | None = None
+
+    @property
+    def scenario_overrides(self) -> tuple[str, ...]:
+        """The overrides the run's scenario is loaded with: the spec's, then its step
+        and human-caused mode if set."""
+        out = self.overrides
+        if self.step_s is not None:
+            out = (*out, f"run.step_s={self.step_s!r}")
+        if self.human_caused_mode is not None:
+            out = (*out, f'controller.human_caused_mode="{self.human_caused_mode}"')
+        return out
 
 
 @dataclass(frozen=True)
@@ -157,7 +172,7 @@ def _trace(samples: Sequence[Sample]) -> dict[str, np.ndarray]:
 
 def execute(spec: RunSpec) -> RunOutcome:
     """Run one spec (in a worker process) and keep what the aggregation needs."""
-    scenario = cached_scenario(spec.scenario, spec.overrides)
+    scenario = cached_scenario(spec.scenario, spec.scenario_overrides)
     samples = run_scenario(scenario, spec.strategy, spec.seed)
     return RunOutcome(spec, run_metrics(samples),
                       _trace(samples) if spec.keep_trace else None)
@@ -478,7 +493,8 @@ def reproduce(repeats: int, jobs: int, progress: ProgressCallback | None = None
     """
     specs = build_grid(repeats)
     # Load every configuration here first: a broken scenario fails before any run starts.
-    for scenario, overrides in dict.fromkeys((s.scenario, s.overrides) for s in specs):
+    for scenario, overrides in dict.fromkeys((s.scenario, s.scenario_overrides)
+                                             for s in specs):
         cached_scenario(scenario, overrides)
     start = time.monotonic()
     outcomes = run_all(specs, jobs, progress)

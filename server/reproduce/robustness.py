@@ -125,9 +125,8 @@ MAPS = (
 
 def _spec(label: str, overrides: Sequence[str], step_s: float, mode: str, strategy: str,
           seed: int) -> RunSpec:
-    return RunSpec("robustness", label, SCENARIO,
-                   (*overrides, f"run.step_s={step_s!r}",
-                    f'controller.human_caused_mode="{mode}"'), strategy, seed, False)
+    return RunSpec("robustness", label, SCENARIO, tuple(overrides), strategy, seed, False,
+                   step_s, mode)
 
 
 def case_specs(cases: Sequence[tuple[str, tuple[str, ...]]], seeds: Sequence[int]
@@ -162,17 +161,12 @@ def _judge(adaptive: dict[str, Any], fixed: dict[str, Any]) -> dict[str, Any]:
 
 def judged(outcomes: Sequence[RunOutcome]) -> list[dict[str, Any]]:
     """One row per case (label, step, seed, mode): the checks against its fixed run."""
-    fixed = {(o.spec.config, o.spec.overrides[-2], o.spec.seed): o.metrics
+    fixed = {(o.spec.config, o.spec.step_s, o.spec.seed): o.metrics
              for o in outcomes if o.spec.strategy == "fixed"}
-    rows = []
-    for o in outcomes:
-        if o.spec.strategy == "fixed":
-            continue
-        step_text, mode_text = o.spec.overrides[-2], o.spec.overrides[-1]
-        rows.append({"case": o.spec.config, "step_s": float(step_text.split("=")[1]),
-                     "seed": o.spec.seed, "mode": mode_text.split("=")[1].strip('"'),
-                     **_judge(o.metrics, fixed[(o.spec.config, step_text, o.spec.seed)])})
-    return rows
+    return [{"case": o.spec.config, "step_s": o.spec.step_s, "seed": o.spec.seed,
+             "mode": o.spec.human_caused_mode,
+             **_judge(o.metrics, fixed[(o.spec.config, o.spec.step_s, o.spec.seed)])}
+            for o in outcomes if o.spec.strategy != "fixed"]
 
 
 def rates(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:

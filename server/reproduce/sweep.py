@@ -127,7 +127,7 @@ def sweep_specs(scenario: str, axes: Sequence[Axis], seeds: Sequence[int],
 
 def execute_with_recovery(spec: RunSpec) -> RunOutcome:
     """One run (in a worker process): `summary_metrics`, with the recovery."""
-    scenario = cached_scenario(spec.scenario, spec.overrides)
+    scenario = cached_scenario(spec.scenario, spec.scenario_overrides)
     samples = run_scenario(scenario, spec.strategy, spec.seed)
     return RunOutcome(spec, summary_metrics(scenario, spec.strategy, spec.seed, samples),
                       None)

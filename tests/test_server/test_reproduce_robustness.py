@@ -62,7 +62,7 @@ def test_judged_rates_and_worse_than_paper_count_what_they_say() -> None:
         if spec.strategy == "fixed":
             outcomes.append(outcome(spec, None, mean_force=400.0))
             continue
-        mode = spec.overrides[-1].split("=")[1].strip('"')
+        mode = spec.human_caused_mode
         late = recovery[(spec.config, mode)]
         # Seed 1 of case b in rcm-shift misses the window: the case does not pass.
         if spec.config == "b" and mode == "rcm-shift" and spec.seed == 1:
