@@ -44,6 +44,8 @@ class ControllerParams:
     rcm_shift_time_constant_s: how fast the rcm-shift module closes the gap to its
         target force (one step closes step / (this + step) of it).
     rcm_shift_max_speed_mm_s: the fastest the RCM point in use moves.
+    rcm_shift_max_offset_mm: how far the RCM point in use may move in all from where it
+        was placed.
     """
 
     strategy: str = "adaptive"
@@ -61,6 +63,7 @@ class ControllerParams:
     rcm_shift_stiffness_mN_per_mm: float = 2000.0
     rcm_shift_time_constant_s: float = 0.03
     rcm_shift_max_speed_mm_s: float = 10.0
+    rcm_shift_max_offset_mm: float = 4.0
 
     def __post_init__(self) -> None:
         validate_params(self)
@@ -127,6 +130,9 @@ PARAMS: dict[str, Bounds] = {
                                         slider=(0.005, 0.2), step=0.005),
     "rcm_shift_max_speed_mm_s": Bounds("rcm-shift: the RCM point's top speed", "mm/s",
                                        0.0, 20.0, open_low=True),
+    "rcm_shift_max_offset_mm": Bounds("rcm-shift: how far the RCM point may move in all "
+                                      "from where it was placed", "mm", 0.0, 10.0,
+                                      open_low=True),
 }
 
 

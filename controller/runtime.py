@@ -74,9 +74,10 @@ class ControllerRuntime:
         return self.params
 
     def reset_learning(self) -> None:
-        """W and b back to zero, the stiffness estimate back to its prior."""
+        """W and b back to zero, the stiffness estimate back to its prior (the RCM point
+        stays where it is)."""
         self.learning = LearningState.zeros(self.approximator.n_centres)
-        self.shift = ShiftState.initial(self.params.rcm_shift_stiffness_mN_per_mm)
+        self.shift = self.shift.restarted(self.params.rcm_shift_stiffness_mN_per_mm)
 
 
 class SimulationRuntime(ControllerRuntime):

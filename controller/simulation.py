@@ -236,9 +236,10 @@ class Simulation:
                                                      self.params.rcm_depth_mm)
 
     def reset_learning(self) -> None:
-        """W and b back to zero, the rcm-shift stiffness estimate back to its prior."""
+        """W and b back to zero, the rcm-shift stiffness estimate back to its prior (the
+        RCM point stays where it is)."""
         self.learning = LearningState.zeros(self.approximator.n_centres)
-        self.shift = ShiftState.initial(self.params.rcm_shift_stiffness_mN_per_mm)
+        self.shift = self.shift.restarted(self.params.rcm_shift_stiffness_mN_per_mm)
 
     def set_params(self, **changes: Any) -> ControllerParams:
         """Apply a partial parameter change (validated; nothing changes on error).

@@ -185,7 +185,8 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
             velocity, shift = shift_velocity(
                 shift, tuple(tau_xyz.tolist()), tau_norm, pose.axis, params.beta_mN,
                 params.c_mN, params.rcm_shift_stiffness_mN_per_mm,
-                params.rcm_shift_time_constant_s, params.rcm_shift_max_speed_mm_s, step_s)
+                params.rcm_shift_time_constant_s, params.rcm_shift_max_speed_mm_s,
+                params.rcm_shift_max_offset_mm, step_s, not rotating)
         if rotating and tau_norm > params.beta_mN:
             module = "robot-caused"
         elif shifting and shift.active:

@@ -155,6 +155,9 @@ def _shift_state(encoded: dict[str, Any]) -> ShiftState:
     def vector(value: Any) -> tuple[float, float, float] | None:
         return None if value is None else tuple(float(v) for v in value)  # type: ignore[return-value]
 
+    # measurable and offset_mm came later: a snapshot without them had no cap to count
+    # toward and takes no secant from its last shift.
     return ShiftState(bool(encoded["active"]), float(encoded["stiffness_mN_per_mm"]),
                       float(encoded["below_beta_s"]), vector(encoded["force_mN"]),
-                      vector(encoded["shift_mm"]))
+                      vector(encoded["shift_mm"]), bool(encoded.get("measurable", False)),
+                      vector(encoded.get("offset_mm", (0.0, 0.0, 0.0))))

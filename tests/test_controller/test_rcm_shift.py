@@ -4,6 +4,7 @@ and in the twin a recovery where the paper's Eq. 3 does not recover."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from controller.params import ControllerParams
 from controller.rcm_shift import (
     MIN_MEASURED_SHIFT_MM,
     RELEASE_AFTER_S,
+    SECANT_GATE,
     STIFFNESS_RANGE,
     STIFFNESS_SMOOTHING,
     TARGET_FRACTION_OF_BETA,
@@ -26,7 +28,7 @@ from controller.rcm_shift import (
     shift_velocity,
 )
 from controller.scenario import load_scenario
-from controller.simulation import Simulation, approximator_for, run_scenario
+from controller.simulation import Simulation, approximator_for, run_scenario, run_to_end
 from controller.step import LearningState, OperatorCommand, controller_step
 
 AXIS = (0.0, 0.0, -1.0)
@@ -35,10 +37,11 @@ PRIOR = 2000.0
 
 def velocity(state: ShiftState, force: tuple[float, float, float], *, beta: float = 100.0,
              c: float = 100.0, time_constant_s: float = 0.03, max_speed: float = 10.0,
-             step_s: float = 0.1) -> tuple[tuple[float, float, float], ShiftState]:
+             max_offset: float = 4.0, step_s: float = 0.1, master_still: bool = True
+             ) -> tuple[tuple[float, float, float], ShiftState]:
     norm = math.sqrt(sum(f * f for f in force))
     return shift_velocity(state, force, norm, AXIS, beta, c, PRIOR, time_constant_s,
-                          max_speed, step_s)
+                          max_speed, max_offset, step_s, master_still)
 
 
 def test_lateral_is_perpendicular_to_the_axis() -> None:
@@ -99,39 +102,105 @@ def spring_run(stiffness_of_step: list[float], disturbance_mm: list[float],
     state, x, estimates = ShiftState(True, PRIOR), 0.0, []
     for k, d in zip(stiffness_of_step, disturbance_mm, strict=True):
         force = (0.0, k * (d - x), 0.0)
-        v, state = velocity(state, force, beta=0.0, c=0.0, step_s=step_s)
+        v, state = velocity(state, force, beta=0.0, c=0.0, step_s=step_s, max_offset=100.0)
         x += v[1] * step_s
         estimates.append(state.stiffness_mN_per_mm)
     return estimates
 
 
-def test_the_stiffness_estimate_converges_on_a_step_change_of_stiffness() -> None:
-    # The trocar's rest moves by 0.5 mm every 20 steps (each a new push to yield to);
-    # the stiffness goes from the prior to 1.6 times it at step 100.
+@pytest.mark.parametrize("step_s", [0.1, 0.01])
+def test_the_stiffness_estimate_converges_on_a_step_change_of_stiffness(step_s: float
+                                                                        ) -> None:
+    """The trocar's rest moves by 0.5 mm every 20 steps (each a new push to yield to);
+    the stiffness goes from the prior to 2.5 times it at step 100 (beyond the gate a
+    secant below the estimate must pass), then down to 1.6 times it at step 200. Up, the
+    first measured shift sets it; down, the smoothed secants bring it there."""
     steps = 300
-    k = [PRIOR if i < 100 else 1.6 * PRIOR for i in range(steps)]
+    k = [PRIOR if i < 100 else 2.5 * PRIOR if i < 200 else 1.6 * PRIOR for i in range(steps)]
     d = [0.5 * (1 + i // 20) for i in range(steps)]
-    estimates = spring_run(k, d)
+    estimates = spring_run(k, d, step_s)
     assert estimates[99] == pytest.approx(PRIOR, rel=0.02)
+    assert estimates[101] == pytest.approx(2.5 * PRIOR, rel=0.02)
+    assert estimates[199] == pytest.approx(2.5 * PRIOR, rel=0.02)
     assert estimates[-1] == pytest.approx(1.6 * PRIOR, rel=0.05)
 
 
-def test_a_secant_far_off_the_estimate_is_not_taken() -> None:
-    """The force dropping with no shift to speak of (the eye coming to rest) says
-    nothing of the stiffness."""
-    state = ShiftState(True, PRIOR, force_mN=(0.0, 900.0, 0.0), shift_mm=(0.0, 0.05, 0.0))
-    # 600 mN for 0.05 mm: 12000 mN/mm, six times the estimate.
-    assert estimated_stiffness(state, (0.0, 300.0, 0.0), PRIOR) == PRIOR
-    # 125 mN for 0.05 mm: 2500 mN/mm, taken with the smoothing.
-    assert estimated_stiffness(state, (0.0, 775.0, 0.0), PRIOR) == pytest.approx(
-        PRIOR + STIFFNESS_SMOOTHING * (2500.0 - PRIOR))
-    short = ShiftState(True, PRIOR, force_mN=(0.0, 900.0, 0.0),
-                       shift_mm=(0.0, MIN_MEASURED_SHIFT_MM / 2, 0.0))
+def test_a_secant_below_the_estimate_by_more_than_the_gate_is_not_taken() -> None:
+    """The eye turning under the tool adds force the shift did not take away: a secant
+    far below the estimate is not taken (it would overshoot); one above is, whole."""
+    state = ShiftState(True, PRIOR, force_mN=(0.0, 900.0, 0.0), shift_mm=(0.0, 0.05, 0.0),
+                       measurable=True)
+    # 40 mN for 0.05 mm: 800 mN/mm, below PRIOR / SECANT_GATE.
+    assert PRIOR / SECANT_GATE > 800.0
+    assert estimated_stiffness(state, (0.0, 860.0, 0.0), PRIOR) == PRIOR
+    # 75 mN for 0.05 mm: 1500 mN/mm, taken with the smoothing.
+    assert estimated_stiffness(state, (0.0, 825.0, 0.0), PRIOR) == pytest.approx(
+        PRIOR + STIFFNESS_SMOOTHING * (1500.0 - PRIOR))
+    # 250 mN for 0.05 mm: 5000 mN/mm, taken whole.
+    assert estimated_stiffness(state, (0.0, 650.0, 0.0), PRIOR) == pytest.approx(5000.0)
+    short = replace(state, shift_mm=(0.0, MIN_MEASURED_SHIFT_MM / 2, 0.0))
     assert estimated_stiffness(short, (0.0, 860.0, 0.0), PRIOR) == PRIOR
 
 
+def test_a_shift_made_while_the_master_turned_the_tool_measures_nothing() -> None:
+    """The master's rotation moves the tool at the trocar too (by the RCM's depth error
+    times the angle): the force's change is not the shift's alone."""
+    _, state = velocity(ShiftState(True, PRIOR), (0.0, 900.0, 0.0), master_still=False)
+    assert state.shift_mm is not None and not state.measurable
+    # 800 mN gone for a shift that would take 650 mN of it at the prior.
+    assert estimated_stiffness(state, (0.0, 100.0, 0.0), PRIOR) == PRIOR
+    assert estimated_stiffness(replace(state, measurable=True), (0.0, 100.0, 0.0),
+                               PRIOR) > PRIOR
+
+
+def test_the_offset_stays_within_its_cap() -> None:
+    """Pushed on and on toward +y, the RCM point stops at the cap; pushed sideways there
+    it slides along it; with the cap lowered below the offset it holds, it is not pulled
+    back."""
+    state, offset = ShiftState(True, PRIOR), np.zeros(3)
+    for _ in range(40):
+        v, state = velocity(state, (0.0, 1200.0, 0.0), max_offset=2.0)
+        offset += np.array(v) * 0.1
+    np.testing.assert_allclose(state.offset_mm, offset, atol=1e-12)
+    assert np.linalg.norm(offset) == pytest.approx(2.0) and offset[1] == pytest.approx(2.0)
+    v, state = velocity(state, (1200.0, 0.0, 0.0), max_offset=2.0)
+    assert v[0] > 0 and np.linalg.norm(state.offset_mm) == pytest.approx(2.0)
+    before = state.offset_mm
+    v, state = velocity(state, (0.0, 1200.0, 0.0), max_offset=1.0)
+    assert np.linalg.norm(state.offset_mm) == pytest.approx(np.linalg.norm(before))
+    v, state = velocity(state, (0.0, -1200.0, 0.0), max_offset=1.0)
+    assert np.linalg.norm(state.offset_mm) < np.linalg.norm(before)  # back: allowed
+
+
+def test_the_offset_counts_what_a_clamp_let_happen() -> None:
+    v, state = velocity(ShiftState(True, PRIOR), (0.0, 900.0, 0.0))
+    half = state.done(0.5)
+    np.testing.assert_allclose(half.offset_mm, np.array(v) * 0.05, atol=1e-12)
+    np.testing.assert_allclose(half.shift_mm, np.array(v) * 0.05, atol=1e-12)
+
+
+def test_the_cap_holds_the_rcm_point_in_the_twin() -> None:
+    """The eye turned pi/6 (the trocar 6 mm away) with a 2 mm cap: the RCM point in
+    use moves 2 mm from where it was placed and no further, while |tau| stays high;
+    reset learning keeps the offset (the RCM point stays), a new RCM depth starts it
+    afresh."""
+    scenario = load_scenario("phantom-master-slave", [
+        'controller.human_caused_mode="rcm-shift"', "controller.rcm_shift_max_offset_mm=2.0",
+        f"events.0.angle_rad={math.pi / 6!r}", "eye.slip_force_mN=100000.0"])
+    sim = Simulation.from_scenario(scenario)
+    start = sim.rcm_point_mm.copy()
+    samples = run_to_end(sim)
+    moved = [float(np.linalg.norm(s.rcm_point_mm - start)) for s in samples]
+    assert max(moved) == pytest.approx(2.0)
+    assert samples[-1].tau_norm_mN > 1000.0
+    sim.reset_learning()
+    assert math.hypot(*sim.shift.offset_mm) == pytest.approx(2.0)
+    sim.set_params(rcm_depth_mm=15.0)
+    assert sim.shift.offset_mm == (0.0, 0.0, 0.0)
+
+
 def test_the_estimate_stays_within_its_range_of_the_prior() -> None:
-    # The stiffness climbs by 1.5 a time (inside the gate) to 8 times the prior.
+    # The stiffness climbs by 1.5 a time to 8 times the prior.
     k = [PRIOR * 1.5 ** min(i // 40, 5) for i in range(400)]
     d = [0.5 * (1 + i // 20) for i in range(400)]
     estimates = spring_run(k, d)
@@ -175,11 +244,17 @@ def recovery_s(mode: str, overrides: list[str]) -> float | None:
     return summary_metrics(scenario, "adaptive", 0, samples)["recovery_s"]
 
 
-@pytest.mark.parametrize("step_s", [0.1, 0.01])
-def test_rcm_shift_recovers_where_the_paper_s_module_does_not(step_s: float) -> None:
-    """The eye turned about y in place of x: Eq. 3's module leaves |tau| above beta + c
-    for longer than 0.2 s after the rotation, rcm-shift brings it below in that time."""
-    case = ["events.0.axis=[0.0, 1.0, 0.0]", f"run.step_s={step_s}"]
+@pytest.mark.parametrize(("case", "step_s"), [
+    (["events.0.axis=[0.0, 1.0, 0.0]"], 0.1), (["events.0.axis=[0.0, 1.0, 0.0]"], 0.01),
+    # Twice as stiff: the first shift after the rotation overshoots, the next one
+    # divides by the stiffness that shift measured.
+    (["eye.rotational_stiffness_mNmm_per_rad=676000.0"], 0.1)])
+def test_rcm_shift_recovers_where_the_paper_s_module_does_not(case: list[str],
+                                                              step_s: float) -> None:
+    """The eye turned about y in place of x, or a stiffer tissue: Eq. 3's module leaves
+    |tau| above beta + c for longer than 0.2 s after the rotation, rcm-shift brings it
+    below in that time."""
+    case = [*case, f"run.step_s={step_s}"]
     paper = recovery_s("paper", case)
     assert paper is None or paper > 0.2
     shifted = recovery_s("rcm-shift", case)
