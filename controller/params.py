@@ -61,7 +61,7 @@ class ControllerParams:
     max_kappa_step_mm_per_rad: float = 0.0
     human_caused_mode: str = "paper"
     rcm_shift_stiffness_mN_per_mm: float = 2000.0
-    rcm_shift_time_constant_s: float = 0.03
+    rcm_shift_time_constant_s: float = 0.02
     rcm_shift_max_speed_mm_s: float = 10.0
     rcm_shift_max_offset_mm: float = 4.0
 
