@@ -99,7 +99,7 @@ def parse_strategies(text: str) -> tuple[str, ...]:
 
 def _override(key: str, value: Any) -> str:
     """`key=value` as `--set` reads it back (strings quoted, as TOML)."""
-    return f"{key}={json.dumps(value) if isinstance(value, str) else value!r}"
+    return f"{key}={json.dumps(value) if isinstance(value, str) else repr(value)}"
 
 
 def sweep_specs(scenario: str, axes: Sequence[Axis], seeds: Sequence[int],

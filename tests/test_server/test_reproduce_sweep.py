@@ -22,6 +22,7 @@ from server.reproduce.sweep import (
     parse_strategies,
     run_sweep,
     summarise,
+    sweep_specs,
     write_sweep,
 )
 
@@ -44,6 +45,15 @@ def test_a_grid_reads_lists_and_ranges() -> None:
         parse_seeds("-1-3")
     with pytest.raises(SweepError, match="unknown strategy 'magic'"):
         parse_strategies("fixed,magic")
+
+
+def test_a_grid_of_strings_loads_each_value() -> None:
+    """Found sweeping the human-caused mode: a string value was quoted twice (its repr
+    around the TOML quotes), and no scenario loaded."""
+    axis = parse_grid("controller.human_caused_mode=paper,rcm-shift")
+    specs = sweep_specs(SCENARIO, [axis], (0,), ("adaptive",))
+    assert [s.overrides for s in specs] == [('controller.human_caused_mode="paper"',),
+                                            ('controller.human_caused_mode="rcm-shift"',)]
 
 
 def test_every_combination_is_one_row_with_its_values_and_metrics() -> None:
