@@ -35,6 +35,12 @@ class Feedback:
     theta_rate_rad_s: np.ndarray
 
 
+def _held_command(segment: Segment) -> OperatorCommand:
+    rates = np.array([segment.theta1_rad_s, segment.theta2_rad_s])
+    rates.flags.writeable = False
+    return OperatorCommand(rates, segment.insertion_mm_s)
+
+
 class MasterScript:
     """Piecewise-constant master signal over twin time; zero after the last segment."""
 
@@ -47,13 +53,16 @@ class MasterScript:
         self.segments = segments
         self.ends_s = np.cumsum([s.duration_s for s in segments])
         self.duration_s = float(self.ends_s[-1])
+        # Each segment's command made once, read-only (it goes into every sample of its
+        # segment), with the segment's end as a Python float: command() runs every step.
+        self._commands = [(end_s - TIME_TOLERANCE_S, _held_command(s))
+                          for s, end_s in zip(segments, self.ends_s.tolist(), strict=True)]
 
     def command(self, t_s: float) -> OperatorCommand:
         """The command at twin time t_s (from the script's start)."""
-        for s, end_s in zip(self.segments, self.ends_s, strict=True):
-            if t_s < end_s - TIME_TOLERANCE_S:
-                return OperatorCommand(np.array([s.theta1_rad_s, s.theta2_rad_s]),
-                                       s.insertion_mm_s)
+        for until_s, command in self._commands:
+            if t_s < until_s:
+                return command
         return OperatorCommand.zero()
 
     def done(self, t_s: float) -> bool:

@@ -271,7 +271,7 @@ class Simulation:
         next_state = advance(self.scenario.plant, self.robot, state, contact, out.qdot_mm_s,
                              self.step_s)
         out = blocked_step_output(out, self.learning, self.shift, self.params,
-                                  bool(next_state.at_limit.any()))
+                                  any(next_state.at_limit.tolist()))
         self.learning, self.shift = out.state, out.shift
 
         sample = assemble_sample(

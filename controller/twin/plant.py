@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -39,12 +40,26 @@ class EyeRotation:
             raise ValueError("eye rotation axis must be a non-zero vector")
 
     def rotvec_at(self, t_s: float) -> np.ndarray:
+        return np.array(self.rotvec_floats(t_s))
+
+    def rotvec_floats(self, t_s: float) -> tuple[float, float, float]:
+        """rotvec_at as Python floats (it runs every twin step)."""
         if self.duration_s == 0:
             progress = 1.0 if t_s >= self.start_s else 0.0
         else:
-            progress = float(np.clip((t_s - self.start_s) / self.duration_s, 0.0, 1.0))
+            progress = (t_s - self.start_s) / self.duration_s
+            if progress == progress:  # np.clip(progress, 0, 1) as it chooses: nan stays
+                progress = progress if progress > 0.0 else 0.0
+                progress = progress if progress < 1.0 else 1.0
+        scale = progress * self.angle_rad
+        ux, uy, uz = self._unit_axis
+        return scale * ux, scale * uy, scale * uz
+
+    @cached_property
+    def _unit_axis(self) -> tuple[float, float, float]:
+        """The axis over its norm, computed once (the event is frozen)."""
         unit = np.asarray(self.axis, dtype=float) / np.linalg.norm(self.axis)
-        return progress * self.angle_rad * unit
+        return tuple(unit.tolist())  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -77,10 +92,12 @@ class PlantState:
 
 def eye_disturbance(events: list[EyeRotation], t_s: float) -> np.ndarray:
     """Sum of the disturbance rotation vectors active at t_s (rad)."""
-    total = np.zeros(3)
+    # From zero, element by element as numpy's zeros(3) + ... adds.
+    x, y, z = 0.0, 0.0, 0.0
     for event in events:
-        total = total + event.rotvec_at(t_s)
-    return total
+        dx, dy, dz = event.rotvec_floats(t_s)
+        x, y, z = x + dx, y + dy, z + dz
+    return np.array((x, y, z))
 
 
 def observe(plant: PlantParams, robot: RobotKinematics, state: PlantState,

@@ -163,35 +163,63 @@ def execute(spec: RunSpec) -> RunOutcome:
                       _trace(samples) if spec.keep_trace else None)
 
 
+# A local worker takes its runs this many at a time (fewer if the grid is small), so
+# that it does not wait on the parent between runs: one run of the phantom's 80 steps
+# takes ~12 ms, about what a round trip through the pool's queues costs the parent
+# when it is busy with the results (docs/modules.md, Performance).
+MAX_CHUNK = 16
+# Chunks a worker gets at the least, so the last ones finish together.
+CHUNKS_PER_JOB = 8
+
+
+def chunk_size(total: int, jobs: int) -> int:
+    """How many runs a local worker takes at a time for `total` runs on `jobs`."""
+    return max(1, min(MAX_CHUNK, total // (jobs * CHUNKS_PER_JOB)))
+
+
+def run_chunk(work: Callable[[RunSpec], RunOutcome],
+              specs: Sequence[RunSpec]) -> list[RunOutcome]:
+    """`work` over some specs in one worker, in order."""
+    return [work(spec) for spec in specs]
+
+
 def run_all(specs: Sequence[RunSpec], jobs: int,
             progress: ProgressCallback | None = None,
             work: Callable[[RunSpec], RunOutcome] = execute) -> list[RunOutcome]:
     """Run every spec through `work` (a module-level function: it goes to the workers),
-    on `jobs` processes (1: in this process); outcomes in spec order.
+    on `jobs` processes (1: in this process), `chunk_size` runs a task; outcomes in spec
+    order.
 
-    progress(done, total) is called after each finished run.
+    progress(done, total) is called after each finished run (or chunk of runs).
     """
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
     total = len(specs)
-    outcomes: list[RunOutcome | None] = [None] * total
     report = progress or (lambda done, total: None)
     if jobs == 1:
+        outcomes = []
         for index, spec in enumerate(specs):
-            outcomes[index] = work(spec)
+            outcomes.append(work(spec))
             report(index + 1, total)
-    else:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            futures = {pool.submit(work, spec): index for index, spec in enumerate(specs)}
-            try:
-                for done, future in enumerate(as_completed(futures), start=1):
-                    outcomes[futures[future]] = future.result()
-                    report(done, total)
-            except BaseException:
-                # Ctrl-C or a failed run: do not start the queued runs.
-                pool.shutdown(wait=True, cancel_futures=True)
-                raise
-    return [outcome for outcome in outcomes if outcome is not None]
+        return outcomes
+    size = chunk_size(total, jobs)
+    starts = range(0, total, size)
+    chunks: list[list[RunOutcome]] = [[] for _ in starts]
+    with ProcessPoolExecutor(max_workers=jobs) as pool:
+        futures = {pool.submit(run_chunk, work, specs[start:start + size]): index
+                   for index, start in enumerate(starts)}
+        try:
+            done = 0
+            for future in as_completed(futures):
+                chunk = future.result()
+                chunks[futures[future]] = chunk
+                done += len(chunk)
+                report(done, total)
+        except BaseException:
+            # Ctrl-C or a failed run: do not start the queued runs.
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+    return [outcome for chunk in chunks for outcome in chunk]
 
 
 # --- aggregation -------------------------------------------------------------------
