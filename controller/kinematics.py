@@ -11,7 +11,9 @@ Why and how: docs/modules.md.
 
 from __future__ import annotations
 
+import functools
 import math
+import os
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -80,19 +82,22 @@ def _floats(q_mm: np.ndarray) -> list[float]:
     return np.asarray(q_mm, dtype=float).tolist()
 
 
+@functools.cache
 def default_urdf_path() -> Path:
     """The HPSM URDF shipped inside the package."""
     return Path(str(resources.files("controller") / "robots" / "hpsm.urdf"))
 
 
-def _file_key(path: Path) -> tuple[str, int, int]:
-    """A URDF file as it is now: its path, modification time and size."""
-    stat = Path(path).stat()
-    return str(Path(path).resolve()), stat.st_mtime_ns, stat.st_size
+def _file_key(path: Path) -> tuple[int, int, int, int]:
+    """A URDF file as it is now: which file (device and inode, whatever the path to it),
+    its modification time and size; one stat."""
+    stat = os.stat(path)
+    return stat.st_dev, stat.st_ino, stat.st_mtime_ns, stat.st_size
 
 
-# Parsed URDF models that passed HpsmKinematics' check, by _file_key.
-_CHECKED_MODELS: dict[tuple[str, int, int], pin.Model] = {}
+# URDFs that passed HpsmKinematics' check, by _file_key: the first instance built from
+# each, whose read-only parts the next ones share.
+_CHECKED_MODELS: dict[tuple[int, int, int, int], HpsmKinematics] = {}
 _MAX_CACHED_MODELS = 16
 
 # The check's poses: joint fractions of the range (q1, q2, q3, q4, q5; off-centre and
@@ -123,12 +128,19 @@ class HpsmKinematics:
 
     def __init__(self, urdf_path: Path | None = None) -> None:
         path = urdf_path or default_urdf_path()
-        self.urdf_path = path
-        # A URDF already parsed and checked (below) is not parsed again: the model is
-        # only read, never changed, so instances share it; each has its own Data.
+        # A URDF already parsed and checked (below) is not parsed again: the model and
+        # what is read from it are only read, never changed, so instances share them
+        # (a sweep builds one a run); each has its own Data.
         key = _file_key(path)
         cached = _CHECKED_MODELS.get(key)
-        self.model = cached if cached is not None else pin.buildModelFromUrdf(str(path))
+        if cached is not None:
+            self.__dict__.update(cached.__dict__)
+            self.urdf_path = path
+            self.urdf_joint_names = list(cached.urdf_joint_names)
+            self.data = self.model.createData()
+            return
+        self.urdf_path = path
+        self.model = pin.buildModelFromUrdf(str(path))
         self.data = self.model.createData()
 
         def idx(name: str) -> int:
@@ -167,13 +179,14 @@ class HpsmKinematics:
                  self._i.insertion]
         self.joint_lower_mm = np.array([lower[k] for k in order])
         self.joint_upper_mm = np.array([upper[k] for k in order])
+        self.joint_lower_mm.flags.writeable = False  # shared by the instances
+        self.joint_upper_mm.flags.writeable = False
         # Joint names in URDF order of the actuated joints, for ViserUrdf.
         self.urdf_joint_names = [self.model.names[j] for j in range(1, self.model.njoints)]
-        if cached is None:
-            self._check_closed_form()
-            if len(_CHECKED_MODELS) >= _MAX_CACHED_MODELS:
-                _CHECKED_MODELS.clear()
-            _CHECKED_MODELS[key] = self.model
+        self._check_closed_form()
+        if len(_CHECKED_MODELS) >= _MAX_CACHED_MODELS:
+            _CHECKED_MODELS.clear()
+        _CHECKED_MODELS[key] = self
 
     def _check_closed_form(self) -> None:
         """The per-step maths is the HPSM's closed form (jacobian, tool_axis), not

@@ -12,6 +12,7 @@ exponentials instead of p^5); the result is the same number.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,8 +48,11 @@ class RbfApproximator:
 
     def __post_init__(self) -> None:
         same_size = len({len(a) for a in self.axes_mm}) == 1
-        object.__setattr__(self, "_stacked_axes",
-                           np.stack(self.axes_mm) if same_size else None)
+        stacked = np.stack(self.axes_mm) if same_size else None
+        for array in (*self.axes_mm, stacked):
+            if array is not None:
+                array.flags.writeable = False  # frozen, and shared (approximator_for)
+        object.__setattr__(self, "_stacked_axes", stacked)
 
     @classmethod
     def on_grid(cls, lower_mm: np.ndarray, upper_mm: np.ndarray, p: int,
@@ -60,7 +64,7 @@ class RbfApproximator:
     @property
     def n_centres(self) -> int:
         """k, the number of neurons (p^5 for the paper's grid)."""
-        return int(np.prod([len(a) for a in self.axes_mm]))
+        return math.prod(len(a) for a in self.axes_mm)
 
     def centres(self) -> np.ndarray:
         """All centres delta_k, shape (k, 5), in the order features() uses."""

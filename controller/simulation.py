@@ -9,6 +9,7 @@ step k records the state *before* the integration plus the command computed from
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -127,10 +128,18 @@ def _pivot_depth(axis: Sequence[float], gimbal_a_rate: Sequence[float],
 
 def approximator_for(scenario: Scenario, robot: HpsmKinematics) -> RbfApproximator:
     """The RBF approximator a scenario asks for (sigma 0 means Eq. 25)."""
-    sigma = scenario.rbf.sigma_mm or bandwidth_eq25(
-        robot.joint_lower_mm, robot.joint_upper_mm, scenario.rbf.p)
-    return RbfApproximator.on_grid(robot.joint_lower_mm, robot.joint_upper_mm,
-                                   scenario.rbf.p, sigma)
+    return _approximator(tuple(robot.joint_lower_mm.tolist()),
+                         tuple(robot.joint_upper_mm.tolist()), scenario.rbf.p,
+                         scenario.rbf.sigma_mm)
+
+
+@functools.lru_cache(maxsize=16)
+def _approximator(lower_mm: tuple[float, ...], upper_mm: tuple[float, ...], p: int,
+                  sigma_mm: float) -> RbfApproximator:
+    """approximator_for's, made once per grid (it is frozen; a sweep asks once a run)."""
+    lower, upper = np.array(lower_mm), np.array(upper_mm)
+    sigma = sigma_mm or bandwidth_eq25(lower, upper, p)
+    return RbfApproximator.on_grid(lower, upper, p, sigma)
 
 
 @dataclass(frozen=True)
