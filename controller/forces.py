@@ -73,11 +73,21 @@ def human_caused_rates(tau_xyz_mN: np.ndarray, thetadot_max_rad_s: float) -> np.
     so sign(tau_x) moves the tool at the trocar toward the trocar centre (for a trocar
     below the RCM point, as in the paper's set-up).
     """
-    tx, ty, tz = tau_xyz_mN
-    norm = float(np.sqrt(tx * tx + ty * ty + tz * tz))
+    # On Python floats (the same IEEE operations as numpy's on the array's elements).
+    tx, ty, tz = np.asarray(tau_xyz_mN, dtype=float).tolist()
+    norm = math.sqrt(tx * tx + ty * ty + tz * tz)
     if norm == 0.0:
         return np.zeros(2)
     return np.array([
-        np.sign(tx) * thetadot_max_rad_s * np.sqrt(tx * tx + tz * tz) / norm,
-        np.sign(ty) * thetadot_max_rad_s * np.sqrt(ty * ty + tz * tz) / norm,
+        _sign(tx) * thetadot_max_rad_s * math.sqrt(tx * tx + tz * tz) / norm,
+        _sign(ty) * thetadot_max_rad_s * math.sqrt(ty * ty + tz * tz) / norm,
     ])
+
+
+def _sign(value: float) -> float:
+    """np.sign on a float: -1, 0 or 1 (0.0 for -0.0), nan for nan."""
+    if value > 0.0:
+        return 1.0
+    if value < 0.0:
+        return -1.0
+    return 0.0 if value == 0.0 else value

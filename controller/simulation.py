@@ -173,22 +173,22 @@ def assemble_sample(step: int, t_s: float, q_mm: np.ndarray, tau_abc_mN: np.ndar
         t, np.asarray(qdot_sent_mm_s, dtype=float).tolist())
     depth = _pivot_depth(t, gimbal_a_rate, axis_rate)
     tip_depth = robot.d0_mm + pose.q_mm[4]
-    # Element by element the same IEEE operations as the arrays' A + s t.
-    common = dict(
+    true_force, trocar, rcm_error, eye_rotation = (None, None, None, None) if truth is None \
+        else (truth.true_force_mN, truth.trocar_mm, truth.rcm_error_mm, truth.eye_rotation)
+    # pivot_mm and tip_mm: element by element the same IEEE operations as the arrays'
+    # A + s t.
+    return Sample(
         step=step, t_s=t_s, q_mm=q_mm, qdot_cmd_mm_s=qdot_sent_mm_s, tau_abc_mN=tau_abc_mN,
         tau_xyz_mN=output.tau_xyz_mN, tau_norm_mN=output.tau_norm_mN,
-        theta_rad=np.array(pose.theta_rad), theta_rate_rad_s=output.theta_rate_rad_s,
-        rcm_point_mm=rcm_point_mm,
+        true_force_mN=true_force, theta_rad=np.array(pose.theta_rad),
+        theta_rate_rad_s=output.theta_rate_rad_s, rcm_point_mm=rcm_point_mm,
         pivot_mm=None if depth is None else np.array(
             (ax + depth * tx, ay + depth * ty, az + depth * tz)),
+        trocar_mm=trocar,
         tip_mm=np.array((ax + tip_depth * tx, ay + tip_depth * ty, az + tip_depth * tz)),
-        gimbal_a_mm=np.array(a), tool_axis=np.array(t), master=command, strategy=strategy,
-        module=output.module,
+        gimbal_a_mm=np.array(a), tool_axis=np.array(t), rcm_error_mm=rcm_error,
+        eye_rotation=eye_rotation, master=command, strategy=strategy, module=output.module,
         learning=output.learning, kappa_norm=output.kappa_norm, at_limit=at_limit)
-    if truth is None:
-        return Sample(**common, **dict.fromkeys(TWIN_ONLY_FIELDS))
-    return Sample(**common, true_force_mN=truth.true_force_mN, trocar_mm=truth.trocar_mm,
-                  rcm_error_mm=truth.rcm_error_mm, eye_rotation=truth.eye_rotation)
 
 
 def blocked_step_output(output: StepOutput, learning: LearningState, shift: ShiftState,
