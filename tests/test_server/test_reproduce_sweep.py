@@ -14,6 +14,7 @@ import pytest
 
 from server.cli import main
 from server.reproduce.backends import local_runner
+from server.reproduce.experiments import chunk_size
 from server.reproduce.sweep import (
     Axis,
     SweepError,
@@ -71,6 +72,22 @@ def test_two_processes_give_the_rows_of_one() -> None:
     one = run_sweep(SCENARIO, AXES[:1], (0, 1), ("adaptive",), local_runner(1))
     two = run_sweep(SCENARIO, AXES[:1], (0, 1), ("adaptive",), local_runner(2))
     assert json.dumps(one) == json.dumps(two)
+
+
+def test_a_grid_run_in_chunks_gives_the_rows_of_one_process_and_counts_every_run() -> None:
+    """Local workers take several runs a task (experiments.chunk_size): the rows come
+    back in grid order all the same, and the progress reaches every run once."""
+    seeds, strategies = (0, 1, 2, 3), ("fixed", "adaptive")
+    total = 2 * 2 * len(seeds) * len(strategies)
+    assert chunk_size(total, 2) > 1
+    one = run_sweep(SCENARIO, AXES, seeds, strategies, local_runner(1))
+    calls: list[tuple[int, int]] = []
+    two = run_sweep(SCENARIO, AXES, seeds, strategies, local_runner(2),
+                    lambda done, total: calls.append((done, total)))
+    assert json.dumps(one) == json.dumps(two)
+    done = [d for d, _ in calls]
+    assert done == sorted(set(done)) and done[-1] == total
+    assert all(t == total for _, t in calls)
 
 
 def test_the_command_writes_the_table_the_summary_and_a_heatmap(tmp_path: Path,
