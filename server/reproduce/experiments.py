@@ -163,10 +163,9 @@ def execute(spec: RunSpec) -> RunOutcome:
                       _trace(samples) if spec.keep_trace else None)
 
 
-# A local worker takes its runs this many at a time (fewer if the grid is small), so
-# that it does not wait on the parent between runs: one run of the phantom's 80 steps
-# takes ~12 ms, about what a round trip through the pool's queues costs the parent
-# when it is busy with the results (docs/modules.md, Performance).
+# A local worker takes its runs this many at a time (fewer if the grid is small): a run
+# of the phantom's 80 steps takes 6-15 ms, and one task a run kept the parent's queue
+# handling in the way (docs/modules.md, server.reproduce.experiments).
 MAX_CHUNK = 16
 # Chunks a worker gets at the least, so the last ones finish together.
 CHUNKS_PER_JOB = 8
