@@ -9,6 +9,7 @@ step k records the state *before* the integration plus the command computed from
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -127,10 +128,18 @@ def _pivot_depth(axis: Sequence[float], gimbal_a_rate: Sequence[float],
 
 def approximator_for(scenario: Scenario, robot: HpsmKinematics) -> RbfApproximator:
     """The RBF approximator a scenario asks for (sigma 0 means Eq. 25)."""
-    sigma = scenario.rbf.sigma_mm or bandwidth_eq25(
-        robot.joint_lower_mm, robot.joint_upper_mm, scenario.rbf.p)
-    return RbfApproximator.on_grid(robot.joint_lower_mm, robot.joint_upper_mm,
-                                   scenario.rbf.p, sigma)
+    return _approximator(tuple(robot.joint_lower_mm.tolist()),
+                         tuple(robot.joint_upper_mm.tolist()), scenario.rbf.p,
+                         scenario.rbf.sigma_mm)
+
+
+@functools.lru_cache(maxsize=16)
+def _approximator(lower_mm: tuple[float, ...], upper_mm: tuple[float, ...], p: int,
+                  sigma_mm: float) -> RbfApproximator:
+    """approximator_for's, made once per grid (it is frozen; a sweep asks once a run)."""
+    lower, upper = np.array(lower_mm), np.array(upper_mm)
+    sigma = sigma_mm or bandwidth_eq25(lower, upper, p)
+    return RbfApproximator.on_grid(lower, upper, p, sigma)
 
 
 @dataclass(frozen=True)
@@ -164,22 +173,22 @@ def assemble_sample(step: int, t_s: float, q_mm: np.ndarray, tau_abc_mN: np.ndar
         t, np.asarray(qdot_sent_mm_s, dtype=float).tolist())
     depth = _pivot_depth(t, gimbal_a_rate, axis_rate)
     tip_depth = robot.d0_mm + pose.q_mm[4]
-    # Element by element the same IEEE operations as the arrays' A + s t.
-    common = dict(
+    true_force, trocar, rcm_error, eye_rotation = (None, None, None, None) if truth is None \
+        else (truth.true_force_mN, truth.trocar_mm, truth.rcm_error_mm, truth.eye_rotation)
+    # pivot_mm and tip_mm: element by element the same IEEE operations as the arrays'
+    # A + s t.
+    return Sample(
         step=step, t_s=t_s, q_mm=q_mm, qdot_cmd_mm_s=qdot_sent_mm_s, tau_abc_mN=tau_abc_mN,
         tau_xyz_mN=output.tau_xyz_mN, tau_norm_mN=output.tau_norm_mN,
-        theta_rad=np.array(pose.theta_rad), theta_rate_rad_s=output.theta_rate_rad_s,
-        rcm_point_mm=rcm_point_mm,
+        true_force_mN=true_force, theta_rad=np.array(pose.theta_rad),
+        theta_rate_rad_s=output.theta_rate_rad_s, rcm_point_mm=rcm_point_mm,
         pivot_mm=None if depth is None else np.array(
             (ax + depth * tx, ay + depth * ty, az + depth * tz)),
+        trocar_mm=trocar,
         tip_mm=np.array((ax + tip_depth * tx, ay + tip_depth * ty, az + tip_depth * tz)),
-        gimbal_a_mm=np.array(a), tool_axis=np.array(t), master=command, strategy=strategy,
-        module=output.module,
+        gimbal_a_mm=np.array(a), tool_axis=np.array(t), rcm_error_mm=rcm_error,
+        eye_rotation=eye_rotation, master=command, strategy=strategy, module=output.module,
         learning=output.learning, kappa_norm=output.kappa_norm, at_limit=at_limit)
-    if truth is None:
-        return Sample(**common, **dict.fromkeys(TWIN_ONLY_FIELDS))
-    return Sample(**common, true_force_mN=truth.true_force_mN, trocar_mm=truth.trocar_mm,
-                  rcm_error_mm=truth.rcm_error_mm, eye_rotation=truth.eye_rotation)
 
 
 def blocked_step_output(output: StepOutput, learning: LearningState, shift: ShiftState,
@@ -272,7 +281,7 @@ class Simulation:
         next_state = advance(self.scenario.plant, self.robot, state, contact, out.qdot_mm_s,
                              self.step_s)
         out = blocked_step_output(out, self.learning, self.shift, self.params,
-                                  bool(next_state.at_limit.any()))
+                                  any(next_state.at_limit.tolist()))
         self.learning, self.shift = out.state, out.shift
 
         sample = assemble_sample(
