@@ -15,6 +15,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
+from controller.clock import TIME_TOLERANCE_S
 from controller.events import EventKind
 
 # Entries the ring keeps (a page asks for those after the last it has).
@@ -160,7 +161,7 @@ class EventLog:
         if self._candidate is None or self._candidate[0] != module:
             self._candidate = (module, t_s)
         since = self._candidate[1]
-        if t_s - since >= MODULE_HOLD_S - 1e-9:
+        if t_s - since >= MODULE_HOLD_S - TIME_TOLERANCE_S:
             self._add(MODULE, since, {"entered": module, "left": self._module,
                                       "source": "loop"})
             self._module, self._candidate = module, None

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from support.browser import api, wait_for
 from support.cli import RunningConsole
 
+from controller.clock import TIME_TOLERANCE_S
 from controller.events import EventKind
 from server.web.event_log import MODULE_HOLD_S, EventLog, session_entries
 
@@ -68,6 +69,16 @@ def test_a_module_is_entered_once_it_holds_and_a_flicker_is_not_logged() -> None
     # At the twin time it was entered, not when it had held.
     assert abs(entries[0]["t_s"] - 0.50) < 1e-9
     assert all(e["kind"] == "module" and e["source"] == "loop" for e in entries)
+
+
+def test_the_module_hold_compares_within_the_twin_time_tolerance() -> None:
+    # Twin times are sums of float steps: a hold short of MODULE_HOLD_S by less than
+    # TIME_TOLERANCE_S has held.
+    log = EventLog()
+    log.sample(FakeSample(0.0, "idle"))
+    log.sample(FakeSample(0.01, "robot-caused"))
+    log.sample(FakeSample(0.01 + MODULE_HOLD_S - TIME_TOLERANCE_S / 2, "robot-caused"))
+    assert [e["data"]["entered"] for e in log.since(0)["events"]] == ["robot-caused"]
 
 
 def test_the_ring_is_bounded_and_since_gives_the_newer_entries() -> None:
