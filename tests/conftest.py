@@ -1,6 +1,7 @@
-"""Fixtures the test folders share: `rcm-console serve` as a user starts it, a console
-with the operator token served in this process, and one headless Chromium per module.
-A module that needs another console defines its own `console` or `served`."""
+"""Fixtures the test folders share: `rcm-console serve` as a user starts it, the
+console's page on it, a console with the operator token served in this process, and one
+headless Chromium per module. A module that needs another console or page defines its
+own `console`, `page` or `served`."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ from collections.abc import Iterator
 from typing import Any
 
 import pytest
-from support.browser import CHROMIUM, CHROMIUM_ARGS, playwright_sync
+from support.browser import CHROMIUM, CHROMIUM_ARGS, console_page, playwright_sync
 from support.cli import RunningConsole
 from support.console import Served, served_console
 
@@ -23,6 +24,13 @@ def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningConsole
         yield running
     finally:
         running.stop()
+
+
+@pytest.fixture(scope="module")
+def page(console: RunningConsole) -> Iterator[Any]:
+    """The console's page in headless Chromium, once its panel shows beta."""
+    with console_page(console.url, lambda panel: panel.get_by_text("beta (mN)")) as page:
+        yield page
 
 
 @pytest.fixture(scope="module")

@@ -5,17 +5,14 @@ twin, the traces and the force, and save a screenshot."""
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import pytest
 from support.browser import (
     BROWSER_TESTS,
     VIEWPORT,
     api,
     click_confirmed,
-    console_page,
     dismiss_software_rendering_notice,
     scene_frame,
     slider_thumb,
@@ -24,12 +21,6 @@ from support.browser import (
 from support.cli import RunningConsole
 
 pytestmark = BROWSER_TESTS
-
-
-@pytest.fixture(scope="module")
-def page(console: RunningConsole) -> Iterator[Any]:
-    with console_page(console.url, lambda panel: panel.get_by_text("beta (mN)")) as page:
-        yield page
 
 
 def test_panel_and_api_change_one_state(console: RunningConsole, page: Any) -> None:

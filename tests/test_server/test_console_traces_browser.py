@@ -16,7 +16,6 @@ import pytest
 from support.browser import (
     BROWSER_TESTS,
     api,
-    console_page,
     scene_frame,
     slider_thumb,
     wait_for,
@@ -26,19 +25,14 @@ from support.cli import RunningConsole
 pytestmark = BROWSER_TESTS
 
 
-@pytest.fixture(scope="module")
-def page(console: RunningConsole) -> Iterator[Any]:
-    with console_page(console.url, lambda panel: panel.get_by_text("beta (mN)")) as page:
-        wait_for(lambda: page.evaluate("window.rcmConsole.columns.t.length") > 50,
-                 what="a few samples on the traces")
-        yield page
-
-
 @pytest.fixture(autouse=True)
 def live_view(page: Any) -> Iterator[None]:
-    """Each test starts on the live traces, the beta band, the cursor off them."""
+    """Each test starts on the live traces (a few samples on them), the beta band, the
+    cursor off them."""
     if page.evaluate("window.rcmConsole.view.paused"):
         page.locator("#traces-pause").click()
+    wait_for(lambda: page.evaluate("window.rcmConsole.columns.t.length") > 50,
+             what="a few samples on the traces")
     page.locator("#traces-ymode").select_option("band")
     page.mouse.move(5, 5)
     yield

@@ -6,17 +6,14 @@ the e-stop's red; the sliders' thumbs carry their labels' names."""
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import pytest
 from support.browser import (
     BROWSER_TESTS,
     VIEWPORT,
     api,
     click_confirmed,
-    console_page,
     panel_text_input,
     scene_frame,
     slider_thumb,
@@ -28,12 +25,6 @@ from server.web.confirm_click import CONFIRM_WINDOW_S, confirm_label
 from server.web.panel import START_HERE
 
 pytestmark = BROWSER_TESTS
-
-
-@pytest.fixture(scope="module")
-def page(console: RunningConsole) -> Iterator[Any]:
-    with console_page(console.url, lambda panel: panel.get_by_text("beta (mN)")) as page:
-        yield page
 
 
 def in_view(page: Any, locator: Any) -> bool:
