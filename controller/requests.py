@@ -23,12 +23,22 @@ MASTER_MAX_INSERTION_MM_S = 5.0
 MIN_AXIS_COMPONENT = 1e-6
 AXIS_COMPONENT = Bounds("an axis component", "", -1000.0, 1000.0)
 PRESET_NAME_MAX_CHARS = 64
+# The paper's eye rotation, 10 deg: the panel's default angle.
+PAPER_EYE_ANGLE_RAD = math.pi / 18
 
 
 def bounded(bounds: Bounds, default: Any = MISSING, **more: Any) -> Any:
     """A dataclass field with its `Bounds` (a vector's: of each of its `size` components)
     and any more metadata: `meaning`, `size`, `min_magnitude`, `max_chars`."""
     return field(default=default, metadata={"bounds": bounds, **more})
+
+
+def request_bounds(request: type[Request], name: str) -> Bounds:
+    """The `Bounds` of field `name` of a request class (KeyError for a field without)."""
+    for f in fields(request):
+        if f.name == name and "bounds" in f.metadata:
+            return f.metadata["bounds"]
+    raise KeyError(f"{request.__name__} has no bounded field {name!r}")
 
 
 @dataclass(frozen=True)
@@ -126,7 +136,8 @@ class RotateEye(Request):
 
     path = "/eye-rotation"
     angle_rad: float = bounded(Bounds("rotation angle, within +-pi/2", "rad", -math.pi / 2,
-                                      math.pi / 2))
+                                      math.pi / 2, symbol="angle", slider=(-0.5, 0.5),
+                                      step=0.001))
     axis: tuple[float, float, float] = bounded(
         AXIS_COMPONENT, (0.0, 1.0, 0.0), size=3, min_magnitude=MIN_AXIS_COMPONENT,
         meaning="rotation axis through the eye centre (base frame; any length)")

@@ -22,6 +22,7 @@ import viser
 from controller.params import HUMAN_CAUSED_MODES, PARAMS, STRATEGIES
 from controller.requests import (
     MASTER_MAX_INSERTION_MM_S,
+    PAPER_EYE_ANGLE_RAD,
     EStop,
     EStopReset,
     Pause,
@@ -33,6 +34,7 @@ from controller.requests import (
     RotateEye,
     SetMaster,
     SetParams,
+    request_bounds,
 )
 from controller.simulation import Sample
 from server.runtime.loop import LoopStatus
@@ -173,8 +175,11 @@ class ConsolePanel:
             self._motion_controls.extend(self.master_sliders)
 
         with gui.add_folder("Eye"):
-            # In rad, as the traces' angles and the event log (the paper's 10 deg: 0.17).
-            self.eye_angle = gui.add_slider("angle (rad)", -0.5, 0.5, 0.01, 0.17)
+            # In rad, as the traces' angles and the event log; the paper's 10 deg.
+            angle = request_bounds(RotateEye, "angle_rad")
+            low, high = angle.slider
+            self.eye_angle = gui.add_slider(angle.label, low, high, angle.step,
+                                            PAPER_EYE_ANGLE_RAD)
             self.eye_axis = gui.add_vector3("axis (base frame)", (0.0, 1.0, 0.0), step=0.1)
             self.eye_duration = gui.add_number("duration (s)", 0.5, min=0.0, max=30.0,
                                                step=0.1)

@@ -1,10 +1,12 @@
 """The control panel as an operator meets it, in headless Chromium at 1280x800: where
 to start is in view without scrolling; the resets ask for a second click (in the
 browser that clicked only), the emergency stop never does; "Start recording" is not
-the e-stop's red; the sliders' thumbs carry their labels' names."""
+the e-stop's red; the sliders' thumbs carry their labels' names; the eye angle starts
+at the paper's 10 deg."""
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -21,6 +23,7 @@ from support.browser import (
 )
 from support.cli import RunningConsole
 
+from controller.requests import RotateEye, request_bounds
 from server.web.confirm_click import CONFIRM_WINDOW_S, confirm_label
 from server.web.panel import START_HERE
 
@@ -123,6 +126,19 @@ def test_slider_thumbs_are_named_after_their_labels(page: Any) -> None:
                  f"the {label} thumb's name")
     frame = scene_frame(page)
     assert frame.get_by_role("slider", name="beta (mN)", exact=True).count() == 1
+
+
+def test_the_eye_angle_starts_at_the_papers_10_degrees(console: RunningConsole,
+                                                      page: Any) -> None:
+    thumb = slider_thumb(page, request_bounds(RotateEye, "angle_rad").label)
+    assert abs(float(thumb.get_attribute("aria-valuenow")) - math.pi / 18) < 1e-6
+    before = api(console.url, "/api/events")["seq"]
+    scene_frame(page).get_by_role("button", name="Rotate eye", exact=True).click()
+    rotation = wait_for(lambda: next((e for e in api(console.url, f"/api/events?since={before}")
+                                      ["events"] if e["kind"] == "eye-rotation"), None),
+                        20, "the panel's eye rotation in the log")
+    assert rotation["source"] == "panel"
+    assert abs(rotation["data"]["angle_rad"] - math.pi / 18) < 1e-9
 
 
 def test_a_recording_label_typed_in_one_browser_stays_in_it(console: RunningConsole,
