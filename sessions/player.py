@@ -308,16 +308,14 @@ class ConsolePlayer:
                 "replay": state}
 
     def events(self) -> dict[str, Any]:
-        """The replayed session's events: {session, generation, events ({kind, step,
-        t_s, data}), log_times_ns, times_s (session time of each)}. PlayerError when no
-        replay is on."""
+        """The replayed session's events and samples: {session, generation, index (its
+        `StreamedSession`: events, event_positions, event times, the samples' times and
+        modules)}. PlayerError when no replay is on."""
         with self._lock:
             loaded = self._require()
             generation = self.generation
-        session = loaded.session
         return {"session": loaded.session_id, "generation": generation,
-                "events": session.events, "times_s": session.event_times_s,
-                "log_times_ns": session.event_log_times_ns}
+                "index": loaded.session}
 
     def trace(self, until_index: int | None = None,
               window_s: float = TRACE_WINDOW_S) -> dict[str, Any]:

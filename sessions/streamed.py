@@ -1,8 +1,8 @@
 """A session read on demand, for replay: an index in memory, the samples from the file.
 
 `StreamedSession.open(path)` checks the file and reads it once, keeping per sample only
-its session time, log time, twin time and |tau|, and keeping every event. Samples are
-read back from the file when asked for (`sample`, `samples`), a block at a time
+its session time, log time, twin time, |tau| and module, and keeping every event.
+Samples are read back from the file when asked for (`sample`, `samples`), a block at a time
 through MCAP's chunk index, and only a few blocks are held, undecoded. So replaying a
 session costs memory in proportion to its length in numbers, not in samples.
 Thread-safe: one lock guards the open file.
@@ -37,6 +37,17 @@ _HEAD = re.compile(rb'\{"step": -?\d+, "t_s": ([-+0-9.eE]+|-?Infinity|NaN)[,}]')
 _NORM = re.compile(rb'"norm": ([-+0-9.eE]+|-?Infinity|NaN)[,}]')
 
 
+# A sample's module, read the same way.
+_MODULE = re.compile(rb'"module": "([^"\\]*)"')
+
+
+def _module(data: bytes) -> str:
+    match = _MODULE.search(data)
+    if match is not None:
+        return match.group(1).decode()
+    return str(json.loads(data)["module"])
+
+
 def _norm(data: bytes) -> float:
     match = _NORM.search(data)
     if match is not None:
@@ -55,14 +66,16 @@ class StreamedSession:
     """A session file held open for replay. Build it with `open`; `close()` ends it.
 
     sample_times_s: session time of each sample (s, non-decreasing); sample_t_s: its
-    twin time (s; it falls back at a recorded reset); sample_norm_mN: its |tau| (mN).
+    twin time (s; it falls back at a recorded reset); sample_norm_mN: its |tau| (mN);
+    sample_module: its module, as an index into module_names.
     events: decoded {kind, step, t_s, data} dicts with event_times_s (and
     event_log_times_ns, Unix ns); event_positions: how many
     samples were recorded before each event (an event at position p applies to the
     samples from p on)."""
 
     def __init__(self, reader: SessionReader, log_times_ns: np.ndarray, t_s: np.ndarray,
-                 norm_mN: np.ndarray, events: list[dict[str, Any]],
+                 norm_mN: np.ndarray, modules: Sequence[str], module_codes: np.ndarray,
+                 events: list[dict[str, Any]],
                  event_log_times_ns: list[int], event_positions: list[int]) -> None:
         self._reader = reader
         self._lock = threading.Lock()
@@ -73,6 +86,8 @@ class StreamedSession:
         self.sample_times_s = (log_times_ns - reader.start_ns) / 1e9
         self.sample_t_s = t_s
         self.sample_norm_mN = norm_mN
+        self.module_names = tuple(modules)
+        self.sample_module = module_codes
         self.events = events
         self.event_log_times_ns = event_log_times_ns
         self.event_times_s = [(ns - reader.start_ns) / 1e9 for ns in event_log_times_ns]
@@ -90,6 +105,8 @@ class StreamedSession:
             log_times: list[int] = []
             t_s: list[float] = []
             norms: list[float] = []
+            modules: dict[str, int] = {}  # a module's name -> its code
+            codes: list[int] = []
             events: list[dict[str, Any]] = []
             event_log_times: list[int] = []
             positions: list[int] = []
@@ -98,12 +115,14 @@ class StreamedSession:
                     try:
                         time_s = _twin_time(message.data)
                         norm = _norm(message.data)
+                        module = _module(message.data)
                     except (ValueError, KeyError, TypeError) as exc:
                         raise SessionError(f"{reader.path}: undecodable sample at log time "
                                            f"{message.log_time}: {exc}") from exc
                     log_times.append(message.log_time)
                     t_s.append(time_s)
                     norms.append(norm)
+                    codes.append(modules.setdefault(module, len(modules)))
                 else:
                     events.append(reader.decode(topic, message).data)
                     event_log_times.append(message.log_time)
@@ -117,7 +136,9 @@ class StreamedSession:
                 raise SessionError(f"{reader.path}: two samples share a log time or are "
                                    "out of order; it was not written by rcm-console")
             return cls(reader, times, np.array(t_s, dtype=float),
-                       np.array(norms, dtype=float), events, event_log_times, positions)
+                       np.array(norms, dtype=float), list(modules),
+                       np.array(codes, dtype=np.int16), events, event_log_times,
+                       positions)
         except BaseException:
             reader.close()
             raise

@@ -522,7 +522,12 @@
     fetch(`/api/events?since=${eventLog.seq}`).then((r) => r.json()).then((answer) => {
       if (state.replay) return;
       if (answer.seq < eventLog.seq) { eventLog.seq = 0; eventLog.entries = []; } // restarted
-      for (const e of answer.events) if (e.seq > eventLog.seq) eventLog.entries.push(e);
+      for (const e of answer.events) {
+        if (e.seq <= eventLog.seq) continue;
+        // A clamp that re-started is counted on a new entry, which stands for the old.
+        if (e.replaces != null) eventLog.entries = eventLog.entries.filter((x) => x.seq !== e.replaces);
+        eventLog.entries.push(e);
+      }
       eventLog.entries = eventLog.entries.slice(-MAX_LOG_ROWS);
       eventLog.seq = answer.seq;
       showLog();

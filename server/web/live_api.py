@@ -175,9 +175,7 @@ def make_console_router(recording: LiveRecording, player: ConsolePlayer,
         with http_errors():
             recorded = player.events()
         return finite({"session": recorded["session"], "generation": recorded["generation"],
-                       "events": session_entries(recorded["events"],
-                                                 recorded["log_times_ns"],
-                                                 recorded["times_s"])})
+                       "events": session_entries(recorded["index"])})
 
     @router.post("/replay/resim", summary="re-simulate the replayed (or given) session",
                  responses=errors(400, 404, 409, 422, 503))

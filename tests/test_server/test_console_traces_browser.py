@@ -1,16 +1,18 @@
 """The console's traces as instruments and its event log, in headless Chromium as a
 user drives them: hover read-out, drag zoom and double-click reset across the four
 charts, pause, CSV export of what is shown, the force limit's line, event markers and
-the event log's rows."""
+the event log's rows (a repeated clamp's row counted in place)."""
 
 from __future__ import annotations
 
 import csv
 import io
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qs, urlparse
 
 import pytest
 from support.browser import (
@@ -223,3 +225,40 @@ def test_a_replay_shows_its_events_on_the_timeline_and_its_clock_in_twin_time(
         assert abs(page.evaluate("window.rcmConsole.columns.t.at(-1)") - shown) < 0.02
     finally:
         api(console.url, "/api/replay/stop", {})
+
+
+EVENTS_URL = re.compile(r"/api/events\?since=\d+$")
+
+
+def test_a_repeated_clamp_is_one_row_that_counts(console: RunningConsole,
+                                                 page: Any) -> None:
+    """The server counts a clamp that keeps re-starting on a new entry standing for the
+    old one (`replaces`): the page shows it in the old one's place. The log's answers
+    are the server's form, made here (a real clamp flapping needs a robot)."""
+    first = {"seq": 10**6, "kind": "safety-clamp", "t_s": 1.0, "wall_s": time.time(),
+             "source": "supervisor", "text": "clamp joint-speed",
+             "data": {"reasons": ["joint-speed"], "detail": "q1"}}
+    second = {**first, "seq": first["seq"] + 1, "text": "clamp joint-speed ×2 (to t 1.2)",
+              "data": {**first["data"], "count": 2, "last_t_s": 1.2}, "replaces": first["seq"]}
+    shown_first = []
+
+    def answer(route: Any) -> None:
+        since = int(parse_qs(urlparse(route.request.url).query)["since"][0])
+        newer = [e for e in (first, second) if e["seq"] > since
+                 and (e is first or shown_first)]
+        route.fulfill(json={"seq": newer[-1]["seq"] if newer else max(since, first["seq"]),
+                            "events": newer[-1:]})
+
+    rows = page.locator('#event-list li[data-kind="safety-clamp"]')
+    page.route(EVENTS_URL, answer)
+    try:
+        api(console.url, "/api/reset-learning", {})  # a new entry: the page asks for it
+        rows.first.wait_for(timeout=10000)
+        assert rows.count() == 1 and rows.first.locator(".event-text").inner_text() == \
+            "clamp joint-speed"
+        shown_first.append(True)
+        wait_for(lambda: rows.first.locator(".event-text").inner_text() == second["text"],
+                 what="the counted clamp")
+        assert rows.count() == 1
+    finally:
+        page.unroute(EVENTS_URL)

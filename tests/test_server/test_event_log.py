@@ -1,5 +1,6 @@
 """The console's event log: what an entry keeps of an event, the module changes it
-derives from the samples, the bounded ring, and GET /api/events and
+derives from the samples, repeated clamps counted on one entry, the bounded ring, a
+recorded session's log made as the live one, and GET /api/events and
 /api/replay/events on a running console."""
 
 from __future__ import annotations
@@ -7,6 +8,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
+from typing import Any
 
 from support.browser import api, wait_for
 from support.cli import RunningConsole
@@ -102,13 +104,107 @@ def test_recordings_are_entries_at_the_last_twin_time() -> None:
     assert (stopped["text"], stopped["source"]) == ("recording stopped", "api")
 
 
+@dataclass(frozen=True)
+class FakeIndex:
+    """What session_entries reads of a StreamedSession."""
+
+    events: list[dict[str, Any]]
+    event_positions: list[int]
+    event_log_times_ns: list[int]
+    event_times_s: list[float]
+    sample_t_s: list[float]
+    sample_module: list[int]
+    module_names: tuple[str, ...]
+    sample_log_times_ns: list[int]
+    sample_times_s: list[float]
+
+
+def fake_index(events: list[tuple[int, dict[str, Any]]], modules: list[str],
+               step_s: float = 0.01) -> FakeIndex:
+    """A session of len(modules) samples step_s apart in twin and session time (session
+    time 1 s ahead of twin time), and `events` (position, event) at their position."""
+    names = tuple(dict.fromkeys(modules))
+    times = [1.0 + k * step_s for k in range(len(modules))]
+    event_times = [1.0 + p * step_s - step_s / 2 for p, _ in events]
+    return FakeIndex([e for _, e in events], [p for p, _ in events],
+                     [round(t * 1e9) for t in event_times], event_times,
+                     [k * step_s for k in range(len(modules))],
+                     [names.index(m) for m in modules], names,
+                     [round(t * 1e9) for t in times], times)
+
+
 def test_session_entries_carry_the_session_time_and_drop_plain_master() -> None:
-    events = [{"kind": "master", "step": 1, "t_s": 0.01, "data": {"theta1_rad_s": 0.1}},
-              {"kind": "estop", "step": 5, "t_s": 0.05, "data": {"source": "keyboard"}}]
-    entries = session_entries(events, [1_000_000_000, 3_500_000_000], [0.0, 2.5])
-    assert entries == [{"seq": 1, "kind": "estop", "t_s": 0.05, "wall_s": 3.5,
+    index = fake_index([(1, {"kind": "master", "step": 1, "t_s": 0.01,
+                             "data": {"theta1_rad_s": 0.1}}),
+                        (5, {"kind": "estop", "step": 5, "t_s": 0.05,
+                             "data": {"source": "keyboard"}})], ["idle"] * 10)
+    entries = session_entries(index)
+    assert entries == [{"seq": 1, "kind": "estop", "t_s": 0.05, "wall_s": 1.045,
                         "source": "keyboard", "text": "E-STOP latched", "data": {},
-                        "session_s": 2.5}]
+                        "session_s": index.event_times_s[1]}]
+
+
+def test_session_entries_derive_the_module_changes_as_the_live_log() -> None:
+    hold_steps = round(MODULE_HOLD_S / 0.01)
+    modules = (["idle"] * 10 + ["human-caused", "idle"] * 20
+               + ["robot-caused"] * (hold_steps + 5) + ["idle"] * (hold_steps + 1))
+    live = EventLog()
+    feed(live, modules)
+    entries = session_entries(fake_index([], modules))
+    keys = ("kind", "t_s", "source", "text", "data")
+    assert [{k: e[k] for k in keys} for e in entries] == \
+        [{k: e[k] for k in keys} for e in live.since(0)["events"]]
+    assert len(entries) == 2
+    # Placed at the sample that entered the module (session time 1 s ahead of twin time).
+    assert abs(entries[0]["session_s"] - (1.0 + entries[0]["t_s"])) < 1e-9
+
+
+def clamp(reasons: list[str]) -> dict[str, Any]:
+    return {"reasons": reasons, "detail": "q1", "source": "supervisor"}
+
+
+def test_a_clamp_that_keeps_restarting_is_one_entry_with_a_count() -> None:
+    log = EventLog()
+    for k in range(40):  # flapping every other step for 0.8 s
+        log.event(EventKind.SAFETY_CLAMP, 2 * k, 0.02 * k, clamp(["joint-speed"]))
+    entries = log.since(0)["events"]
+    assert len(entries) == 1
+    assert entries[0]["data"]["count"] == 40 and entries[0]["t_s"] == 0.0
+    assert entries[0]["data"]["last_t_s"] == 0.78
+    assert entries[0]["text"] == "clamp joint-speed ×40 (to t 0.78)"
+    assert entries[0]["seq"] == log.seq and entries[0]["replaces"] == log.seq - 1
+    # A page that had the entry before learns which one the new entry stands for.
+    assert log.since(log.seq - 1)["events"][0]["replaces"] == log.seq - 1
+
+
+def test_trips_estops_and_other_clamps_keep_clamps_apart() -> None:
+    log = EventLog()
+    log.event(EventKind.SAFETY_CLAMP, 1, 0.01, clamp(["joint-speed"]))
+    log.event(EventKind.SAFETY_CLAMP, 3, 0.03, clamp(["joint-limit"]))
+    log.event(EventKind.SAFETY_CLAMP, 5, 0.05, clamp(["joint-limit"]))
+    log.event(EventKind.SAFETY_TRIP, 6, 0.06, {"reason": "force", "detail": "",
+                                               "source": "supervisor"})
+    log.event(EventKind.SAFETY_TRIP, 6, 0.06, {"reason": "force", "detail": "",
+                                               "source": "supervisor"})
+    log.event(EventKind.SAFETY_CLAMP, 7, 0.07, clamp(["joint-limit"]))
+    log.event(EventKind.ESTOP, 8, 0.08, {"source": "keyboard"})
+    log.event(EventKind.ESTOP, 9, 0.09, {"source": "keyboard"})
+    log.event(EventKind.SAFETY_CLAMP, 10, 0.10, clamp(["joint-limit"]))
+    log.event(EventKind.SAFETY_CLAMP, 400, 4.0, clamp(["joint-limit"]))  # after the window
+    texts = [e["text"] for e in log.since(0)["events"]]
+    assert texts == ["clamp joint-speed", "clamp joint-limit ×2 (to t 0.05)",
+                     "SAFETY TRIP force: ", "SAFETY TRIP force: ", "clamp joint-limit",
+                     "E-STOP latched", "E-STOP latched", "clamp joint-limit",
+                     "clamp joint-limit"]
+
+
+def test_session_entries_count_repeated_clamps_at_the_first_one() -> None:
+    index = fake_index([(2 * k, {"kind": "safety-clamp", "step": 2 * k, "t_s": 0.02 * k,
+                                 "data": clamp(["joint-speed"])}) for k in range(10)],
+                       ["idle"] * 30)
+    [entry] = session_entries(index)
+    assert entry["data"]["count"] == 10 and entry["t_s"] == 0.0
+    assert entry["session_s"] == index.event_times_s[0]
 
 
 def test_the_console_logs_requests_with_their_source_and_replays_a_session_s_log(
@@ -144,3 +240,32 @@ def test_the_console_logs_requests_with_their_source_and_replays_a_session_s_log
         assert api(url, "/api/replay")["end_t_s"] > eye["t_s"]
     finally:
         api(url, "/api/replay/stop", {})
+
+
+def test_a_replayed_preset_logs_the_module_changes_that_were_logged_live(
+        console: RunningConsole) -> None:
+    url = console.url
+    before = api(url, "/api/events")["seq"]
+    api(url, "/api/recording/start", {"label": "modules"})
+    wait_for(lambda: api(url, "/api/recording")["samples"] > 3, what="a few samples")
+    api(url, "/api/master/preset", {"name": "signal-set"})
+    wait_for(lambda: api(url, "/api/master")["preset"] == "signal-set", what="the preset")
+    wait_for(lambda: api(url, "/api/master")["preset"] is None, 60, "the preset's end")
+    time.sleep(0.5)  # the module it ends in has held
+    stopped = api(url, "/api/recording/stop", {})
+    live = wait_for(lambda: (e := api(url, f"/api/events?since={before}")["events"])
+                    and any(x["text"] == "recording stopped" for x in e) and e,
+                    what="the recording's stop in the log")
+    seqs = [e["seq"] for e in live if e["kind"] == "recording"]
+    keys = ("t_s", "source", "text", "data")
+    live_modules = [{k: e[k] for k in keys} for e in live
+                    if e["kind"] == "module" and seqs[0] < e["seq"] < seqs[1]]
+    assert any(m["data"]["entered"] == "robot-caused" for m in live_modules), live_modules
+
+    api(url, "/api/replay/start", {"session": stopped["last"]["id"]})
+    try:
+        replayed = api(url, "/api/replay/events")["events"]
+    finally:
+        api(url, "/api/replay/stop", {})
+    assert [{k: e[k] for k in keys} for e in replayed if e["kind"] == "module"] \
+        == live_modules

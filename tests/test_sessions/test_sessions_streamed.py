@@ -48,6 +48,8 @@ def test_samples_events_and_times_equal_the_loaded_session(tmp_path: Path,
         assert len(session) == n
         assert session.sample_times_s.tolist() == loaded.sample_times_s
         assert session.sample_t_s.tolist() == [s["t_s"] for s in loaded.samples]
+        assert [session.module_names[m] for m in session.sample_module] == \
+            [s["module"] for s in loaded.samples]
         assert session.events == loaded.events and session.event_times_s == loaded.event_times_s
         # An event applies from the number of samples recorded before it.
         positions = [sum(1 for kind, _ in loaded.order[:k] if kind == "sample")
