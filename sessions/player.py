@@ -5,8 +5,11 @@
 `set_speed` 0.25x to 8x, `seek`, `stop`), `frame()` for the scene (a `PlayerFrame`),
 `current()` for the stream, `trace(until_index)` for the page's traces, and
 `resimulate(...)` for a re-run beside the recording.
-Times: `position_s` and `duration_s` are session time (s since the first message of
-the file); the traces' axis is the recorded twin time `t_s`. Why and how: docs/modules.md.
+Times: the player plays by session time (`position_s`, `duration_s`: s since the first
+message of the file, so a replay keeps the pace it was recorded at); what it shows and
+`seek` are in twin time: the sample's `t_s`, the traces' axis, and its place on the
+`sessions.timeline.Timeline` (`timeline_s`; twin time with the runs between recorded
+resets laid end to end). Why and how: docs/modules.md.
 """
 
 from __future__ import annotations
@@ -29,6 +32,7 @@ from sessions.replay import MAX_SPEED, MIN_SPEED, SPEEDS, Replay, ReplayFrame
 from sessions.resim import check_request, prepare
 from sessions.resim_worker import ResimBusyError, ResimWorker
 from sessions.streamed import StreamedSession
+from sessions.timeline import Timeline
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +79,7 @@ class _Loaded:
         self.replay = replay
         self.params = ParamsTimeline(session.metadata, session.events,
                                      session.event_positions)
+        self.timeline = Timeline(session.sample_t_s, session.resets_after)
         self.rerun_force_mN: np.ndarray | None = None
 
 
@@ -158,25 +163,28 @@ class ConsolePlayer:
             self._require().replay.clock.set_speed(speed)
             return self.state()
 
-    def seek(self, position_s: float) -> dict[str, Any]:
-        """Jump to a session time (s; clamped to the session). ValueError if not finite."""
-        if isinstance(position_s, bool) or not isinstance(position_s, int | float) \
-                or not math.isfinite(position_s):
+    def seek(self, timeline_s: float) -> dict[str, Any]:
+        """Jump to the last sample at or before `timeline_s` on the replay's timeline
+        (twin time, runs laid end to end; clamped to the session). ValueError if not
+        finite."""
+        if isinstance(timeline_s, bool) or not isinstance(timeline_s, int | float) \
+                or not math.isfinite(timeline_s):
             raise ValueError(f"seek position must be a finite number of seconds, "
-                             f"got {position_s!r}")
+                             f"got {timeline_s!r}")
         with self._lock:
             loaded = self._require()
+        index = loaded.timeline.index_at(float(timeline_s))
         # Read there first, on this thread, then seek: the stream, on the event loop,
         # then finds the sample cached.
         try:
-            loaded.session.prefetch(loaded.session.index_at(float(position_s)))
+            loaded.session.prefetch(index)
         except SessionError as exc:
             self._abandon(loaded, exc)
             return self.state()
         with self._lock:
             if self._loaded is not loaded:
                 raise PlayerError("the replay changed during the seek; seek again")
-            loaded.replay.seek(float(position_s))
+            loaded.replay.seek(float(loaded.session.sample_times_s[index]))
             self.generation += 1
             return self.state()
 
@@ -231,8 +239,10 @@ class ConsolePlayer:
         return None if loaded is None else loaded.session_id
 
     def state(self) -> dict[str, Any]:
-        """The player: {active, session, position_s, duration_s, index, samples, playing,
-        end_t_s (the last sample's twin time), speed, ended, generation, speeds,
+        """The player: {active, session, position_s, duration_s (session time), index,
+        samples, t_s (the sample's twin time), end_t_s (the last sample's), timeline_s,
+        timeline_start_s, timeline_end_s (on the timeline), run (from 1), runs (each
+        one's start: `Timeline.runs`), playing, speed, ended, generation, speeds,
         recorded {...}, resim {...}, error (why the last replay stopped by itself, or
         None)}."""
         with self._lock:
@@ -244,17 +254,23 @@ class ConsolePlayer:
             if loaded is None:
                 return {**base, "session": None, "position_s": None, "duration_s": None,
                         "index": None, "samples": 0, "playing": False, "speed": None,
-                        "end_t_s": None,
-                        "ended": False, "recorded": None}
+                        "t_s": None, "end_t_s": None, "timeline_s": None,
+                        "timeline_start_s": None, "timeline_end_s": None, "run": None,
+                        "runs": [], "ended": False, "recorded": None}
             self._settle(loaded)
             clock = loaded.replay.clock
             position = clock.position_s
+            index = loaded.session.index_at(position)
+            timeline = loaded.timeline
             meta = loaded.session.metadata
             return {**base, "session": loaded.session_id, "position_s": position,
-                    "duration_s": clock.duration_s,
-                    "index": loaded.session.index_at(position),
+                    "duration_s": clock.duration_s, "index": index,
                     "samples": len(loaded.session), "playing": clock.playing,
+                    "t_s": float(loaded.session.sample_t_s[index]),
                     "end_t_s": float(loaded.session.sample_t_s[-1]),
+                    "timeline_s": float(timeline.position_s[index]),
+                    "timeline_start_s": timeline.start_s, "timeline_end_s": timeline.end_s,
+                    "run": timeline.run(index), "runs": timeline.runs(),
                     "speed": clock.speed, "ended": clock.at_end,
                     "recorded": {key: meta.get(key) for key in (
                         "scenario", "strategy", "created", "label", "source", "seed")}
@@ -310,12 +326,13 @@ class ConsolePlayer:
     def events(self) -> dict[str, Any]:
         """The replayed session's events and samples: {session, generation, index (its
         `StreamedSession`: events, event_positions, event times, the samples' times and
-        modules)}. PlayerError when no replay is on."""
+        modules), timeline_s (each sample's place on the timeline)}. PlayerError when no
+        replay is on."""
         with self._lock:
             loaded = self._require()
             generation = self.generation
         return {"session": loaded.session_id, "generation": generation,
-                "index": loaded.session}
+                "index": loaded.session, "timeline_s": loaded.timeline.position_s}
 
     def trace(self, until_index: int | None = None,
               window_s: float = TRACE_WINDOW_S) -> dict[str, Any]:

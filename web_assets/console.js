@@ -525,7 +525,9 @@
       for (const e of answer.events) {
         if (e.seq <= eventLog.seq) continue;
         // A clamp that re-started is counted on a new entry, which stands for the old.
-        if (e.replaces != null) eventLog.entries = eventLog.entries.filter((x) => x.seq !== e.replaces);
+        if (e.replaces != null) {
+          eventLog.entries = eventLog.entries.filter((x) => x.seq !== e.replaces);
+        }
         eventLog.entries.push(e);
       }
       eventLog.entries = eventLog.entries.slice(-MAX_LOG_ROWS);
@@ -561,16 +563,17 @@
     if (s.events_seq !== undefined && s.events_seq !== eventLog.seq) fetchLiveEvents();
   }
 
-  // The replayed session's events as ticks on the timeline (at their session time,
+  // The replayed session's events as ticks on the timeline (at their place on it,
   // where the slider is), each titled with its twin time.
   function showReplayMarks(r) {
     const marks = $("replay-marks");
+    const span = Math.max(r.timeline_end_s - r.timeline_start_s, 1e-9);
     marks.replaceChildren(...eventLog.entries.filter((e) => markable(e) &&
-        e.session_s != null).map((e) => {
+        e.timeline_s != null).map((e) => {
       const tick = document.createElement("span");
       tick.className = "replay-mark";
       tick.dataset.kind = e.kind;
-      tick.style.left = `${(100 * e.session_s / Math.max(r.duration_s, 1e-9)).toFixed(3)}%`;
+      tick.style.left = `${(100 * (e.timeline_s - r.timeline_start_s) / span).toFixed(3)}%`;
       tick.style.background = MARKS[e.kind][0];
       tick.title = `t ${e.t_s.toFixed(2)} s: ${e.text} (${e.source})`;
       return tick;
@@ -620,7 +623,7 @@
       $("chip-rec").textContent = `● REC ${rec.elapsed_s.toFixed(0)} s`;
       $("chip-rec").title = `recording the live loop to ${rec.file}`;
     }
-    showReplay(s.replay, s.t_s);
+    showReplay(s.replay);
   }
 
   // ---- replay ----------------------------------------------------------------------
@@ -647,9 +650,18 @@
       `${o.peak_force_mN.toFixed(0)} → ${r.peak_force_mN.toFixed(0)} mN`;
   }
 
-  // The replay's clock is in twin time, as the traces' axis (the timeline slider moves
-  // through the session in the order it was recorded).
-  function showReplay(r, t_s) {
+  // The replay's clock and timeline are in twin time, as the traces' axis. Twin time
+  // falls back at a recorded reset: the timeline lays the runs between resets end to
+  // end (sessions.timeline), so a place on it is a run and a twin time in that run.
+  function timelinePlace(r, timeline_s) {
+    let k = 0;
+    while (k + 1 < r.runs.length && r.runs[k + 1].timeline_s <= timeline_s) k += 1;
+    const run = r.runs[k] || { timeline_s: r.timeline_start_s, t_s: r.timeline_start_s };
+    const where = r.runs.length > 1 ? ` (run ${k + 1} of ${r.runs.length})` : "";
+    return `twin time ${fmtS(run.t_s + timeline_s - run.timeline_s)} s${where}`;
+  }
+
+  function showReplay(r) {
     state.replay = r;
     document.body.classList.toggle("replaying", !!r);
     $("replay-bar").hidden = !r;
@@ -657,12 +669,16 @@
     $("replay-label").textContent = `REPLAY · ${r.session}`;
     $("replay-label").title = `showing recorded session ${r.session}, not the live twin`;
     $("replay-play").textContent = r.playing ? "Pause" : "Play";
-    $("replay-clock").textContent = `t ${fmtS(t_s)} / ${fmtS(r.end_t_s)} s`;
+    const runs = r.runs.length > 1 ? ` · run ${r.run}/${r.runs.length}` : "";
+    $("replay-clock").textContent = `t ${fmtS(r.t_s)} / ${fmtS(r.end_t_s)} s${runs}`;
     $("replay-clock").title = `twin time; ${fmtS(r.position_s)} of ${fmtS(r.duration_s)} s ` +
-      "of the session's recording";
+      "of the session's recording" + (runs ? "; the twin was reset during it: the timeline " +
+      "shows its runs one after the other" : "");
     const timeline = $("replay-time");
-    timeline.max = String(r.duration_s);
-    if (!scrubbing) timeline.value = String(r.position_s);
+    timeline.min = String(r.timeline_start_s);
+    timeline.max = String(r.timeline_end_s);
+    if (!scrubbing) timeline.value = String(r.timeline_s);
+    timeline.setAttribute("aria-valuetext", timelinePlace(r, Number(timeline.value)));
     const speed = $("replay-speed");
     if (speed.options.length === 0) {
       for (const v of r.speeds) speed.add(new Option(`${v}x`, String(v)));
@@ -723,12 +739,15 @@
     const now = performance.now();
     if (now - lastSeek > 100) { // while dragging, at most ten seeks a second
       lastSeek = now;
-      post("/api/replay/seek", { time_s: Number(timeline.value) });
+      post("/api/replay/seek", { timeline_s: Number(timeline.value) });
+    }
+    if (state.replay) {
+      timeline.setAttribute("aria-valuetext", timelinePlace(state.replay, Number(timeline.value)));
     }
   });
   timeline.addEventListener("change", () => {
     scrubbing = false;
-    post("/api/replay/seek", { time_s: Number(timeline.value) });
+    post("/api/replay/seek", { timeline_s: Number(timeline.value) });
   });
 
   // ---- stream ----------------------------------------------------------------------

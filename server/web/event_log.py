@@ -229,15 +229,16 @@ class RecordedSample:
     module: str
 
 
-def session_entries(session: Any) -> list[dict[str, Any]]:
+def session_entries(session: Any, timeline_s: Any) -> list[dict[str, Any]]:
     """A recorded session's log (a `sessions.streamed.StreamedSession`, or anything
     with its index: events, event_positions, event_log_times_ns, event_times_s,
     sample_t_s, sample_module, module_names, sample_log_times_ns, sample_times_s), made
     as the live
     log made it: its events and samples through an `EventLog` in recorded order, so the
     module changes and repeated clamps read as they did live. Each entry has `session_s`
-    (the session time of its event, or of the sample that entered its module); at most
-    MAX_REPLAY_ENTRIES, the first ones."""
+    (the session time of its event, or of the sample that entered its module) and
+    `timeline_s` (the place on the replay's timeline, `timeline_s` of each sample, of
+    the sample it applies from); at most MAX_REPLAY_ENTRIES, the first ones."""
     wall_s = [0.0]
     log = EventLog(maxlen=None, clock=lambda: wall_s[0])
     session_s: dict[int, float] = {}  # an entry's seq -> its session time
@@ -265,5 +266,7 @@ def session_entries(session: Any) -> list[dict[str, Any]]:
         if log.seq != seq:
             entered = log.entries()[-1].sample
             session_s[log.seq] = float(session.sample_times_s[entered])
-    return [{**entry.to_dict(), "session_s": session_s[entry.seq]}
+    last = len(session.sample_t_s) - 1
+    return [{**entry.to_dict(), "session_s": session_s[entry.seq],
+             "timeline_s": float(timeline_s[min(entry.sample, last)])}
             for entry in log.entries()[:MAX_REPLAY_ENTRIES]]

@@ -54,8 +54,9 @@ class ReplaySpeed(RequestBody):
 
 
 class ReplaySeek(RequestBody):
-    time_s: Number = Field(ge=-1e7, le=1e7, description="session time (s since the "
-                           "session's first record); clamped to the session")
+    timeline_s: Number = Field(ge=-1e7, le=1e7, description="a place on the replay's "
+                               "timeline (s of twin time, the runs between recorded "
+                               "resets laid end to end); clamped to the session")
 
 
 class ReplayResim(ResimRequest):
@@ -153,11 +154,11 @@ def make_console_router(recording: LiveRecording, player: ConsolePlayer,
         with http_errors():
             return finite(player.set_speed(body.speed))
 
-    @router.post("/replay/seek", summary="jump to a session time (s)",
+    @router.post("/replay/seek", summary="jump to a place on the timeline (twin time, s)",
                  responses=errors(409, 422))
     def seek(body: ReplaySeek) -> dict[str, Any]:
         with http_errors():
-            return finite(player.seek(body.time_s))
+            return finite(player.seek(body.timeline_s))
 
     @router.post("/replay/stop", summary="leave the replay: back to the live twin")
     def stop_replay() -> dict[str, Any]:
@@ -175,7 +176,8 @@ def make_console_router(recording: LiveRecording, player: ConsolePlayer,
         with http_errors():
             recorded = player.events()
         return finite({"session": recorded["session"], "generation": recorded["generation"],
-                       "events": session_entries(recorded["index"])})
+                       "events": session_entries(recorded["index"],
+                                                 recorded["timeline_s"])})
 
     @router.post("/replay/resim", summary="re-simulate the replayed (or given) session",
                  responses=errors(400, 404, 409, 422, 503))

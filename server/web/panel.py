@@ -326,7 +326,7 @@ class ConsolePanel:
                              f"**{sample['module']}** · |tau| "
                              f"**{sample['force_mN']['norm']:.0f} mN** (beta "
                              f"{params.get('beta_mN', 0):g})")
-        lines.append(f"session time {replay['position_s']:.2f} / {replay['duration_s']:.2f} s")
+        lines.append(f"twin time {replay['t_s']:.2f} / {replay['end_t_s']:.2f} s")
         return "  \n".join(lines)
 
     def _status_text(self, sample: Sample, status: LoopStatus) -> str:

@@ -194,7 +194,9 @@ class SessionsPanel:
                 "speed", tuple(speed_label(v) for v in SPEEDS),
                 initial_value=speed_label(1.0), visible=False)
             self.replay_speed.on_update(self._speed_changed)
-            self.replay_time = gui.add_slider("time (s)", 0.0, 1.0, 0.01, 0.0, visible=False)
+            # The replay's timeline, in twin time (sessions.timeline).
+            self.replay_time = gui.add_slider("twin time (s)", 0.0, 1.0, 0.01, 0.0,
+                                              visible=False)
             self.replay_time.on_update(self._timeline_changed)
             self.replay_leave = gui.add_button("Leave replay (back to live)", visible=False)
             self.replay_leave.on_click(lambda event: self._session_action(self.player.stop))
@@ -394,16 +396,24 @@ class SessionsPanel:
             handle.visible = not active
         if active:
             self.replay_play.label = "Pause replay" if state["playing"] else "Play replay"
-            position, duration = state["position_s"], state["duration_s"]
+            runs = len(state["runs"])
             self.replay_md.content = (
-                f"**REPLAY** of **{state['session']}**  \n{position:.2f} / {duration:.2f} s"
-                f" · {speed_label(state['speed'])} · "
+                f"**REPLAY** of **{state['session']}**  \nt {state['t_s']:.2f} / "
+                f"{state['end_t_s']:.2f} s" + (f" (run {state['run']} of {runs})"
+                                              if runs > 1 else "")
+                + f" · {speed_label(state['speed'])} · "
                 f"{'playing' if state['playing'] else 'paused'}")
-            slider_max = max(math.ceil(duration * 100.0) / 100.0, 0.01)  # its label: 2 digits
+            # Its label has 2 digits: the bounds are rounded outwards to them.
+            slider_min = math.floor(state["timeline_start_s"] * 100.0) / 100.0
+            slider_max = max(math.ceil(state["timeline_end_s"] * 100.0) / 100.0,
+                             slider_min + 0.01)
+            if self.replay_time.min != slider_min:
+                self.replay_time.min = slider_min
             if self.replay_time.max != slider_max:
                 self.replay_time.max = slider_max
             if time.monotonic() - self._timeline_touched_at > OPERATOR_HOLD_S:
-                self.replay_time.value = round(min(position, slider_max), 2)
+                self.replay_time.value = round(min(max(state["timeline_s"], slider_min),
+                                                   slider_max), 2)
             if time.monotonic() - self._speed_touched_at > OPERATOR_HOLD_S:
                 self.replay_speed.value = speed_label(state["speed"])
         self._show_resim_values(view.resim_values,

@@ -225,11 +225,14 @@ def test_replay_play_pause_speed_seek_stop(server: Server, recorded: dict[str, A
         assert server.post("/api/replay/speed", {"speed": bad}).status_code == 422
     assert server.get("/api/replay")["speed"] == 4.0
 
-    middle = session.sample_times_s[len(session.samples) // 2]
-    seeked = server.ok("/api/replay/seek", {"time_s": middle})
-    assert seeked["index"] == session.index_at(middle)
+    # Seeking is in twin time (the session has no reset: the timeline is twin time).
+    middle = session.samples[len(session.samples) // 2]["t_s"]
+    seeked = server.ok("/api/replay/seek", {"timeline_s": middle})
+    assert seeked["index"] == len(session.samples) // 2
+    assert seeked["t_s"] == seeked["timeline_s"] == middle and seeked["run"] == 1
     assert seeked["generation"] > paused["generation"]
-    assert server.post("/api/replay/seek", {"time_s": "later"}).status_code == 422
+    assert server.post("/api/replay/seek", {"timeline_s": "later"}).status_code == 422
+    assert server.post("/api/replay/seek", {"time_s": middle}).status_code == 422
 
     # The stream shows the replayed sample, with the recorded parameters, and the live
     # e-stop state; the trace the page redraws ends at that sample.
@@ -289,7 +292,7 @@ def test_replay_requests_that_cannot_be_served(server: Server) -> None:
     assert server.get("/api/replay")["active"] is False
     for path in ("/api/replay/play", "/api/replay/pause"):
         assert server.post(path).status_code == 409
-    assert server.post("/api/replay/seek", {"time_s": 1.0}).status_code == 409
+    assert server.post("/api/replay/seek", {"timeline_s": 1.0}).status_code == 409
     assert server.http.get("/api/replay/trace").status_code == 409
     assert server.post("/api/replay/resim", {}).status_code == 409
     assert server.post("/api/replay/stop").status_code == 200  # nothing on: no error
@@ -299,7 +302,7 @@ def test_a_replay_pauses_at_its_end_and_plays_again_from_the_start(
         server: Server, recorded: dict[str, Any]) -> None:
     state = server.ok("/api/replay/start", {"session": recorded["id"]})
     server.ok("/api/replay/speed", {"speed": 8})
-    server.ok("/api/replay/seek", {"time_s": state["duration_s"] - 0.5})
+    server.ok("/api/replay/seek", {"timeline_s": state["timeline_end_s"] - 0.5})
     server.ok("/api/replay/play")
     ended = wait_for(lambda: (s := server.get("/api/replay"))["ended"] and s)
     assert not ended["playing"] and ended["position_s"] == ended["duration_s"]

@@ -80,11 +80,11 @@ def test_record_replay_scrub_and_resimulate_in_the_browser(
     assert page.evaluate("document.body.classList.contains('replaying')")
     scene_frame(page).get_by_text(f"REPLAY of session {session_id}").wait_for(timeout=10000)
 
-    # Scrub: the page's timeline to the middle of the session.
-    middle = round(replay["duration_s"] / 2, 2)
+    # Scrub: the page's timeline (twin time) to the middle of the session.
+    middle = round((replay["timeline_start_s"] + replay["timeline_end_s"]) / 2, 2)
     page.locator("#replay-time").fill(str(middle))
-    seeked = wait_for(lambda: (r := api(url, "/api/replay"))["position_s"] is not None
-                      and abs(r["position_s"] - middle) < 0.05 and r,
+    seeked = wait_for(lambda: (r := api(url, "/api/replay"))["timeline_s"] is not None
+                      and abs(r["timeline_s"] - middle) < 0.05 and r,
                       what="the replay to seek")
     trace = api(url, f"/api/replay/trace?until_index={seeked['index']}")["columns"]
 

@@ -85,7 +85,8 @@ def test_sigkill_while_recording_loses_at_most_about_a_second(tmp_path: Path) ->
         assert listed[recovered.stem]["status"] == "ok"
         replay = request(again.url, "/api/replay/start", {"session": recovered.stem})
         assert replay["active"] and replay["samples"] == kept
-        seeked = request(again.url, "/api/replay/seek", {"time_s": replay["duration_s"] / 2})
+        seeked = request(again.url, "/api/replay/seek", {
+            "timeline_s": (replay["timeline_start_s"] + replay["timeline_end_s"]) / 2})
         assert 0 < seeked["index"] < kept - 1
     finally:
         again.stop()

@@ -227,6 +227,60 @@ def test_a_replay_shows_its_events_on_the_timeline_and_its_clock_in_twin_time(
         api(console.url, "/api/replay/stop", {})
 
 
+def test_the_replay_timeline_reads_and_seeks_in_twin_time_across_a_reset(
+        console: RunningConsole, page: Any) -> None:
+    """Twin time falls back at a reset: the timeline shows the runs one after the
+    other, reads the twin time of its place (and the run), seeks to a twin time in the
+    run after the reset, and places each event marker at its twin time in its run."""
+    url = console.url
+    api(url, "/api/recording/start", {"label": "runs"})
+    rotation = {"angle_rad": 0.05, "axis": [0, 1, 0], "duration_s": 0.2}
+    wait_for(lambda: api(url, "/api/state")["t_s"] > 1.0, what="a second of twin time")
+    api(url, "/api/eye-rotation", rotation)
+    time.sleep(1.0)
+    api(url, "/api/reset", {})
+    time.sleep(1.5)
+    api(url, "/api/eye-rotation", rotation)
+    time.sleep(1.0)
+    session = api(url, "/api/recording/stop", {})["last"]["id"]
+    replay = api(url, "/api/replay/start", {"session": session})
+    try:
+        first, second = replay["runs"]
+        assert second["timeline_s"] > first["timeline_s"] and second["t_s"] < 1.0
+        timeline = page.locator("#replay-time")
+        wait_for(lambda: float(timeline.get_attribute("max")) == replay["timeline_end_s"],
+                 what="the timeline's end in twin time")
+        assert float(timeline.get_attribute("min")) == replay["timeline_start_s"]
+
+        # Half a second into the run after the reset.
+        timeline.fill(str(second["timeline_s"] + 0.5))
+        seeked = wait_for(lambda: (r := api(url, "/api/replay"))["run"] == 2 and r,
+                          what="the seek into the second run")
+        assert abs(seeked["t_s"] - (second["t_s"] + 0.5)) < 0.02
+        wait_for(lambda: "run 2/2" in page.locator("#replay-clock").inner_text(),
+                 what="the clock to say which run")
+        clock = page.locator("#replay-clock").inner_text()
+        assert clock.startswith(f"t {seeked['t_s']:.2f} / {seeked['end_t_s']:.2f} s"), clock
+        assert timeline.get_attribute("aria-valuetext").endswith("(run 2 of 2)")
+        assert abs(float(timeline.get_attribute("aria-valuetext").split()[2])
+                   - seeked["t_s"]) < 0.02
+
+        # The markers: each eye rotation at its twin time in its run.
+        ticks = page.locator('#replay-marks .replay-mark[data-kind="eye-rotation"]')
+        wait_for(lambda: ticks.count() == 2, what="both eye rotations on the timeline")
+        span = replay["timeline_end_s"] - replay["timeline_start_s"]
+        runs = [first, second]
+        entries = [e for e in api(url, "/api/replay/events")["events"]
+                   if e["kind"] == "eye-rotation"]
+        for k, (entry, run) in enumerate(zip(entries, runs, strict=True)):
+            expected_s = run["timeline_s"] + entry["t_s"] - run["t_s"]
+            assert abs(entry["timeline_s"] - expected_s) < 0.02, (entry, run)
+            left = float(ticks.nth(k).evaluate("(el) => el.style.left").removesuffix("%"))
+            assert abs(left - 100 * (expected_s - replay["timeline_start_s"]) / span) < 0.5
+    finally:
+        api(url, "/api/replay/stop", {})
+
+
 EVENTS_URL = re.compile(r"/api/events\?since=\d+$")
 
 

@@ -138,10 +138,10 @@ def test_session_entries_carry_the_session_time_and_drop_plain_master() -> None:
                              "data": {"theta1_rad_s": 0.1}}),
                         (5, {"kind": "estop", "step": 5, "t_s": 0.05,
                              "data": {"source": "keyboard"}})], ["idle"] * 10)
-    entries = session_entries(index)
+    entries = session_entries(index, index.sample_t_s)
     assert entries == [{"seq": 1, "kind": "estop", "t_s": 0.05, "wall_s": 1.045,
                         "source": "keyboard", "text": "E-STOP latched", "data": {},
-                        "session_s": index.event_times_s[1]}]
+                        "session_s": index.event_times_s[1], "timeline_s": 0.05}]
 
 
 def test_session_entries_derive_the_module_changes_as_the_live_log() -> None:
@@ -150,13 +150,15 @@ def test_session_entries_derive_the_module_changes_as_the_live_log() -> None:
                + ["robot-caused"] * (hold_steps + 5) + ["idle"] * (hold_steps + 1))
     live = EventLog()
     feed(live, modules)
-    entries = session_entries(fake_index([], modules))
+    index = fake_index([], modules)
+    entries = session_entries(index, index.sample_t_s)
     keys = ("kind", "t_s", "source", "text", "data")
     assert [{k: e[k] for k in keys} for e in entries] == \
         [{k: e[k] for k in keys} for e in live.since(0)["events"]]
     assert len(entries) == 2
     # Placed at the sample that entered the module (session time 1 s ahead of twin time).
     assert abs(entries[0]["session_s"] - (1.0 + entries[0]["t_s"])) < 1e-9
+    assert entries[0]["timeline_s"] == entries[0]["t_s"]
 
 
 def clamp(reasons: list[str]) -> dict[str, Any]:
@@ -202,9 +204,9 @@ def test_session_entries_count_repeated_clamps_at_the_first_one() -> None:
     index = fake_index([(2 * k, {"kind": "safety-clamp", "step": 2 * k, "t_s": 0.02 * k,
                                  "data": clamp(["joint-speed"])}) for k in range(10)],
                        ["idle"] * 30)
-    [entry] = session_entries(index)
+    [entry] = session_entries(index, index.sample_t_s)
     assert entry["data"]["count"] == 10 and entry["t_s"] == 0.0
-    assert entry["session_s"] == index.event_times_s[0]
+    assert entry["session_s"] == index.event_times_s[0] and entry["timeline_s"] == 0.0
 
 
 def test_the_console_logs_requests_with_their_source_and_replays_a_session_s_log(

@@ -144,7 +144,7 @@ INVALID_BODIES: dict[str, list[Any]] = {
     "POST /api/recording/start": [{"label": 3}, {"label": "x" * 201}, {"file": "a"}],
     "POST /api/replay/start": [{}, {"session": 7}, {"session": "x", "extra": 1}],
     "POST /api/replay/speed": [{"speed": 100.0}, {"speed": 0.0}, {"speed": "fast"}, {}],
-    "POST /api/replay/seek": [{"time_s": 1e9}, {"time_s": "later"}, {}],
+    "POST /api/replay/seek": [{"timeline_s": 1e9}, {"timeline_s": "later"}, {}],
     "POST /api/replay/resim": [{"beta_mN": -5.0}, {"strategy": "magic"}, {"l_r": 1e6}],
 }
 # Raw JSON with non-finite numbers (Python's parser takes NaN and Infinity).
@@ -167,7 +167,7 @@ NOT_NUMBERS: dict[str, list[Any]] = {
                                {"angle_rad": 0.1, "axis": [True, 0, 0]},
                                {"angle_rad": 0.1, "duration_s": True}],
     "POST /api/replay/speed": [{"speed": True}],
-    "POST /api/replay/seek": [{"time_s": False}],
+    "POST /api/replay/seek": [{"timeline_s": False}],
 }
 # More keys than any body has: refused before the keys are looked at one by one.
 MANY_KEYS = {f"k{i}": i for i in range(5000)}

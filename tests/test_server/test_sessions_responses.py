@@ -50,7 +50,7 @@ def test_every_error_answer_has_the_error_body(document: dict[str, Any]) -> None
     ("DELETE", "/api/sessions/nope", "/api/sessions/{session_id}", None, 404),
     ("POST", "/api/sessions/nope/resim", "/api/sessions/{session_id}/resim", {"set": []}, 404),
     ("POST", "/api/replay/play", "/api/replay/play", None, 409),
-    ("POST", "/api/replay/seek", "/api/replay/seek", {"time_s": 1.0}, 409),
+    ("POST", "/api/replay/seek", "/api/replay/seek", {"timeline_s": 1.0}, 409),
     ("GET", "/api/replay/trace", "/api/replay/trace", None, 409),
     ("POST", "/api/replay/start", "/api/replay/start", {"session": "nope"}, 404),
     ("POST", "/api/replay/start", "/api/replay/start", {"session": "a/b"}, 400),

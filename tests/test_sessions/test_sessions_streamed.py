@@ -167,7 +167,7 @@ def test_a_file_that_goes_bad_during_the_replay_ends_it_with_a_reason(
         with open(path, "r+b") as file:
             file.seek(size // 3)
             file.write(b"\0" * (size // 3))
-        player.seek(player.state()["duration_s"])
+        player.seek(player.state()["timeline_end_s"])
         assert player.current() is None  # the stream shows the live twin again
         state = player.state()
         assert not state["active"] and "stopped" in state["error"], state
@@ -253,7 +253,7 @@ def test_the_stream_finds_its_samples_read_ahead(tmp_path: Path,
             finally:
                 in_current[0] = False
 
-        player.seek(0.1)  # the samples are 1 ms apart in session time
+        player.seek(1.0)  # twin time: the samples are 10 ms apart
         assert stream_tick()["sample"]["step"] == 100
         player.play()
         for _ in range(140):
@@ -274,7 +274,7 @@ def test_a_long_trace_leaves_the_replays_blocks_in_the_cache(
     player, now = _player_in_blocks_of_8(tmp_path, monkeypatch)
     try:
         player.start("run")
-        player.seek(0.3)  # sample 300 (1 ms apart), in block 37 of 8 samples
+        player.seek(3.0)  # sample 300 (twin time 10 ms apart), in block 37 of 8 samples
         player.play()
         player.frame()  # reads block 38 ahead
         session = player._require().session
