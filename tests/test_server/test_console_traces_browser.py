@@ -1,22 +1,23 @@
 """The console's traces as instruments and its event log, in headless Chromium as a
 user drives them: hover read-out, drag zoom and double-click reset across the four
 charts, pause, CSV export of what is shown, the force limit's line, event markers and
-the event log's rows."""
+the event log's rows (a repeated clamp's row counted in place)."""
 
 from __future__ import annotations
 
 import csv
 import io
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
+from urllib.parse import parse_qs, urlparse
 
 import pytest
 from support.browser import (
     BROWSER_TESTS,
     api,
-    console_page,
     scene_frame,
     slider_thumb,
     wait_for,
@@ -26,19 +27,14 @@ from support.cli import RunningConsole
 pytestmark = BROWSER_TESTS
 
 
-@pytest.fixture(scope="module")
-def page(console: RunningConsole) -> Iterator[Any]:
-    with console_page(console.url, lambda panel: panel.get_by_text("beta (mN)")) as page:
-        wait_for(lambda: page.evaluate("window.rcmConsole.columns.t.length") > 50,
-                 what="a few samples on the traces")
-        yield page
-
-
 @pytest.fixture(autouse=True)
 def live_view(page: Any) -> Iterator[None]:
-    """Each test starts on the live traces, the beta band, the cursor off them."""
+    """Each test starts on the live traces (a few samples on them), the beta band, the
+    cursor off them."""
     if page.evaluate("window.rcmConsole.view.paused"):
         page.locator("#traces-pause").click()
+    wait_for(lambda: page.evaluate("window.rcmConsole.columns.t.length") > 50,
+             what="a few samples on the traces")
     page.locator("#traces-ymode").select_option("band")
     page.mouse.move(5, 5)
     yield
@@ -229,3 +225,94 @@ def test_a_replay_shows_its_events_on_the_timeline_and_its_clock_in_twin_time(
         assert abs(page.evaluate("window.rcmConsole.columns.t.at(-1)") - shown) < 0.02
     finally:
         api(console.url, "/api/replay/stop", {})
+
+
+def test_the_replay_timeline_reads_and_seeks_in_twin_time_across_a_reset(
+        console: RunningConsole, page: Any) -> None:
+    """Twin time falls back at a reset: the timeline shows the runs one after the
+    other, reads the twin time of its place (and the run), seeks to a twin time in the
+    run after the reset, and places each event marker at its twin time in its run."""
+    url = console.url
+    api(url, "/api/recording/start", {"label": "runs"})
+    rotation = {"angle_rad": 0.05, "axis": [0, 1, 0], "duration_s": 0.2}
+    wait_for(lambda: api(url, "/api/state")["t_s"] > 1.0, what="a second of twin time")
+    api(url, "/api/eye-rotation", rotation)
+    time.sleep(1.0)
+    api(url, "/api/reset", {})
+    time.sleep(1.5)
+    api(url, "/api/eye-rotation", rotation)
+    time.sleep(1.0)
+    session = api(url, "/api/recording/stop", {})["last"]["id"]
+    replay = api(url, "/api/replay/start", {"session": session})
+    try:
+        first, second = replay["runs"]
+        assert second["timeline_s"] > first["timeline_s"] and second["t_s"] < 1.0
+        timeline = page.locator("#replay-time")
+        wait_for(lambda: float(timeline.get_attribute("max")) == replay["timeline_end_s"],
+                 what="the timeline's end in twin time")
+        assert float(timeline.get_attribute("min")) == replay["timeline_start_s"]
+
+        # Half a second into the run after the reset.
+        timeline.fill(str(second["timeline_s"] + 0.5))
+        seeked = wait_for(lambda: (r := api(url, "/api/replay"))["run"] == 2 and r,
+                          what="the seek into the second run")
+        assert abs(seeked["t_s"] - (second["t_s"] + 0.5)) < 0.02
+        wait_for(lambda: "run 2/2" in page.locator("#replay-clock").inner_text(),
+                 what="the clock to say which run")
+        clock = page.locator("#replay-clock").inner_text()
+        assert clock.startswith(f"t {seeked['t_s']:.2f} / {seeked['end_t_s']:.2f} s"), clock
+        assert timeline.get_attribute("aria-valuetext").endswith("(run 2 of 2)")
+        assert abs(float(timeline.get_attribute("aria-valuetext").split()[2])
+                   - seeked["t_s"]) < 0.02
+
+        # The markers: each eye rotation at its twin time in its run.
+        ticks = page.locator('#replay-marks .replay-mark[data-kind="eye-rotation"]')
+        wait_for(lambda: ticks.count() == 2, what="both eye rotations on the timeline")
+        span = replay["timeline_end_s"] - replay["timeline_start_s"]
+        runs = [first, second]
+        entries = [e for e in api(url, "/api/replay/events")["events"]
+                   if e["kind"] == "eye-rotation"]
+        for k, (entry, run) in enumerate(zip(entries, runs, strict=True)):
+            expected_s = run["timeline_s"] + entry["t_s"] - run["t_s"]
+            assert abs(entry["timeline_s"] - expected_s) < 0.02, (entry, run)
+            left = float(ticks.nth(k).evaluate("(el) => el.style.left").removesuffix("%"))
+            assert abs(left - 100 * (expected_s - replay["timeline_start_s"]) / span) < 0.5
+    finally:
+        api(url, "/api/replay/stop", {})
+
+
+EVENTS_URL = re.compile(r"/api/events\?since=\d+$")
+
+
+def test_a_repeated_clamp_is_one_row_that_counts(console: RunningConsole,
+                                                 page: Any) -> None:
+    """The server counts a clamp that keeps re-starting on a new entry standing for the
+    old one (`replaces`): the page shows it in the old one's place. The log's answers
+    are the server's form, made here (a real clamp flapping needs a robot)."""
+    first = {"seq": 10**6, "kind": "safety-clamp", "t_s": 1.0, "wall_s": time.time(),
+             "source": "supervisor", "text": "clamp joint-speed",
+             "data": {"reasons": ["joint-speed"], "detail": "q1"}}
+    second = {**first, "seq": first["seq"] + 1, "text": "clamp joint-speed ×2 (to t 1.2)",
+              "data": {**first["data"], "count": 2, "last_t_s": 1.2}, "replaces": first["seq"]}
+    shown_first = []
+
+    def answer(route: Any) -> None:
+        since = int(parse_qs(urlparse(route.request.url).query)["since"][0])
+        newer = [e for e in (first, second) if e["seq"] > since
+                 and (e is first or shown_first)]
+        route.fulfill(json={"seq": newer[-1]["seq"] if newer else max(since, first["seq"]),
+                            "events": newer[-1:]})
+
+    rows = page.locator('#event-list li[data-kind="safety-clamp"]')
+    page.route(EVENTS_URL, answer)
+    try:
+        api(console.url, "/api/reset-learning", {})  # a new entry: the page asks for it
+        rows.first.wait_for(timeout=10000)
+        assert rows.count() == 1 and rows.first.locator(".event-text").inner_text() == \
+            "clamp joint-speed"
+        shown_first.append(True)
+        wait_for(lambda: rows.first.locator(".event-text").inner_text() == second["text"],
+                 what="the counted clamp")
+        assert rows.count() == 1
+    finally:
+        page.unroute(EVENTS_URL)
