@@ -5,14 +5,15 @@ default) or a robot over the network (`server.robot.network_plant.NetworkPlant`)
 per period the loop calls, in this order: `read()` (the newest `PlantReading`, None:
 none yet), after the supervisor's check `set_stop(estop)`, then after the controller
 `set_enabled(motion_allowed)` and `command(qdot_mm_s)`; `health()` (a `PlantHealth`)
-whenever it likes. A plant never blocks. Units: mm, mm/s, mN, s; joints q1..q5 as in
+whenever it likes. A plant never blocks, except in `PacingPlant.wait_for_reading`: a
+robot whose readings pace the loop. Units: mm, mm/s, mN, s; joints q1..q5 as in
 controller.kinematics; the force in the sensor frame (abc). Why and how: docs/modules.md.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
@@ -114,6 +115,22 @@ class Plant(Protocol):
         ...
 
     def close(self) -> None:
+        ...
+
+
+@runtime_checkable
+class PacingPlant(Plant, Protocol):
+    """A plant whose readings may pace the loop (a robot that streams its state): the
+    loop waits for the next one and steps as soon as it is in."""
+
+    @property
+    def paces(self) -> bool:
+        """Its readings pace the loop now (they come once per loop period)."""
+        ...
+
+    def wait_for_reading(self, timeout_s: float) -> bool:
+        """Block up to timeout_s until a reading newer than the last `read()`'s is in;
+        True if one is."""
         ...
 
 

@@ -1,10 +1,11 @@
 """A robot over the network as a plant: the console side of docs/robot-protocol.md.
 
 `NetworkPlant` speaks the protocol of server.robot.protocol over UDP or TCP to a robot
-driver (or `rcm-console fake-robot`), polling a non-blocking socket once per period in
-`read()` and sending one COMMAND per period in `command(qdot)`; `health()` reports the
-link. `RobotLink` builds it in the loop's process (a `controller.plant.PlantFactory`)
-from a URL that `parse_robot_url` parses ('udp://HOST:PORT' or 'tcp://HOST:PORT').
+driver (or `rcm-console fake-robot`), polling a non-blocking socket in `read()` and
+sending one COMMAND per period in `command(qdot)`; `health()` reports the link. A robot
+that steps at the loop's period paces the loop (`paces`, `wait_for_reading`).
+`RobotLink` builds it in the loop's process (a `controller.plant.PlantFactory`) from a
+URL that `parse_robot_url` parses ('udp://HOST:PORT' or 'tcp://HOST:PORT').
 Units: mm, mm/s, mN, s; the time base of `t_s` is the loop's (step * period).
 Why and how: docs/modules.md.
 """
@@ -297,6 +298,7 @@ class NetworkPlant:
         self._sent_at: OrderedDict[int, tuple[int, float]] = OrderedDict()  # tick, s
         self._robot = rp.SequenceTracker()
         self._newest: rp.State | None = None
+        self._unread = False  # a valid STATE came since the last read()
         self._last_valid_s: float | None = None  # of a valid STATE
         self._last_heartbeat_s = -float("inf")
         self._keys = None if key is None else rp.LinkKeys(bytes(key))
@@ -349,6 +351,7 @@ class NetworkPlant:
                                     round(self.period_s * 1e6)))
             self._last_heartbeat_s = now
         state = self._newest
+        self._unread = False
         if state is None:
             return None
         age_periods, age_s = self._age(state, now)
@@ -400,8 +403,7 @@ class NetworkPlant:
                 detail += "; e-stop acknowledged by the robot's stop latch" \
                     if self.robot_stop_latched else \
                     "; e-stop sent, not yet acknowledged by the robot"
-            if self.robot_period_s is not None and \
-                    abs(self.robot_period_s - self.period_s) > 1e-6:
+            if self.robot_period_s is not None and not self._same_period:
                 detail += (f"; the robot steps every {self.robot_period_s * 1000:g} ms, "
                            f"the loop every {self.period_s * 1000:g} ms")
         elif self._last_valid_s is None:
@@ -494,9 +496,33 @@ class NetworkPlant:
             return False
         return self.clock() - self._last_valid_s < self.limits.disconnect_timeout_s
 
+    @property
+    def _same_period(self) -> bool:
+        """The robot's heartbeat says it steps at the loop's period."""
+        return self.robot_period_s is not None and \
+            abs(self.robot_period_s - self.period_s) <= 1e-6
+
+    @property
+    def paces(self) -> bool:
+        """The robot's STATEs pace the loop (`ControlLoop`): the link is up and the
+        robot steps at the loop's period. A robot of another period does not: the loop's
+        period is the controller's time step."""
+        return self.link.up and self._same_period
+
+    def wait_for_reading(self, timeout_s: float) -> bool:
+        """Block up to timeout_s (real time) until a valid STATE newer than the last
+        `read()`'s is in, taking in whatever arrives meanwhile (as `poll`); True if one
+        is. Packets of other kinds, or rejected ones, keep it waiting, never past
+        timeout_s."""
+        end_s = time.monotonic() + timeout_s
+        while not self._unread and self.wait_for_data(max(0.0, end_s - time.monotonic())):
+            self.poll()
+            if time.monotonic() >= end_s:
+                break
+        return self._unread
+
     def wait_for_data(self, timeout_s: float) -> bool:
-        """Block up to timeout_s until the socket has data (for tests and tools; the
-        loop never calls it)."""
+        """Block up to timeout_s until the socket has data."""
         fd = self.link.fileno()
         if fd < 0:
             return False
@@ -555,6 +581,7 @@ class NetworkPlant:
         else:  # only a valid STATE keeps the link up
             self._newest = packet
             self._last_valid_s = now_s
+            self._unread = True
 
     def _age(self, state: rp.State, now_s: float) -> tuple[int, float]:
         """Periods between the newest command the robot had seen and the one about to

@@ -26,7 +26,7 @@ import numpy as np
 from controller.cycle import ControlCycle
 from controller.events import EventKind
 from controller.params import ControllerParams
-from controller.plant import Plant, PlantFactory, TwinPlant
+from controller.plant import PacingPlant, Plant, PlantFactory, TwinPlant
 from controller.requests import (
     EStop,
     EStopReset,
@@ -55,6 +55,13 @@ log = logging.getLogger(__name__)
 # last bin holding everything beyond (20 ms): exact percentiles over any run length.
 PERIOD_ERROR_BIN_US = 10.0
 PERIOD_ERROR_BINS = 2001
+
+# A loop paced by its robot (a `PacingPlant` whose `paces` holds) waits for the robot's
+# next reading from PACED_MIN_GAP_PERIODS after its last tick's start (a robot that
+# floods readings gets at most one tick per reading and per this gap) until
+# PACED_GRACE_PERIODS after its deadline (then it ticks without one), in periods.
+PACED_MIN_GAP_PERIODS = 0.5
+PACED_GRACE_PERIODS = 0.5
 
 EventListener = Callable[[str, int, float, dict[str, Any]], None]
 
@@ -137,6 +144,13 @@ class ControlLoop:
     Use `start()`/`stop()` for the real-time thread; tests may instead call `tick()`
     directly, without the thread, for exact step-by-step control.
 
+    The thread ticks on its own clock, one period after the last deadline, unless the
+    plant is a `PacingPlant` that `paces` (a robot stepping at the loop's period): then
+    a tick starts as soon as the robot's reading is in and answers it, the next
+    deadline is one period after that, and with no reading by PACED_GRACE_PERIODS after
+    the deadline the loop ticks all the same (the watchdog, heartbeats, e-stop and the
+    no-link state go on as on its own clock). spin_s then applies to that wait.
+
     For the twin, the controller's state is the Simulation's own (`SimulationRuntime`),
     so `sessions.snapshot.capture_state(loop.sim)` sees the loop's learning.
     """
@@ -160,6 +174,7 @@ class ControlLoop:
             self.runtime = ControllerRuntime(simulation.robot, simulation.approximator,
                                              simulation.params, simulation.rcm_point_mm)
         self.period_s = float(self.plant.period_s)
+        self._pacer = self.plant if isinstance(self.plant, PacingPlant) else None
         if limits is None:
             limits = SafetyLimits.from_scenario_raw(self.scenario.raw)
         self.supervisor = Supervisor(limits, self.robot.joint_lower_mm,
@@ -229,11 +244,14 @@ class ControlLoop:
         deadline = time.monotonic()
         clock = time.monotonic
         while not self._stop.is_set():
-            delay = deadline - clock() - self.spin_s
-            if delay > 0 and self._stop.wait(delay):
+            pacer = self._pacer
+            if pacer is not None and pacer.paces:
+                if self._wait_for_reading(pacer, deadline):
+                    deadline = clock()  # the robot's phase from now on
+            else:
+                self._sleep_until(deadline)
+            if self._stop.is_set():
                 break
-            while clock() < deadline:
-                pass  # the last spin_s: waking from a sleep can take a fraction of a period
             started = clock()
             try:
                 self.tick(started)
@@ -248,6 +266,32 @@ class ControlLoop:
                 self.overruns += 1
                 missed = math.floor((finished - deadline) / self.period_s) + 1
                 deadline += missed * self.period_s
+
+    def _sleep_until(self, t_s: float) -> None:
+        """Sleep until spin_s before t_s (or the stop), then wait actively: waking from
+        a sleep can take a fraction of a period."""
+        clock = time.monotonic
+        delay = t_s - clock() - self.spin_s
+        if delay > 0 and self._stop.wait(delay):
+            return
+        while clock() < t_s:
+            pass
+
+    def _wait_for_reading(self, plant: PacingPlant, deadline: float) -> bool:
+        """Wait for the robot's next reading from PACED_MIN_GAP_PERIODS after the last
+        tick's start until PACED_GRACE_PERIODS after `deadline` (or the stop), on the
+        socket, then for the last spin_s polling it; True if the reading is in."""
+        last = self._last_tick_start
+        if last is not None:
+            self._sleep_until(last + PACED_MIN_GAP_PERIODS * self.period_s)
+        latest = deadline + PACED_GRACE_PERIODS * self.period_s
+        while not self._stop.is_set():
+            remaining = latest - time.monotonic()
+            if plant.wait_for_reading(max(0.0, remaining - self.spin_s)):
+                return True
+            if remaining <= 0:
+                return False
+        return False
 
     # ---- one tick --------------------------------------------------------------------
 

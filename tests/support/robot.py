@@ -1,10 +1,12 @@
-"""A console loop and the fake robot over the network, stepped by hand."""
+"""A console loop and the fake robot over the network, stepped by hand (`Rig`), or the
+loop on its thread and the robot stepped by the test in real time (`PacedRig`)."""
 
 from __future__ import annotations
 
 import copy
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +17,7 @@ from controller.safety import SafetyLimits
 from controller.scenario import Scenario, build_scenario, load_scenario
 from controller.simulation import Sample, Simulation
 from server.robot.fake_robot import FakeRobot
+from server.robot.link_timing import LinkTiming
 from server.robot.network_plant import NetworkPlant
 from server.runtime.loop import ControlLoop
 from sessions.reader import load_session
@@ -39,9 +42,9 @@ class Clock:
         return self.now
 
 
-def live(scenario: Scenario) -> Scenario:
+def live(scenario: Scenario, period_s: float = PERIOD_S) -> Scenario:
     raw = copy.deepcopy(scenario.raw)
-    raw.setdefault("run", {})["step_s"] = PERIOD_S
+    raw.setdefault("run", {})["step_s"] = period_s
     raw["events"] = []
     return build_scenario(raw)
 
@@ -140,6 +143,53 @@ class Rig:
             self.robot.close()
         self.recorder.close()
         return load_session(self.path).events
+
+
+class PacedRig:
+    """The console's loop on its own thread (real time, no spin) driving a fake robot
+    over UDP that the test steps by hand (`robot.tick()`), both paired under KEY, the
+    loop at period_s, the robot saying it steps at robot_period_s (default the same);
+    each side takes the other for gone after two periods of silence. The robot's
+    `timing` (a LinkTiming) measures the answers."""
+
+    def __init__(self, period_s: float, robot_period_s: float | None = None) -> None:
+        self.period_s = period_s
+        self.scenario = live(load_scenario("phantom-master-slave"), period_s)
+        self.robot = FakeRobot(self.scenario, transport="udp", key=KEY,
+                               period_s=robot_period_s or period_s,
+                               peer_timeout_s=2 * period_s)
+        self.timing = self.robot.timing = LinkTiming()
+        sim = Simulation.from_scenario(self.scenario)
+        limits = replace(SafetyLimits.from_scenario_raw(self.scenario.raw),
+                         disconnect_timeout_s=2 * period_s)
+        self.plant = NetworkPlant(self.robot.url, period_s, sim.robot.joint_lower_mm,
+                                  sim.robot.joint_upper_mm, limits, key=KEY)
+        self.loop = ControlLoop(sim, plant=self.plant, limits=limits)
+        self.events: list[tuple[str, dict[str, Any]]] = []
+        self.loop.add_event_listener(lambda kind, step, t_s, data:
+                                     self.events.append((kind, data)))
+        self.loop.start()
+
+    def listen(self, duration_s: float) -> None:
+        """Take in what the console sends for duration_s, as it arrives (as
+        `FakeRobot.run` does between its ticks)."""
+        end = time.monotonic() + duration_s
+        while (left := end - time.monotonic()) > 0:
+            if self.robot.wait_for_data(left):
+                self.robot.poll()
+
+    def connect(self, timeout_s: float = 10.0) -> None:
+        """Step the robot every period until the console has paired with it and heard
+        its period."""
+        deadline = time.monotonic() + timeout_s
+        while not (self.plant.connected and self.plant.robot_period_s is not None):
+            assert time.monotonic() < deadline, "the console never paired with the robot"
+            self.robot.tick()
+            self.listen(self.period_s)
+
+    def close(self) -> None:
+        self.loop.stop()
+        self.robot.close()
 
 
 def arrive(arrived: Callable[[], bool], take_in: Callable[[], Any],

@@ -1,5 +1,8 @@
 """The control loop, tick by tick (no thread): changes apply between steps at a known
-step index, the emergency stop latches, presets play, sinks and listeners fan out."""
+step index, the emergency stop latches, presets play, sinks and listeners fan out; on
+its thread: absolute deadlines, and paced by a robot (each STATE answered in the tick
+it starts; a silent robot still ticked on the loop's clock; a flood bounded; a robot
+of another period does not pace)."""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 from support.loop import FakeRecorder
+from support.robot import PacedRig
 
 from controller.events import EventKind
 from controller.requests import (
@@ -28,7 +32,7 @@ from controller.safety import SafetyLimits
 from controller.sample_buffer import SampleBuffer
 from controller.scenario import load_scenario
 from controller.simulation import Sample, Simulation
-from server.runtime.loop import CommandRejectedError, ControlLoop
+from server.runtime.loop import PACED_MIN_GAP_PERIODS, CommandRejectedError, ControlLoop
 from server.runtime.presets import paper_presets
 
 PERIOD_S = 0.01
@@ -344,3 +348,77 @@ def test_a_negative_spin_is_refused() -> None:
     base = load_scenario("phantom-master-slave")
     with pytest.raises(ValueError, match="spin"):
         ControlLoop(Simulation.from_scenario(base), spin_s=-0.001)
+
+
+# Long enough that the test's threads, starved on a loaded machine (by other processes'
+# real-time loops), still wake within a small part of it.
+PACED_PERIOD_S = 0.5
+
+
+def test_a_robot_paced_loop_answers_each_state_in_the_tick_it_starts() -> None:
+    rig = PacedRig(PACED_PERIOD_S)
+    try:
+        rig.connect()
+        assert rig.plant.paces
+        rig.timing.start()
+        for _ in range(8):  # off the loop's own clock: 0.6 periods apart
+            rig.robot.tick()
+            rig.listen(0.6 * PACED_PERIOD_S)
+        rig.timing.stop()
+        answers = rig.timing.summary(PACED_PERIOD_S)
+    finally:
+        rig.close()
+    # On its own clock the loop would skip one of two states that came within one of
+    # its periods, and answer the others 0.2, 0.4, ... of a period after they came.
+    assert answers.states == answers.answered == 8, answers
+    assert answers.latency_us_p50 < PACED_PERIOD_S / 4 * 1e6, answers
+
+
+def test_a_silent_robot_is_still_ticked_on_the_loops_clock_and_reported() -> None:
+    rig = PacedRig(PACED_PERIOD_S)
+    try:
+        rig.connect()
+        assert rig.plant.paces
+        ticks = rig.loop.ticks
+        rig.listen(6 * PACED_PERIOD_S)  # the robot hears the console, says nothing
+        silent_ticks = rig.loop.ticks - ticks
+        still_heard = rig.robot.console_alive(time.monotonic())
+        lost = rig.plant.health()
+        rig.connect()  # and back
+        back = rig.plant.paces
+    finally:
+        rig.close()
+    assert 3 <= silent_ticks <= 8  # 6 on the loop's clock
+    assert still_heard  # commands and heartbeats went on
+    assert not lost.connected and "no valid data" in lost.detail
+    links = [data["connected"] for kind, data in rig.events if kind == EventKind.PLANT_LINK]
+    assert links[-2:] == [False, True] and back
+
+
+def test_a_flooding_robot_gets_at_most_one_tick_per_state_and_per_min_gap() -> None:
+    rig = PacedRig(PACED_PERIOD_S)
+    try:
+        rig.connect()
+        ticks, states = rig.loop.ticks, rig.robot.states_sent
+        started = time.monotonic()
+        while time.monotonic() - started < 4 * PACED_PERIOD_S:  # 20 states a period
+            rig.robot.tick()
+            rig.listen(PACED_PERIOD_S / 20)
+        elapsed_s = time.monotonic() - started
+        ticks = rig.loop.ticks - ticks
+        states = rig.robot.states_sent - states
+    finally:
+        rig.close()
+    assert ticks <= elapsed_s / (PACED_MIN_GAP_PERIODS * PACED_PERIOD_S) + 2 < states
+    assert ticks > elapsed_s / PACED_PERIOD_S + 1  # paced: faster than its own clock
+
+
+def test_a_robot_of_another_period_does_not_pace_the_loop() -> None:
+    rig = PacedRig(PACED_PERIOD_S, robot_period_s=2 * PACED_PERIOD_S)
+    try:
+        rig.connect()
+        paces = rig.plant.paces
+        detail = rig.plant.health().detail
+    finally:
+        rig.close()
+    assert not paces and "the robot steps every 1000 ms, the loop every 500 ms" in detail
