@@ -13,6 +13,7 @@
 
 (function () {
   const TRACE_WINDOW_S = 20;   // seconds of twin time kept on the traces
+  const TRACE_REDRAW_MS = 50;  // at most 20 trace redraws a second (queueRedraw)
   const KEY_THETA_RAD_S = 0.05; // keyboard master rates (the paper's signal-set values)
   const KEY_INSERTION_MM_S = 0.2;
 
@@ -306,15 +307,32 @@
     }
   }
 
+  // The traces are redrawn at most every TRACE_REDRAW_MS (a software-rendered page
+  // spends most of its time drawing them at the stream's 50 Hz), at once when a
+  // parameter or the strategy changed, so that a change shows without that wait.
   let redrawQueued = false;
-  function queueRedraw() {
+  let lastRedrawMs = -Infinity;
+  let redrawTimer = null;
+  function queueRedraw(urgent = false) {
+    if (urgent && redrawTimer !== null) {
+      clearTimeout(redrawTimer);
+      redrawTimer = null;
+      redrawQueued = false;
+    }
     if (redrawQueued) return;
     redrawQueued = true;
-    requestAnimationFrame(() => {
-      redrawQueued = false;
-      redrawAll();
-    });
+    const wait = urgent ? 0 : Math.max(0, lastRedrawMs + TRACE_REDRAW_MS - performance.now());
+    redrawTimer = setTimeout(() => {
+      redrawTimer = null;
+      requestAnimationFrame(() => {
+        redrawQueued = false;
+        lastRedrawMs = performance.now();
+        state.redraws += 1;
+        redrawAll();
+      });
+    }, wait);
   }
+  state.redraws = 0; // for tests
 
   function copyColumns() {
     const copy = {};
@@ -383,7 +401,16 @@
       view.forceLimit = limit;
       if (view.paused) redrawAll();
     }
-    if (!view.paused) queueRedraw();
+    if (!view.paused) queueRedraw(changedSettings(s));
+  }
+
+  // Whether this state's parameters or strategy differ from the previous state's.
+  let lastSettings = "";
+  function changedSettings(s) {
+    const settings = JSON.stringify([s.strategy, s.params]);
+    const changed = lastSettings !== "" && settings !== lastSettings;
+    lastSettings = settings;
+    return changed;
   }
 
   window.addEventListener("resize", () => {
@@ -728,6 +755,18 @@
 
   // ---- stream ----------------------------------------------------------------------
 
+  // The header shows the newest state once a frame: when the page falls behind, the
+  // states that arrived meanwhile are not drawn one by one.
+  let showQueued = false;
+  function queueShowState() {
+    if (showQueued) return;
+    showQueued = true;
+    requestAnimationFrame(() => {
+      showQueued = false;
+      if (state.latest) showState(state.latest);
+    });
+  }
+
   function connect() {
     const scheme = location.protocol === "https:" ? "wss" : "ws";
     const socket = new WebSocket(`${scheme}://${location.host}/api/stream`);
@@ -741,7 +780,7 @@
       state.lastMessageAt = performance.now();
       state.messages += 1;
       state.moduleCounts[s.module] = (state.moduleCounts[s.module] || 0) + 1;
-      showState(s);
+      queueShowState();
       if (s.replay) onReplayState(s);
       else onLiveState(s);
       onEventsMessage(s);
@@ -1038,6 +1077,40 @@
   $("scene").addEventListener("load", listenInScene);
   listenInScene();
   setInterval(listenInScene, 500);
+
+  // ---- 3D view pacing ----------------------------------------------------------------
+  // The scene frame's pacer (web_assets/scene_pacing.js) draws the 3D view live, light
+  // (a few frames a second; its default where WebGL is rendered in software, which
+  // would starve this page) or not at all (traces only), and keeps the choice for this
+  // browser. The select shows the frame's mode and sets it.
+
+  function scenePacing() {
+    try {
+      const win = $("scene").contentWindow;
+      return (win && win.rcmScenePacing) || null;
+    } catch (err) {
+      return null;
+    }
+  }
+
+  function showSceneMode() {
+    const pacing = scenePacing();
+    const select = $("scene-mode");
+    select.disabled = !pacing;
+    if (!pacing || document.activeElement === select) return;
+    select.value = pacing.mode;
+    select.title = "how the 3D view is drawn in this browser" + (pacing.software
+      ? `: WebGL is rendered in software here, so live drawing slows this page; light ` +
+        `draws ${pacing.lightFps} frames a second` : "");
+  }
+
+  $("scene-mode").addEventListener("change", (event) => {
+    const pacing = scenePacing();
+    if (pacing) pacing.set(event.target.value);
+    showSceneMode();
+  });
+  $("scene").addEventListener("load", showSceneMode);
+  setInterval(showSceneMode, 500);
 
   // ---- start -----------------------------------------------------------------------
 

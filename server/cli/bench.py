@@ -1,5 +1,6 @@
 """`rcm-console bench`: measure the controller, the twin, recording, a sweep's
-throughput, the live loop with 0-10 viewers and (`--robot-link`) the robot link.
+throughput, the live loop with 0-10 viewers, (`--robot-link`) the robot link and
+(`--page`) the console's page in headless Chromium.
 
 Prints a table with the issue's targets beside each number (or, with `--json`, one
 object). Timings on a shared machine are noisy: the ratios (reference / optimised step,
@@ -29,7 +30,11 @@ TARGETS = {
     "loop_overrun_fraction_5_viewers": ("<=", 0.001),
     "robot_link_latency_us_p99_udp": ("<=", 1000.0),
     "robot_link_missed_fraction_udp": ("<=", 0.0),
+    # Issue 14: a panel change shows on the page within 100 ms p95, in the 3D view mode
+    # a software-rendered browser starts in (light), with the loop at its rate.
+    "page_change_ms_p95_light": ("<=", 100.0),
 }
+PAGE_CHANGES = 40
 MAX_VIEWERS = 10
 LINK_TRANSPORTS = ("udp", "tcp")
 
@@ -48,6 +53,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="also run the console's loop on the fake robot in a process "
                             "of its own, at 1 kHz for --seconds over UDP, then over TCP, "
                             "and report the robot's STATE-to-command latency")
+    bench.add_argument("--page", action="store_true",
+                       help="also open the console (the twin, 10 ms) in Debian's headless "
+                            f"Chromium and, in each 3D view mode, time {PAGE_CHANGES} panel "
+                            "changes from key press to page; needs the test extra")
     bench.add_argument("--steps", type=int, default=3000,
                        help="controller and twin steps timed (default 3000)")
     bench.add_argument("--json", action="store_true", help="print one JSON object")
@@ -107,12 +116,14 @@ def link_keys(transport: str, latency: Any) -> dict[str, Any]:
 
 
 def run_bench(seconds: float, viewers: tuple[int, ...], steps: int,
-              progress: bool = False, robot_link: bool = False) -> dict[str, Any]:
+              progress: bool = False, robot_link: bool = False,
+              page: bool = False) -> dict[str, Any]:
     """All measurements, as the flat dictionary `--json` prints. The loop's unsuffixed
     keys are from the first viewer count's run."""
     import numpy as np
 
     from server import bench
+    from server.benchmarks.page import page_responsiveness
     from server.benchmarks.robot_link import robot_link as measure_link
     from server.benchmarks.throughput import sweep_throughput
 
@@ -165,6 +176,12 @@ def run_bench(seconds: float, viewers: tuple[int, ...], steps: int,
                 progress=lambda f, t=transport: note(f"robot link over {t}, {100 * f:3.0f} "
                                                      f"% of {seconds:g} s"))))
         results["robot_link_seconds"] = seconds
+    if page:
+        modes = page_responsiveness(PAGE_CHANGES, progress=note)
+        for mode in modes:
+            results.update(mode.keys())
+        results["page_changes"] = PAGE_CHANGES
+        results["page_modes"] = [mode.mode for mode in modes]
     results["machine"] = machine()
     note("done")
     if progress:
@@ -233,6 +250,15 @@ def format_table(results: dict[str, Any]) -> str:
                 ("robot_link_latency_us_p999", "us"), ("robot_link_latency_us_max", "us"),
                 ("robot_link_missed_fraction", ""), ("robot_link_late_fraction", ""),
                 ("robot_link_unanswered_fraction", ""))]
+    if "page_changes" in results:
+        lines += ["", f"the page in headless Chromium (software WebGL), {results['page_changes']} "
+                      "panel changes a 3D view mode, key press to page frame; the loop's "
+                      "rate (10 ms period) from the stream meanwhile"]
+        for mode in results["page_modes"]:
+            lines += [_row(f"{name}_{mode}", results[f"{name}_{mode}"], unit)
+                      for name, unit in (
+                          ("page_change_ms_p50", "ms"), ("page_change_ms_p95", "ms"),
+                          ("page_loop_rate_hz_min", "Hz"), ("page_scene_frames_per_s", "/s"))]
     return "\n".join(lines)
 
 
@@ -241,8 +267,12 @@ def _bench(args: argparse.Namespace) -> int:
         return fail(f"--seconds must be positive, got {args.seconds}")
     if args.steps < 100:
         return fail(f"--steps must be at least 100, got {args.steps}")
+    if args.page:
+        from server.benchmarks.page import available  # Playwright: only when asked
+        if (problem := available()) is not None:
+            return fail(problem)
     results = run_bench(args.seconds, args.viewers, args.steps, progress=not args.json,
-                        robot_link=args.robot_link)
+                        robot_link=args.robot_link, page=args.page)
     if args.json:
         print(json.dumps(results))
     else:

@@ -1,6 +1,6 @@
 """viser through the console's origin: its page and assets from its internal port
-(cached; the page loads the console's `viser_labels.js` too), and its websocket relayed
-both ways with each browser message checked first
+(cached; the page loads the console's `scene_pacing.js` and `viser_labels.js` too), and
+its websocket relayed both ways with each browser message checked first
 (`server.web.browser_messages.viser_message_refusal`)."""
 
 from __future__ import annotations
@@ -29,7 +29,10 @@ log = logging.getLogger(__name__)
 
 # viser's client is one file (index.html); a few more entries leave room for others.
 MAX_CACHED_VISER_ASSETS = 32
-# Added to viser's page: names the panel sliders' thumbs (web_assets/viser_labels.js).
+# Added to viser's page, first in its head (before viser's code asks for a frame or a
+# WebGL context): paces the scene's frames (web_assets/scene_pacing.js).
+HEAD_SCRIPT = b'<script src="/static/scene_pacing.js"></script>'
+# Added at the end of its head: names the panel sliders' thumbs (viser_labels.js).
 PAGE_SCRIPT = b'<script src="/static/viser_labels.js" defer></script>'
 
 
@@ -65,7 +68,8 @@ class ViserHttpProxy:
                            if k.lower() in ("content-type", "content-encoding")}
         except urllib.error.HTTPError as exc:
             return exc.code, exc.read(), {"Content-Type": "text/plain"}
-        if page and status == 200 and b"</head>" in body:
+        if page and status == 200 and b"<head>" in body and b"</head>" in body:
+            body = body.replace(b"<head>", b"<head>" + HEAD_SCRIPT, 1)
             body = body.replace(b"</head>", PAGE_SCRIPT + b"</head>", 1)
             if gzip_ok:
                 body = gzip.compress(body)
