@@ -1,11 +1,11 @@
 // Loaded first into viser's page by the console's proxy (server.web.viser_proxy): paces
 // the 3D scene's frames so that a software-rendered scene cannot starve the page.
-// A frame callback that draws WebGL is the scene's render loop (the panel's callbacks
-// never draw). In "light" mode such a callback runs at most LIGHT_FPS times a second
-// (viser applies the scene's messages in that loop, so they wait for it too); in "off"
-// mode (traces only) the scene's box is hidden, which viser takes as out of view: its loop
-// goes on applying messages and draws nothing. The console page picks the mode
-// (window.rcmScenePacing.set); the choice is kept per browser (localStorage).
+// In "light" mode the frame's animation frames run LIGHT_FPS times a second (the
+// scene's render loop and viser's applying of the scene's messages with them; the
+// panel's few animations too, except during a drag); in "off" mode (traces only) the
+// scene's box is hidden, which viser takes as out of view: its loop goes on applying
+// messages and draws nothing. The console page picks the mode (rcmScenePacing.set);
+// the choice is kept per browser (localStorage).
 (function () {
   "use strict";
   const MODES = ["live", "light", "off"];
@@ -14,13 +14,13 @@
   const SOFTWARE_RENDERERS = /swiftshader|llvmpipe|softpipe|software/i;
   const nativeFrame = window.requestAnimationFrame.bind(window);
   const nativeCancel = window.cancelAnimationFrame.bind(window);
-  const drawingCallbacks = new WeakSet();
+  const pending = new Map(); // our frame request id -> the native one it waits on
+  let nextId = 1;
+  let frameOpenedMs = -Infinity; // the frame time at which callbacks last ran (light)
+  let pointerDown = false; // a drag in the panel or the scene runs at the native rate
   let drew = false;
-  let lastDrawingFrameMs = -Infinity;
   let drawingFrames = 0; // frames that drew, since the page loaded
   let sceneCanvas = null; // the canvas the scene draws on
-  let held = []; // [id, callback] of drawing callbacks waiting for their turn
-  let nextId = -1; // held callbacks get negative ids, so cancel can find them
 
   function softwareRenderer() {
     try {
@@ -64,46 +64,39 @@
     }
   }
 
-  function run(callback, timeMs) {
-    drew = false;
-    try {
-      callback(timeMs);
-    } finally {
-      if (drew) {
-        drawingCallbacks.add(callback);
-        lastDrawingFrameMs = timeMs;
-        drawingFrames += 1;
-      }
-    }
-  }
-
+  // In light mode a frame runs its callbacks only LIGHT_FPS times a second (every
+  // callback asked for by then runs in that frame, so none starves another); a callback
+  // asked for meanwhile waits, native frame by native frame.
   function due(timeMs) {
-    return mode !== "light" || timeMs - lastDrawingFrameMs >= 1000 / LIGHT_FPS - 2;
-  }
-
-  // Held drawing callbacks are offered every native frame and run once due.
-  function offerHeld(timeMs) {
-    if (!held.length) return;
-    if (!due(timeMs)) {
-      nativeFrame(offerHeld);
-      return;
-    }
-    const ready = held;
-    held = [];
-    for (const [, callback] of ready) run(callback, timeMs);
+    if (mode !== "light" || pointerDown || timeMs === frameOpenedMs) return true;
+    if (timeMs - frameOpenedMs < 1000 / LIGHT_FPS - 2) return false;
+    frameOpenedMs = timeMs;
+    return true;
   }
 
   window.requestAnimationFrame = function (callback) {
-    if (!drawingCallbacks.has(callback)) return nativeFrame((t) => run(callback, t));
-    const id = nextId--;
-    held.push([id, callback]);
-    if (held.length === 1) nativeFrame(offerHeld);
+    const id = nextId++;
+    const tick = (timeMs) => {
+      if (!due(timeMs)) {
+        pending.set(id, nativeFrame(tick));
+        return;
+      }
+      pending.delete(id);
+      drew = false;
+      callback(timeMs);
+      if (drew) drawingFrames += 1;
+    };
+    pending.set(id, nativeFrame(tick));
     return id;
   };
   window.cancelAnimationFrame = function (id) {
-    if (id < 0) held = held.filter(([heldId]) => heldId !== id);
-    else nativeCancel(id);
+    const native = pending.get(id);
+    if (native !== undefined) nativeCancel(native);
+    pending.delete(id);
   };
+  window.addEventListener("pointerdown", () => { pointerDown = true; }, true);
+  window.addEventListener("pointerup", () => { pointerDown = false; }, true);
+  window.addEventListener("pointercancel", () => { pointerDown = false; }, true);
 
   // viser watches the canvas's third ancestor (its viewer's box, in react-three-fiber's
   // two wrappers) for being in view; hidden, it draws nothing.

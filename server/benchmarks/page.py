@@ -95,14 +95,15 @@ def available() -> str | None:
 
 
 @contextlib.contextmanager
-def _served_console() -> Iterator[str]:
-    """`rcm-console serve` on a free port, sessions in a temporary folder; its URL."""
+def _served_console(serve_args: tuple[str, ...] = ()) -> Iterator[str]:
+    """`rcm-console serve` (with `serve_args`) on a free port, sessions in a temporary
+    folder; its URL."""
     with tempfile.TemporaryDirectory(prefix="rcm-bench-page-") as folder:
         out = Path(folder) / "console.out"
         with out.open("w") as stdout:
             process = subprocess.Popen(
                 [sys.executable, "-m", "server.cli", "serve", "--port", "0",
-                 "--sessions-dir", str(Path(folder) / "sessions")],
+                 "--sessions-dir", str(Path(folder) / "sessions"), *serve_args],
                 stdout=stdout, stderr=subprocess.STDOUT)
         try:
             deadline = time.monotonic() + START_TIMEOUT_S
@@ -177,13 +178,14 @@ def _measure_mode(page: Any, url: str, mode: str, changes: int) -> ModeResult:
 
 
 def page_responsiveness(changes: int = 30, modes: tuple[str, ...] = SCENE_MODES,
-                        progress: Callable[[str], None] = lambda text: None
-                        ) -> list[ModeResult]:
-    """Each mode's `ModeResult`, from one console and one Chromium tab."""
+                        progress: Callable[[str], None] = lambda text: None,
+                        serve_args: tuple[str, ...] = ()) -> list[ModeResult]:
+    """Each mode's `ModeResult`, from one console (`serve` with `serve_args`) and one
+    Chromium tab."""
     problem = available()
     if problem is not None:
         raise RuntimeError(problem)
-    with _served_console() as url, playwright_sync.sync_playwright() as playwright:
+    with _served_console(serve_args) as url, playwright_sync.sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:
             page = browser.new_page(viewport=VIEWPORT)

@@ -90,6 +90,8 @@ class ConsoleScene:
         elif self.view.displayed_replay is not None and latest is not None:
             # left a replay while the loop is paused
             self.view.show_live([latest], params.beta_mN, params.c_mN)
+        else:
+            self.view.settle()  # nothing moved: the decor a draw left for later
         if panel is not None:
             self.panel.show(panel)
 

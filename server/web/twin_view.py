@@ -12,6 +12,7 @@ out for the trocar close-up (`camera_views`); `LEGEND` says the rest in the pane
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -69,6 +70,10 @@ TRAIL_POINTS = 600
 # move to make a new one.
 RCM_PATH_POINTS = 600
 RCM_PATH_STEP_MM = 1e-3
+# The labels, their leaders, the trail and the RCM point's path are redrawn at most this
+# often (s), the robot, the eye and the markers at every update: in a software-rendered
+# browser, applying them at the scene's 30 Hz held the page (docs/modules.md, "3D view").
+DECOR_PERIOD_S = 0.1
 # viser draws a label's text dark on a light box, in no colour of its own: the leader
 # line carries the marker's colour (on screen: 3 px, thicker than Foxglove's in mm).
 LEADER_THICKNESS_PX = 3.0
@@ -119,6 +124,9 @@ class TwinView:
         self._trail: deque[np.ndarray] = deque(maxlen=TRAIL_POINTS)
         self._rcm_path: deque[np.ndarray] = deque(maxlen=RCM_PATH_POINTS)
         self._last_step = -1
+        self._decor_drawn_s = -float("inf")  # time.monotonic() of the last decor drawn
+        # (labels, trail, RCM path) of the pose on display, not drawn yet (`settle`).
+        self._pending_decor: tuple[tuple[Label, ...], np.ndarray, np.ndarray] | None = None
         # The joints (mm) of the pose on display, for status and tests.
         self.displayed_q_mm: np.ndarray | None = None
         # (session id, sample index) of the replayed pose on display; None when live.
@@ -231,7 +239,8 @@ class TwinView:
             self._forget()
         new = frame.new_samples[-TRAIL_POINTS:]
         if not new and self.displayed_replay == (shown.session_id, frame.index):
-            return  # paused: nothing moved
+            self.settle()  # paused: nothing moved
+            return
         for d in new:
             if d["step"] < self._last_step:  # a reset during the recording
                 self._forget()
@@ -244,11 +253,25 @@ class TwinView:
                    float(params.get("c_mN", 0.0)))
         self.displayed_replay = (shown.session_id, frame.index)
 
+    def settle(self) -> None:
+        """Draw the labels, leaders, trail and RCM point's path of the pose on display,
+        if the last draw left them for later (DECOR_PERIOD_S)."""
+        if self._pending_decor is None:
+            return
+        labels, trail, rcm_path = self._pending_decor
+        self._pending_decor = None
+        self._decor_drawn_s = time.monotonic()
+        with self.server.atomic():
+            self._show_labels(labels)
+            self.trail.points = trail
+            self.rcm_path.points = rcm_path
+
     def _forget(self) -> None:
         """Clear the trail and the RCM point's path (a reset, a seek, live again)."""
         self._trail.clear()
         self._rcm_path.clear()
         self._last_step = -1
+        self._decor_drawn_s = -float("inf")
 
     def _remember(self, gimbal_a_mm: np.ndarray, tool_axis: np.ndarray, trocar_mm: Any,
                   rcm_point_mm: np.ndarray) -> None:
@@ -296,9 +319,10 @@ class TwinView:
             scale = markers.force_scale
             self.force_scale.points = np.array([[scale.start_mm, scale.end_mm]],
                                                dtype=np.float32)
-            self._show_labels(markers.labels)
-            self.trail.points = trail
-            self.rcm_path.points = rcm_path
+            self._pending_decor = (markers.labels, trail, rcm_path)
+            if time.monotonic() - self._decor_drawn_s >= DECOR_PERIOD_S or \
+                    len(markers.labels) != sum(h.visible for h in self.labels.values()):
+                self.settle()
         self.displayed_q_mm = sample.q_mm
         self.displayed_trocar_mm = markers.trocar_mm
 

@@ -81,6 +81,7 @@ def test_a_recorded_signal_set_looks_in_foxglove_as_in_the_console(
     colours_seen = set()
     for sample, scene in frames:
         view._draw(sample_from_dict(sample), beta, c)
+        view.settle()  # the labels and leaders as well (they may wait for DECOR_PERIOD_S)
         # The RCM point in use, the trocar centre and the pivot: same place, size, colour.
         for entity_id, handle in (("rcm_point", view.rcm_marker),
                                   ("trocar_centre", view.trocar_centre)):
