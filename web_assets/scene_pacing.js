@@ -102,8 +102,7 @@
   // two wrappers) for being in view; hidden, it draws nothing.
   function showCanvas() {
     document.documentElement.classList.toggle("rcm-scene-off", mode === "off");
-    const box = sceneCanvas && sceneCanvas.parentElement &&
-      sceneCanvas.parentElement.parentElement && sceneCanvas.parentElement.parentElement.parentElement;
+    const box = sceneCanvas?.parentElement?.parentElement?.parentElement;
     if (box) box.style.display = mode === "off" ? "none" : "";
   }
 

@@ -35,11 +35,13 @@ try:
 except ImportError:  # the `test` extra is not installed: `available` says so
     playwright_sync = None
 
+# Debian's chromium as the tests and this benchmark run it (tests.support.browser too).
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]
 VIEWPORT = {"width": 1280, "height": 800}
 SCENE_MODES = ("live", "light", "off")
+# The line `rcm-console serve` prints its URL in (tests.support.cli reads it too).
 URL_PATTERN = re.compile(r"open (http://127\.0\.0\.1:\d+/)")
 SLIDER_LABEL = "beta (mN)"
 START_TIMEOUT_S = 60.0

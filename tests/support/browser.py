@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import shutil
 import urllib.request
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -13,14 +12,11 @@ from typing import Any
 import playwright.sync_api as playwright_sync
 import pytest
 
+from server.benchmarks.page import CHROMIUM, CHROMIUM_ARGS, VIEWPORT
 from server.web.confirm_click import confirm_label
 from server.web.guard import CHANGE_HEADERS
 from support import polling
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
-VIEWPORT = {"width": 1280, "height": 800}
 # A browser test module's `pytestmark`: marked `browser`, skipped without Debian's
 # chromium (tests/run.sh installs it).
 BROWSER_TESTS = [pytest.mark.browser,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import re
 import signal
 import subprocess
 import sys
@@ -11,10 +10,9 @@ import time
 import urllib.request
 from pathlib import Path
 
+from server.benchmarks.page import URL_PATTERN
+
 CONSOLE = str(Path(sys.executable).with_name("rcm-console"))
-
-
-URL_PATTERN = re.compile(r"open (http://127\.0\.0\.1:\d+/)")
 
 
 class RunningConsole:
