@@ -253,8 +253,10 @@ class FakeRobot:
                 self._send(heartbeat)
             self._last_heartbeat_s = now
         self._flush_delayed(now)
-        hold = not moving or self.faults.robot_fault
-        qdot = np.zeros(5) if hold else np.array(self._command.qdot_mm_s)  # type: ignore[union-attr]
+        # A TCP send that failed above has dropped the console, and its command with it.
+        command = self._command
+        hold = not moving or self.faults.robot_fault or command is None
+        qdot = np.zeros(5) if hold else np.array(command.qdot_mm_s)  # type: ignore[union-attr]
         self._at_limit = self.twin.command(qdot)
         self.ticks += 1
 

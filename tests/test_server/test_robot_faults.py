@@ -10,6 +10,7 @@ the trip. Packets travel through the kernel; only the clock is the test's.
 from __future__ import annotations
 
 import json
+import socket
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -248,6 +249,19 @@ def test_a_disconnect_mid_motion_stops_it_and_the_reconnect_waits_for_a_reset(
     assert recorded(events, "disconnected")
     assert [e["data"]["connected"] for e in events if e["kind"] == "plant-link"][-2:] == \
         [False, True]
+
+
+def test_a_tcp_connection_that_breaks_as_the_robot_sends_holds_it_without_a_crash(
+        tmp_path: Path) -> None:
+    # The bench saw this as the console stopped: the STATE's send failed, the robot
+    # dropped the console and its command in the same tick, then read that command.
+    rig = Rig(tmp_path / "broken.mcap", "tcp")
+    rig.start_moving()
+    assert rig.robot.moving
+    rig.robot._client.shutdown(socket.SHUT_WR)  # the next send fails: EPIPE
+    rig.robot.tick()
+    assert not rig.robot.moving and rig.robot.newest_command_sequence is None
+    rig.close()
 
 
 def test_a_robot_killed_and_restarted_needs_a_reset_before_it_moves(rig: Rig) -> None:
