@@ -45,7 +45,9 @@ def _robot(transport: str, key: bytes, faults: Sequence[str], cpus: set[int],
     injected then) and "stop" the measurement, "summary" sends the LinkLatency back."""
     if cpus:
         pin_process(cpus)  # off the loop's CPU, like the console's other processes
-    raise_priority()  # a robot's controller keeps its period, as the console's loop
+    # A robot's controller runs at real-time priority on hardware of its own; here it
+    # shares a CPU with the console's web process (docs/modules.md, the robot link).
+    raise_priority(fifo=True)
     timing = LinkTiming()
     robot = FakeRobot(load_scenario(LINK_SCENARIO), 0, transport=transport,
                       period_s=LINK_PERIOD_S, key=key, timing=timing)

@@ -108,7 +108,7 @@ def _fake_robot(args: argparse.Namespace) -> int:
     # It plays a robot's controller, whose loop a real robot runs at real-time priority:
     # at nice 0 on a busy machine it went silent for a quarter of a second, and the
     # console rightly tripped stale-sensor on a run without faults.
-    raise_priority()
+    raise_priority(fifo=True)
     try:
         robot.run(stop)
     finally:
