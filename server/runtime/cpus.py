@@ -9,8 +9,9 @@ import os
 
 # The nice value of a process that keeps a period (the loop's child, the fake robot).
 REAL_TIME_NICE = -10
-# The SCHED_FIFO priority of the fake robot (1-99; low, below the kernel's own threads).
-ROBOT_FIFO_PRIORITY = 10
+# The SCHED_FIFO priority of a process that sleeps most of each period (the fake robot;
+# the loop's child when it spins little): 1-99, low, below the kernel's own threads.
+FIFO_PRIORITY = 10
 
 
 def allowed_cpus() -> set[int]:
@@ -38,14 +39,14 @@ def pin_process(cpus: set[int]) -> None:
 def raise_priority(fifo: bool = False) -> None:
     """Best effort, for a process that keeps a period: nice REAL_TIME_NICE and a 1 us
     timer slack (Linux's default slack of 50 us shows in every period); fifo: also
-    SCHED_FIFO at ROBOT_FIFO_PRIORITY for the calling thread and the threads it starts
-    later, for a process that sleeps between short ticks (the fake robot), never for one
-    that spins (it would starve its CPU). Each may be refused; nothing else changes."""
+    SCHED_FIFO at FIFO_PRIORITY for the calling thread and the threads it starts later,
+    for a process that sleeps most of each period, never for one that spins through it
+    (it would starve its CPU). Each may be refused; nothing else changes."""
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, REAL_TIME_NICE)
     if fifo and hasattr(os, "sched_setscheduler"):
         with contextlib.suppress(OSError):
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(ROBOT_FIFO_PRIORITY))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
     with contextlib.suppress(OSError, AttributeError):
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, in ns

@@ -33,6 +33,7 @@ from controller.simulation import Sample
 from server.runtime.cpus import pin_process, raise_priority
 from server.runtime.loop import (
     CommandRejectedError,
+    ControlLoop,
     LoopSpec,
     LoopStatus,
 )
@@ -47,6 +48,9 @@ START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 5.0
 # The child's interpreter hands the GIL to its helper threads within this (s).
 CHILD_SWITCH_INTERVAL_S = 0.0002
+# The loop runs at SCHED_FIFO when it spins for at most this share of its period (it
+# leaves its CPU the rest); a loop that spins for longer stays at REAL_TIME_NICE.
+FIFO_MAX_SPIN_SHARE = 0.5
 
 # Samples wait at most this long (s) or this many bytes to be sent together.
 BATCH_S = 0.004
@@ -135,12 +139,13 @@ class _DataWriter:
         return True
 
 
-def _tighten_timing(cpu: int | None) -> None:
+def _tighten_timing(cpu: int | None, loop: ControlLoop) -> None:
     """Best effort: the CPU `cpu` for every thread of this process, and a real-time
-    process's priority. None of these is needed; each may be refused."""
+    process's priority (SCHED_FIFO for a `loop` that spins for at most
+    FIFO_MAX_SPIN_SHARE of its period). None of these is needed; each may be refused."""
     if cpu is not None:
         pin_process({cpu})
-    raise_priority()
+    raise_priority(fifo=loop.spin_s <= FIFO_MAX_SPIN_SHARE * loop.period_s)
 
 
 def child_entry() -> None:
@@ -160,12 +165,12 @@ def _child_main(spec: LoopSpec, cpu: int | None,
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     sys.setswitchinterval(CHILD_SWITCH_INTERVAL_S)
-    _tighten_timing(cpu)
     try:
         loop = spec.build()
     except Exception as exc:
         requests.send(("failed", f"{type(exc).__name__}: {exc}"))
         return
+    _tighten_timing(cpu, loop)  # before any of the loop's threads starts: they inherit it
     # What exists now lives as long as the process: keep the collector from walking it
     # (a full collection of the imported modules' objects takes milliseconds).
     gc.freeze()

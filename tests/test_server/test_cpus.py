@@ -10,7 +10,7 @@ from multiprocessing.connection import Connection
 
 import pytest
 
-from server.runtime.cpus import ROBOT_FIFO_PRIORITY, raise_priority
+from server.runtime.cpus import FIFO_PRIORITY, raise_priority
 
 pytestmark = pytest.mark.skipif(not hasattr(os, "sched_setscheduler"),
                                 reason="Linux scheduling only")
@@ -49,7 +49,7 @@ def policies(fifo: bool) -> tuple[int, int, int]:
 
 
 def test_fifo_applies_to_the_process_and_the_threads_it_starts_later() -> None:
-    assert policies(fifo=True) == (os.SCHED_FIFO, os.SCHED_FIFO, ROBOT_FIFO_PRIORITY)
+    assert policies(fifo=True) == (os.SCHED_FIFO, os.SCHED_FIFO, FIFO_PRIORITY)
 
 
 def test_without_fifo_the_policy_stays_the_default() -> None:

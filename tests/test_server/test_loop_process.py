@@ -1,6 +1,7 @@
 """The control loop in a child process: same requests, same samples, exact hand-over
 to a recorder, and a dead child stops motion without taking the parent down."""
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -262,5 +263,28 @@ def test_the_loop_process_runs_on_its_dedicated_cpu_with_all_its_threads() -> No
         threads = os.listdir(f"/proc/{pid}/task")
         assert len(threads) >= 3  # the loop, its sender and the request reader
         assert all(os.sched_getaffinity(int(t)) == {cpu} for t in threads)
+    finally:
+        process.stop()
+
+
+@pytest.mark.parametrize(("period_s", "spin_s", "policy"), [
+    (0.01, 0.001, os.SCHED_FIFO),   # the console's twin: spins a tenth of its period
+    (0.001, 0.001, os.SCHED_OTHER),  # 1 kHz, spinning throughout: FIFO would starve
+])
+def test_a_loop_that_spins_little_runs_at_fifo_with_all_its_threads(
+        period_s: float, spin_s: float, policy: int) -> None:
+    scenario = load_scenario("phantom-master-slave")
+    process = LoopProcess(LoopSpec(live_scenario(scenario, period_s),
+                                   paper_presets(scenario), spin_s=spin_s))
+    process.start()
+    try:
+        pid = process.stats()["process"]["pid"]
+        policies = {os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task")}
+        if policy == os.SCHED_FIFO and policies == {os.SCHED_OTHER}:
+            with contextlib.suppress(OSError):  # is it refused to this user?
+                os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(1))
+                pytest.fail("SCHED_FIFO is allowed, yet the loop's process is not at it")
+            pytest.skip("this user may not use SCHED_FIFO")
+        assert policies == {policy}
     finally:
         process.stop()
