@@ -794,9 +794,12 @@
   function connect() {
     const scheme = location.protocol === "https:" ? "wss" : "ws";
     const socket = new WebSocket(`${scheme}://${location.host}/api/stream`);
+    state.socket = socket;
     socket.onopen = () => {
       state.connected = true;
+      state.reportedSceneMode = null; // a new stream has heard nothing yet
       showLink();
+      reportSceneMode();
     };
     socket.onmessage = (event) => {
       const s = JSON.parse(event.data);
@@ -1098,9 +1101,6 @@
     }
   }
 
-  $("scene").addEventListener("load", listenInScene);
-  listenInScene();
-  setInterval(listenInScene, 500);
 
   // ---- 3D view pacing ----------------------------------------------------------------
   // The scene frame's pacer (web_assets/scene_pacing.js) draws the 3D view live, light
@@ -1128,13 +1128,35 @@
         `draws ${pacing.lightFps} frames a second` : "");
   }
 
+  // The server sends the scene's poses less often while no page draws them live
+  // (server.web.scene_demand): each page says its mode on its stream, when it changes.
+  function reportSceneMode() {
+    const pacing = scenePacing();
+    const socket = state.socket;
+    if (!pacing || !socket || socket.readyState !== WebSocket.OPEN ||
+        pacing.mode === state.reportedSceneMode) return;
+    socket.send(JSON.stringify({ scene_mode: pacing.mode }));
+    state.reportedSceneMode = pacing.mode;
+  }
+
   $("scene-mode").addEventListener("change", (event) => {
     const pacing = scenePacing();
     if (pacing) pacing.set(event.target.value);
     showSceneMode();
+    reportSceneMode();
   });
-  $("scene").addEventListener("load", showSceneMode);
-  setInterval(showSceneMode, 500);
+
+  // The scene frame (re)loads on its own (viser reconnecting): listen in it, show and
+  // report its mode on every load, and every WATCH_SCENE_MS for a load event missed.
+  const WATCH_SCENE_MS = 500;
+  function watchScene() {
+    listenInScene();
+    showSceneMode();
+    reportSceneMode();
+  }
+  $("scene").addEventListener("load", watchScene);
+  watchScene();
+  setInterval(watchScene, WATCH_SCENE_MS);
 
   // ---- start -----------------------------------------------------------------------
 

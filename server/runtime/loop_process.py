@@ -94,6 +94,8 @@ class LoopProcess:
         self._stats: dict[str, Any] = {}
         self._sinks: tuple[_Registered, ...] = ()
         self._listeners: tuple[_Registered, ...] = ()
+        self._status_listeners: tuple[Callable[[], None], ...] = ()
+        self._status_pickle = b""
         self._history: deque[tuple[int, int, Any]] = deque(maxlen=_HISTORY_FRAMES)
         self._calls: dict[int, tuple[Future[Any], Callable[[Any], Any] | None]] = {}
         self._call_ids = itertools.count(1)
@@ -295,6 +297,11 @@ class LoopProcess:
         self.add_sink(buffer)
         return buffer
 
+    def add_status_listener(self, listener: Callable[[], None]) -> None:
+        """Call `listener()` whenever `status` changes (on the reader thread, which it
+        must not hold up): a reply to a request, or the child's periodic state."""
+        self._status_listeners = (*self._status_listeners, listener)
+
     def add_event_listener(self, listener: EventListener) -> None:
         self._listeners = (*self._listeners, _Registered(listener, 0))
 
@@ -405,7 +412,13 @@ class LoopProcess:
         version, status, safety, stats = state
         if version > self._version:
             self._version = version
+            # LoopStatus holds arrays (no ==): its pickle says whether it changed.
+            pickled = pickle.dumps(status)
+            changed, self._status_pickle = pickled != self._status_pickle, pickled
             self._status, self._safety, self._stats = status, safety, stats
+            if changed:
+                for listener in self._status_listeners:
+                    listener()
 
     def _take_frames(self, pending: bytearray) -> None:
         offset = 0

@@ -61,6 +61,7 @@ from server.web.live_api import make_console_router
 from server.web.loop_api import api_router, document_presets
 from server.web.responses import document_errors, validation_detail
 from server.web.scene import ConsoleScene
+from server.web.scene_demand import SceneDemand
 from server.web.sessions_api import make_router as make_sessions_router
 from server.web.sessions_panel import hold_still_for_replay
 from server.web.slots import ConnectionSlots
@@ -157,6 +158,8 @@ class Console:
         self.hub = StreamHub(StreamFeed(self.loop, self.loop.subscribe("stream", maxlen=64),
                                          self.player),
                              self.encode_message, stream_rate_hz)
+        self.loop.add_status_listener(self.hub.nudge)
+        self.scene_demand = SceneDemand()  # the pages' 3D view modes, from their streams
         self.stream_slots = ConnectionSlots(MAX_STREAM_CLIENTS, "state stream")
         self.viser_slots = ConnectionSlots(MAX_VISER_CLIENTS, "3D scene")
         self.scene_rate_hz = scene_rate_hz
@@ -217,7 +220,7 @@ class Console:
         self.scene = ConsoleScene(self.viser_server, self.loop, self.robot,
                                   self.live_scenario.plant.eye, self.scene_rate_hz,
                                   recording=self.recording, player=self.player,
-                                  access=self.access)
+                                  access=self.access, demand=self.scene_demand)
         self.scene.start()
 
     def stop(self) -> None:
@@ -234,6 +237,10 @@ class Console:
 
     def viser_clients(self) -> int:
         return 0 if self.viser_server is None else len(self.viser_server.get_clients())
+
+    def scene_pose_rate_hz(self) -> float:
+        """How often the 3D scene's poses are sent now (Hz; `ConsoleScene.pose_rate_hz`)."""
+        return self.scene_rate_hz if self.scene is None else self.scene.pose_rate_hz()
 
 
 def create_app(console: Console, extra_routers: Sequence[APIRouter] = (),

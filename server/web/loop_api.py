@@ -40,6 +40,7 @@ from server.web.browser_messages import stream_message_refusal
 from server.web.close_codes import CLOSE_TRY_AGAIN_LATER
 from server.web.event_log import EventLog
 from server.web.responses import amend_openapi, errors
+from server.web.scene_demand import SceneDemand, scene_mode_of
 from server.web.slots import ConnectionSlots
 from server.web.sockets import log_unexpected, sender
 from server.web.stream import StreamHub, cancel_task, encode_json, json_safe
@@ -59,8 +60,11 @@ class LiveConsole(Protocol):
     hub: StreamHub
     stream_slots: ConnectionSlots
     viser_slots: ConnectionSlots
+    scene_demand: SceneDemand
 
     def viser_clients(self) -> int: ...
+
+    def scene_pose_rate_hz(self) -> float: ...
 
 
 # How long an API request waits for the loop to apply its change.
@@ -181,7 +185,8 @@ def api_router(console: LiveConsole) -> APIRouter:
                                      "client_dropped": console.hub.client_dropped,
                                      "refused": console.stream_slots.refused},
                           "viser_clients": console.viser_clients(),
-                          "viser_refused": console.viser_slots.refused})
+                          "viser_refused": console.viser_slots.refused,
+                          "scene_pose_rate_hz": console.scene_pose_rate_hz()})
 
     @router.get("/params", summary="the controller parameters in use")
     def get_params() -> dict[str, Any]:
@@ -208,20 +213,27 @@ def api_router(console: LiveConsole) -> APIRouter:
             if not free:
                 await websocket.close(CLOSE_TRY_AGAIN_LATER, console.stream_slots.refusal())
                 return
-            sending = asyncio.create_task(console.hub.serve(sender(websocket)))
-            receiving = asyncio.create_task(until_disconnect(websocket))
-            await asyncio.wait({sending, receiving}, return_when=asyncio.FIRST_COMPLETED)
-            for task in (sending, receiving):
-                log_unexpected(await cancel_task(task), "stream client")
+            token = console.scene_demand.join()
+            try:
+                sending = asyncio.create_task(console.hub.serve(sender(websocket)))
+                receiving = asyncio.create_task(until_disconnect(
+                    websocket, lambda mode: console.scene_demand.say(token, mode)))
+                await asyncio.wait({sending, receiving}, return_when=asyncio.FIRST_COMPLETED)
+                for task in (sending, receiving):
+                    log_unexpected(await cancel_task(task), "stream client")
+            finally:
+                console.scene_demand.leave(token)
         with contextlib.suppress(Exception):
             await websocket.close()
 
     return router
 
 
-async def until_disconnect(websocket: WebSocket) -> None:
-    """Read (and drop) what a stream client sends until it goes; a message that is too
-    large closes this client's socket (server.web.auth `stream_message_refusal`)."""
+async def until_disconnect(websocket: WebSocket, say_mode: Callable[[str], None]) -> None:
+    """Read what a stream client sends until it goes: its 3D view mode
+    (server.web.scene_demand `scene_mode_of`) goes to `say_mode`; any other small
+    message is dropped (the page's lifeline stays open); one that is too large closes
+    this client's socket (server.web.browser_messages `stream_message_refusal`)."""
     with contextlib.suppress(WebSocketDisconnect):
         while True:
             message = await websocket.receive()
@@ -232,3 +244,5 @@ async def until_disconnect(websocket: WebSocket) -> None:
                 log.warning("stream client refused: %s", refusal.reason)
                 await websocket.close(code=refusal.code, reason=refusal.reason)
                 return
+            with contextlib.suppress(ValueError):
+                say_mode(scene_mode_of(message.get("text") or ""))

@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 
 import viser
 
@@ -25,12 +26,16 @@ from controller.twin.eye import EyeParams
 from server.runtime.loop_process import LoopProcess
 from server.web.auth import OPEN_ACCESS, OperatorAccess
 from server.web.panel import ConsolePanel, PanelView
+from server.web.scene_demand import SceneDemand
 from server.web.twin_view import TwinView
 from server.web.viser_loop import ViserLoop
 from sessions.live import LiveRecording
 from sessions.player import ConsolePlayer, PlayerFrame
 
 log = logging.getLogger(__name__)
+
+# The newest samples the scene keeps between two poses (the trail takes them all).
+HELD_SAMPLES = 64
 
 
 class ConsoleScene:
@@ -40,14 +45,18 @@ class ConsoleScene:
                  eye: EyeParams, rate_hz: float = 30.0,
                  recording: LiveRecording | None = None,
                  player: ConsolePlayer | None = None,
-                 access: OperatorAccess = OPEN_ACCESS) -> None:
+                 access: OperatorAccess = OPEN_ACCESS,
+                 demand: SceneDemand | None = None) -> None:
         if not 1.0 <= rate_hz <= 120.0:
             raise ValueError(f"scene rate must be in [1, 120] Hz, got {rate_hz}")
         self.viser = ViserLoop(server)
         self.loop = loop
         self.rate_hz = rate_hz
         self.player = player
-        self.buffer: SampleBuffer[Sample] = loop.subscribe("scene", maxlen=64)
+        self.demand = demand
+        self.server = server
+        self.buffer: SampleBuffer[Sample] = loop.subscribe("scene", maxlen=HELD_SAMPLES)
+        self._held: deque[Sample] = deque(maxlen=HELD_SAMPLES)  # drained, not yet shown
         self._frames = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -68,20 +77,43 @@ class ConsoleScene:
             self._thread = None
         self.loop.remove_sink(self.buffer)
 
+    def pose_rate_hz(self) -> float:
+        """How often the twin is posed: rate_hz, or less while no page draws the scene
+        live (`SceneDemand.pose_rate_hz`)."""
+        if self.demand is None:
+            return self.rate_hz
+        return self.demand.pose_rate_hz(self.rate_hz, len(self.server.get_clients()))
+
+    def pose_every(self) -> int:
+        """Pose the twin on every how many frames (1 at rate_hz)."""
+        return max(1, round(self.rate_hz / self.pose_rate_hz()))
+
     def update(self) -> None:
         """One frame: poses from the newest samples (the replay's while one is on; the
-        live samples are then drained and left unseen); the panel every third frame.
-        Read here (the replay's frame may read its file), shown on viser's loop."""
-        samples = self.buffer.drain()
-        shown = self.player.frame() if self.player is not None else None
+        live samples are then drained and left unseen) on every `pose_every()` frames;
+        the panel every third frame. Read here (the replay's frame may read its file),
+        shown on viser's loop."""
+        self._held.extend(self.buffer.drain())
+        poses = self._frames % self.pose_every() == 0
+        samples = list(self._held) if poses else []
+        if poses:
+            self._held.clear()
+        shown = self.player.frame() if self.player is not None and poses else None
         latest = self.loop.latest
-        panel = self.panel.read(samples[-1] if samples else latest) \
-            if self._frames % 3 == 0 else None
+        panel = self.panel.read(latest) if self._frames % 3 == 0 else None
         self._frames += 1
-        self.viser.run(self._show_frame, samples, shown, latest, panel)
+        if poses or panel is not None:
+            self.viser.run(self._show_frame, poses, samples, shown, latest, panel)
 
-    def _show_frame(self, samples: list[Sample], shown: PlayerFrame | None,
+    def _show_frame(self, poses: bool, samples: list[Sample], shown: PlayerFrame | None,
                     latest: Sample | None, panel: PanelView | None) -> None:
+        if poses:
+            self._show_poses(samples, shown, latest)
+        if panel is not None:
+            self.panel.show(panel)
+
+    def _show_poses(self, samples: list[Sample], shown: PlayerFrame | None,
+                    latest: Sample | None) -> None:
         params = self.loop.status.params
         if shown is not None:
             self.view.show_replay(shown)
@@ -92,8 +124,6 @@ class ConsoleScene:
             self.view.show_live([latest], params.beta_mN, params.c_mN)
         else:
             self.view.settle()  # nothing moved: the decor a draw left for later
-        if panel is not None:
-            self.panel.show(panel)
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz

@@ -18,6 +18,9 @@ from controller.sample_buffer import SampleBuffer
 from server.runtime.loop_process import LoopProcess
 from sessions.player import ConsolePlayer
 
+# After a nudge, how often the hub looks for the loop's next sample (s).
+NUDGED_POLL_S = 0.002
+
 
 class _LatestSlot:
     """What one websocket client has not sent yet: only the newest message is kept."""
@@ -42,7 +45,8 @@ class _LatestSlot:
 
 
 class StreamHub:
-    """Sends the newest state to every websocket client at up to rate_hz.
+    """Sends the newest state to every websocket client at up to rate_hz, and at once
+    after a `nudge()` (with the next sample).
 
     buffer: the hub's sink on the loop. encode: turns the newest sample into the
     message text (called once per tick, whatever the number of clients). Runs as
@@ -61,6 +65,8 @@ class StreamHub:
         self._slots: set[_LatestSlot] = set()
         self.messages_sent = 0
         self._dropped_by_departed = 0
+        self._wake: asyncio.Event | None = None
+        self._event_loop: asyncio.AbstractEventLoop | None = None
 
     @property
     def clients(self) -> int:
@@ -72,14 +78,34 @@ class StreamHub:
         the hub started (those that have left included): what slow clients lost."""
         return self._dropped_by_departed + sum(slot.dropped for slot in self._slots)
 
+    def nudge(self) -> None:
+        """Send the newest state now, not at the next period (any thread): a change an
+        operator made shows on the page without waiting up to a period for it."""
+        event_loop, wake = self._event_loop, self._wake
+        if event_loop is not None and wake is not None:
+            with contextlib.suppress(RuntimeError):  # the web server's loop has closed
+                event_loop.call_soon_threadsafe(wake.set)
+
     async def run(self) -> None:
-        """Drain the loop's buffer at rate_hz and offer the newest state to clients."""
+        """Drain the loop's buffer at rate_hz (or when nudged, as soon as it holds a
+        sample) and offer the newest state to clients."""
         period = 1.0 / self.rate_hz
+        event_loop = self._event_loop = asyncio.get_running_loop()
+        wake = self._wake = asyncio.Event()
+        nudged_until = -math.inf  # after a nudge, look for the next sample until then
         while True:
-            await asyncio.sleep(period)
+            if event_loop.time() < nudged_until:
+                await asyncio.sleep(NUDGED_POLL_S)
+            else:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(wake.wait(), period)
+                if wake.is_set():
+                    wake.clear()
+                    nudged_until = event_loop.time() + period
             items = self.buffer.drain()
             if not items or not self._slots:
                 continue
+            nudged_until = -math.inf
             text = self.encode(items[-1])
             for slot in self._slots:
                 slot.put(text)

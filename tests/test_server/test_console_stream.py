@@ -78,3 +78,33 @@ def test_hub_and_serve_clean_up_a_client_whose_send_fails() -> None:
 def test_hub_rejects_a_useless_rate() -> None:
     with pytest.raises(ValueError):
         StreamHub(SampleBuffer("s"), str, rate_hz=0.0)
+
+
+def test_a_nudge_sends_the_next_sample_at_once_not_at_the_next_period() -> None:
+    async def scenario() -> tuple[float, float]:
+        buffer: SampleBuffer[int] = SampleBuffer("stream")
+        hub = StreamHub(buffer, str, rate_hz=0.5)  # a period of 2 s
+        hub_task = asyncio.create_task(hub.run())
+        received = asyncio.Queue[str]()
+        client = asyncio.create_task(hub.serve(received.put))
+        await asyncio.sleep(0.05)
+        event_loop = asyncio.get_running_loop()
+        # A sample in the buffer, then a nudge from another thread (the loop's reader).
+        buffer.sample(1)
+        start = event_loop.time()
+        await asyncio.to_thread(hub.nudge)
+        assert await asyncio.wait_for(received.get(), 1.0) == "1"
+        sent_in_s = event_loop.time() - start
+        # A nudge ahead of its sample: the sample goes out as soon as it comes.
+        await asyncio.to_thread(hub.nudge)
+        await asyncio.sleep(0.05)
+        buffer.sample(2)
+        start = event_loop.time()
+        assert await asyncio.wait_for(received.get(), 1.0) == "2"
+        late_sample_in_s = event_loop.time() - start
+        for task in (client, hub_task):
+            await cancel_task(task)
+        return sent_in_s, late_sample_in_s
+
+    sent_in_s, late_sample_in_s = asyncio.run(scenario())
+    assert sent_in_s < 1.0 and late_sample_in_s < 1.0  # not the 2 s period

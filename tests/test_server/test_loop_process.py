@@ -33,6 +33,7 @@ from controller.requests import (
 from controller.scenario import load_scenario
 from server.runtime.cpus import dedicated_cpu
 from server.runtime.loop import CommandRejectedError, LoopSpec
+from server.runtime.loop_child import STATE_PERIOD_S
 from server.runtime.loop_process import LoopProcess
 from server.runtime.presets import paper_presets
 from server.web.app import live_scenario
@@ -288,3 +289,15 @@ def test_a_loop_that_spins_little_runs_at_fifo_with_all_its_threads(
         assert policies == {policy}
     finally:
         process.stop()
+
+
+def test_a_status_listener_hears_a_change_before_its_request_is_answered(
+        loop: LoopProcess) -> None:
+    heard: list[float] = []
+    loop.add_status_listener(lambda: heard.append(loop.status.params.beta_mN))
+    loop.request(SetParams({"beta_mN": 81.0})).result(5)
+    assert heard and heard[-1] == 81.0
+    count = len(heard)
+    loop.request(SetParams({"beta_mN": 81.0})).result(5)  # the same status: no call
+    time.sleep(2 * STATE_PERIOD_S)  # nor for the periodic state that does not change it
+    assert len(heard) == count

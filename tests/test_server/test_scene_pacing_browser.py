@@ -10,6 +10,8 @@ from typing import Any
 from support.browser import BROWSER_TESTS, api, console_page, scene_frame, wait_for
 from support.cli import RunningConsole
 
+from server.web.scene_demand import LIGHT_POSE_RATE_HZ, OFF_POSE_RATE_HZ
+
 pytestmark = BROWSER_TESTS
 
 FRESH_LOADS = 5
@@ -78,3 +80,25 @@ def test_the_scene_keeps_drawing_on_every_fresh_load(console: RunningConsole) ->
         with console_page(console.url, panel_ready) as page:
             page.select_option("#scene-mode", "live")
             assert frames_in(page, 3.0) > 0, f"load {load}: the 3D view stopped drawing"
+
+
+def test_the_server_poses_the_scene_as_often_as_the_page_draws_it(
+        console: RunningConsole) -> None:
+    def pose_rate_hz() -> float:
+        return api(console.url, "/api/stats")["scene_pose_rate_hz"]
+
+    full_hz = pose_rate_hz()
+    with console_page(console.url, panel_ready) as page:
+        page.select_option("#scene-mode", "light")
+        wait_for(lambda: pose_rate_hz() == LIGHT_POSE_RATE_HZ, 5, "the light pose rate")
+        page.select_option("#scene-mode", "off")
+        wait_for(lambda: pose_rate_hz() == OFF_POSE_RATE_HZ, 5, "the off pose rate")
+        before = panel_time(page)
+        time.sleep(0.5)
+        assert panel_time(page) != before  # the panel keeps its own rate
+        page.select_option("#scene-mode", "live")
+        wait_for(lambda: pose_rate_hz() == full_hz, 5, "the full pose rate")
+        assert frames_in(page, 3.0) > 0
+        page.select_option("#scene-mode", "off")
+        wait_for(lambda: pose_rate_hz() == OFF_POSE_RATE_HZ, 5, "the off pose rate")
+    wait_for(lambda: pose_rate_hz() == full_hz, 10, "the full rate once the page left")
