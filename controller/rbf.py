@@ -7,7 +7,8 @@ and bandwidth.
 
 Because the centres form a full grid, S(q) factorises: exp(-sum_j (q_j - c_j)^2 / s^2)
 is the outer product over joints of 1-D Gaussians. We compute it that way (5 x p
-exponentials instead of p^5); the result is the same number.
+exponentials instead of p^5); the result is the same number. For five joints on equal
+axes, S(q) and kappa itself are computed in `controller.kernels`.
 """
 
 from __future__ import annotations
@@ -16,6 +17,8 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from controller import kernels
 
 
 def grid_axes(lower_mm: np.ndarray, upper_mm: np.ndarray, p: int) -> list[np.ndarray]:
@@ -45,6 +48,10 @@ class RbfApproximator:
     axes_mm: tuple[np.ndarray, ...]
     sigma_mm: float
     _stacked_axes: np.ndarray | None = field(init=False, repr=False, compare=False)
+    five_joint_grid: tuple[np.ndarray, float] | None = field(init=False, repr=False,
+                                                             compare=False)
+    """(axes (5, p), -1 / sigma^2) for five joints on equal axes (controller.kernels's
+    arguments), else None."""
 
     def __post_init__(self) -> None:
         same_size = len({len(a) for a in self.axes_mm}) == 1
@@ -53,6 +60,9 @@ class RbfApproximator:
             if array is not None:
                 array.flags.writeable = False  # frozen, and shared (approximator_for)
         object.__setattr__(self, "_stacked_axes", stacked)
+        five = stacked is not None and len(stacked) == 5
+        object.__setattr__(self, "five_joint_grid",
+                           (stacked, -1.0 / self.sigma_mm**2) if five else None)
 
     @classmethod
     def on_grid(cls, lower_mm: np.ndarray, upper_mm: np.ndarray, p: int,
@@ -73,18 +83,12 @@ class RbfApproximator:
 
     def features(self, q_mm: np.ndarray) -> np.ndarray:
         """S(q), shape (k,)."""
+        if self.five_joint_grid is not None:  # the HPSM's five joints (the paper's case)
+            return kernels.features(q_mm, *self.five_joint_grid)
         if self._stacked_axes is not None:
-            # Equal-size axes: one exp over all of them (the common, paper's case).
+            # Equal-size axes: one exp over all of them.
             distance = q_mm[:, None] - self._stacked_axes
             factors = np.exp(distance * distance * (-1.0 / self.sigma_mm**2))
-            if len(factors) == 5:
-                # The HPSM's five joints, written out: the p^2 head e0 e1 and the p^3 tail
-                # e2 (e3 e4), then one p^5 product, each by broadcasting (no ravels, no
-                # unpacking into rows). The grouping (e0 e1)(e2 (e3 e4)) rounds unlike
-                # _outer_all's e0 (e1 (e2 (e3 e4))); it is the one the golden runs hold.
-                head = factors[0, :, None] * factors[1]
-                tail = factors[2, :, None, None] * (factors[3, :, None] * factors[4])
-                return (head[:, :, None, None, None] * tail).ravel()
         else:
             factors = [np.exp(-((qj - axis) ** 2) / self.sigma_mm**2)
                        for axis, qj in zip(self.axes_mm, q_mm, strict=True)]
@@ -102,12 +106,3 @@ def _outer_all(factors: list[np.ndarray]) -> np.ndarray:
         product = np.multiply.outer(factor, product).ravel()
     return product
 
-
-def kappa(weights: np.ndarray, bias: np.ndarray, features: np.ndarray) -> np.ndarray:
-    """kappa(q) = W S(q) + b, shape (5, 2), mm/rad.
-
-    weights: (5, 2, k); bias: (5, 2); features: S(q), (k,).
-    """
-    # As one (10, k) matrix-vector product: cheaper than a stack of ten (1, k) ones.
-    rows = weights.reshape(-1, features.shape[0])
-    return (rows @ features).reshape(bias.shape) + bias

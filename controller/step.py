@@ -21,9 +21,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.forces import human_caused_rates, sensor_to_base_floats
+from controller.kernels import kappa, learned
 from controller.kinematics import JacobianRows, Pose, RobotKinematics
 from controller.params import ControllerParams
-from controller.rbf import RbfApproximator, kappa
+from controller.rbf import RbfApproximator
 from controller.rcm_shift import ShiftState, shift_velocity
 from controller.update_law import weight_bias_update
 
@@ -179,7 +180,6 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
     velocity = (0.0, 0.0, 0.0)
 
     if params.strategy == "adaptive":
-        features = approximator.features(q_mm)
         shifting = params.human_caused_mode == "rcm-shift"
         if shifting:
             velocity, shift = shift_velocity(
@@ -194,17 +194,29 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
         elif not shifting and not rotating and tau_norm > params.beta_mN + params.c_mN:
             module = "human-caused"
             rate = human_caused_rates(tau_xyz, params.thetadot_max_rad_s)
+        grid = approximator.five_joint_grid
+        limit = params.max_kappa_step_mm_per_rad
         if module in ("robot-caused", "human-caused"):
-            d_weights, d_bias = weight_bias_update(tau_xyz_floats, jac[:3], features,
-                                                   rate.tolist(), step_s,
-                                                   params.learning_gain)
-            d_weights, d_bias = _bounded(d_weights, d_bias, features,
-                                         params.max_kappa_step_mm_per_rad)
-            # d_weights is a fresh array: adding into it leaves the input state untouched.
-            d_weights += state.weights
-            new_state = LearningState(d_weights, state.bias + d_bias)
             learning = True
-        kappa_now = kappa(new_state.weights, new_state.bias, features)
+            if grid is not None and limit <= 0:
+                # Eq. 23's update and kappa in one pass over W (compiled: controller.kernels).
+                weights, bias, kappa_now = learned(
+                    q_mm, *grid, state.weights, state.bias, tau_xyz_floats, jac[:3],
+                    tuple(rate.tolist()), step_s, params.learning_gain)
+            else:
+                features = approximator.features(q_mm)
+                d_weights, d_bias = weight_bias_update(tau_xyz_floats, jac[:3], features,
+                                                       rate.tolist(), step_s,
+                                                       params.learning_gain)
+                d_weights, d_bias = _bounded(d_weights, d_bias, features, limit)
+                # d_weights is a fresh array: adding into it leaves the input state
+                # untouched.
+                d_weights += state.weights
+                weights, bias = d_weights, state.bias + d_bias
+                kappa_now = kappa(weights, bias, features)
+            new_state = LearningState(weights, bias)
+        else:
+            kappa_now = kappa(state.weights, state.bias, approximator.features(q_mm))
     elif params.strategy == "airs" and tau_norm > params.beta_mN:
         module = "airs"
         if params.airs_variant == "literal":

@@ -23,6 +23,7 @@ from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
+from controller import kernels
 from controller.cycle import ControlCycle
 from controller.events import EventKind
 from controller.params import ControllerParams
@@ -160,6 +161,8 @@ class ControlLoop:
                  spin_s: float = 0.0) -> None:
         if not 0.0 <= spin_s <= 1.0:
             raise ValueError(f"spin must be in [0, 1] s, got {spin_s}")
+        # Numba's import and the compiled step (about a second) now, not in a period.
+        kernels.prepare()
         self.scenario = simulation.scenario
         self.robot = simulation.robot
         self.sim: Simulation | None

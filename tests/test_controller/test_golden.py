@@ -8,7 +8,8 @@ headless again, and every per-step quantity (force, q, theta, kappa's norm, the 
 point, the trocar, the command, the module, ...) and the final W and b must hash to the
 recorded SHA-256 over all steps: agreement is bitwise, for every quantity. A mismatch
 reports the first recorded step (every STRIDE-th) where the values differ and by how
-much.
+much. Each run is checked on both of controller.kernels's paths, the compiled (numba)
+and numpy's.
 
 The digests are this machine kind's: numpy picks its exp kernel and OpenBLAS its
 matrix-vector kernel by CPU, and another pick rounds some last bits differently (in
@@ -22,6 +23,8 @@ import numpy as np
 import pytest
 from support import golden
 from support.golden import GoldenRun
+
+from controller import kernels
 
 
 @pytest.fixture(scope="module")
@@ -48,10 +51,12 @@ def _where(run: GoldenRun, name: str, now: np.ndarray,
     return f"{name}: from recorded row {row} on, up to {relative:.1e} relative"
 
 
+@pytest.mark.parametrize("choice", ["numba", "numpy"])
 @pytest.mark.parametrize("run", golden.RUNS, ids=[run.name for run in golden.RUNS])
-def test_run_matches_its_golden_bit_for_bit(run: GoldenRun,
+def test_run_matches_its_golden_bit_for_bit(run: GoldenRun, choice: str,
                                             recorded: dict[str, np.ndarray]) -> None:
-    values = golden.trace(run)
+    with kernels.using(choice):
+        values = golden.trace(run)
     assert len(values["t_s"]) == int(recorded[f"{run.name}/steps"])
     changed = [_where(run, name, values[name], recorded)
                for name in (*golden.QUANTITIES, *golden.FINAL)

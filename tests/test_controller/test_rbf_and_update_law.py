@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from controller.forces import base_to_sensor
+from controller.kernels import kappa
 from controller.kinematics import HpsmKinematics
 from controller.params import ControllerParams
-from controller.rbf import RbfApproximator, bandwidth_eq25, grid_axes, kappa
+from controller.rbf import RbfApproximator, bandwidth_eq25, grid_axes
 from controller.step import LearningState, OperatorCommand, controller_step
 from controller.twin.eye import EyeParams, EyeState, solve_contact
 from controller.twin.sensor import SensorParams, read_sensor
