@@ -1,5 +1,6 @@
-"""Measurements behind `rcm-console bench`: the controller step, the twin step, MCAP
-writing, the headless run and the full live loop at 1 kHz.
+"""Measurements behind `rcm-console bench`: the controller step (compiled and on numpy,
+`controller.kernels`), the twin step, MCAP writing, the headless run and the full live
+loop at 1 kHz.
 
 Every measurement returns plain numbers (microseconds, fractions, ratios). The
 reference steps below are plain numpy transcriptions of the paper's equations and of the
@@ -20,7 +21,7 @@ import multiprocessing.process
 import statistics
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,6 +29,7 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
+from controller import kernels
 from controller.forces import human_caused_rates, sensor_rotation
 from controller.kinematics import HpsmKinematics
 from controller.metrics import run_metrics
@@ -134,6 +136,20 @@ class StepBench:
         _, self.state = reference_adaptive_step(
             self.params, self.robot, self.rbf.centres(), self.rbf.sigma_mm, self.state,
             self.q_mm, self.tau_abc_mN, self.command, self.step_s, self.rcm_point_mm)
+
+
+def controller_step_us(count: int, choices: Sequence[str],
+                       rounds: int = 3) -> dict[str, np.ndarray]:
+    """StepBench.optimised's wall time per call (count calls) on each of
+    controller.kernels's `choices`, alternating in `rounds` rounds: the machine's load
+    moves between them."""
+    times: dict[str, list[np.ndarray]] = {choice: [] for choice in choices}
+    for _ in range(rounds):
+        for choice in choices:
+            with kernels.using(choice):
+                times[choice].append(time_calls_us(StepBench.create().optimised,
+                                                   max(count // rounds, 1)))
+    return {choice: np.concatenate(parts) for choice, parts in times.items()}
 
 
 # ---- the twin, MCAP and headless ----------------------------------------------------

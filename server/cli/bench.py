@@ -4,7 +4,8 @@ throughput, the live loop with 0-10 viewers, (`--robot-link`) the robot link and
 
 Prints a table with the issue's targets beside each number (or, with `--json`, one
 object). Timings on a shared machine are noisy: the ratios (reference / optimised step,
-the loop's error against its period) travel better than the absolute numbers.
+numpy's path / the compiled one, the loop's error against its period) travel better
+than the absolute numbers.
 """
 
 from __future__ import annotations
@@ -122,6 +123,7 @@ def run_bench(seconds: float, viewers: tuple[int, ...], steps: int,
     keys are from the first viewer count's run."""
     import numpy as np
 
+    from controller import kernels
     from server import bench
     from server.benchmarks.page import page_responsiveness
     from server.benchmarks.robot_link import robot_link as measure_link
@@ -133,9 +135,11 @@ def run_bench(seconds: float, viewers: tuple[int, ...], steps: int,
             sys.stderr.flush()
 
     note("controller step")
-    step_bench = bench.StepBench.create()
-    optimised = bench.time_calls_us(step_bench.optimised, steps)
-    reference = bench.time_calls_us(step_bench.reference, max(steps // 10, 50))
+    active = kernels.prepare()  # numba's import and compilation, before any timing
+    by_kernels = bench.controller_step_us(
+        steps, ("numba", "numpy") if active == "numba" else ("numpy",))
+    optimised, on_numpy = by_kernels[active], by_kernels["numpy"]
+    reference = bench.time_calls_us(bench.StepBench.create().reference, max(steps // 10, 50))
     note("twin step")
     twin = bench.twin_step_us(steps)
     reference_twin = bench.reference_twin_step_us(max(steps // 10, 50))
@@ -146,6 +150,8 @@ def run_bench(seconds: float, viewers: tuple[int, ...], steps: int,
     results: dict[str, Any] = {
         "controller_step_us_median": float(np.median(optimised)),
         "controller_step_us_p99": float(np.percentile(optimised, 99)),
+        "controller_step_kernels": active,
+        "controller_step_numpy_us_median": float(np.median(on_numpy)),
         "reference_step_us_median": float(np.median(reference)),
         "twin_step_us_median": float(np.median(twin)),
         "reference_twin_step_us_median": float(np.median(reference_twin)),
@@ -154,6 +160,8 @@ def run_bench(seconds: float, viewers: tuple[int, ...], steps: int,
     }
     results["reference_over_controller"] = (results["reference_step_us_median"]
                                             / results["controller_step_us_median"])
+    results["numpy_over_controller"] = (results["controller_step_numpy_us_median"]
+                                        / results["controller_step_us_median"])
     results["reference_over_twin"] = (results["reference_twin_step_us_median"]
                                       / results["twin_step_us_median"])
     note("sweep throughput")
@@ -212,6 +220,7 @@ def _row(key: str, value: Any, unit: str) -> str:
 def format_table(results: dict[str, Any]) -> str:
     rows = [
         ("controller_step_us_median", "us"), ("controller_step_us_p99", "us"),
+        ("controller_step_numpy_us_median", "us"), ("numpy_over_controller", "x"),
         ("reference_step_us_median", "us"), ("reference_over_controller", "x"),
         ("twin_step_us_median", "us"), ("reference_twin_step_us_median", "us"),
         ("reference_over_twin", "x"), ("mcap_us_per_sample", "us"),
@@ -223,7 +232,9 @@ def format_table(results: dict[str, Any]) -> str:
              f"1 kHz loop: {results['loop_seconds']:g} s, recording on, scene publisher on, "
              f"{results['loop_viewers']} viewers (stream and scene); "
              f"{results['loop_ticks']} ticks, "
-             f"{results['loop_recording_dropped']} recorded samples dropped", ""]
+             f"{results['loop_recording_dropped']} recorded samples dropped",
+             f"controller step: the learning step on {results['controller_step_kernels']} "
+             "(controller.kernels)", ""]
     lines += [_row(key, results[key], unit) for key, unit in rows]
     lines += ["", f"sweep throughput: {results['sweep_runs']} runs of a fixed phantom-sweep "
                   f"grid on {results['sweep_jobs']} processes in {results['sweep_seconds']:.1f} s",

@@ -9,15 +9,18 @@ import sys
 import numpy as np
 import pytest
 
+from controller import kernels
 from controller.forces import base_to_sensor
 from controller.scenario import load_scenario
 from controller.simulation import Simulation
 from controller.step import LearningState, OperatorCommand, controller_step
 from controller.twin.plant import advance, eye_disturbance, observe
+from server import bench as bench_module
 from server.bench import StepBench, reference_adaptive_step, reference_twin_step
 from server.cli.bench import format_table
 
-KEYS = ("controller_step_us_median", "controller_step_us_p99", "reference_step_us_median",
+KEYS = ("controller_step_us_median", "controller_step_us_p99",
+        "controller_step_numpy_us_median", "numpy_over_controller", "reference_step_us_median",
         "twin_step_us_median", "reference_twin_step_us_median", "reference_over_twin",
         "loop_period_error_us_p50", "loop_period_error_us_p99",
         "loop_overrun_fraction", "mcap_us_per_sample", "headless_realtime_factor",
@@ -57,6 +60,15 @@ def test_reference_and_optimised_steps_agree(rotating: bool) -> None:
         state_a = out.state
 
 
+def test_the_step_is_timed_on_each_kernel_in_turn(monkeypatch: pytest.MonkeyPatch) -> None:
+    seen = []
+    monkeypatch.setattr(bench_module, "time_calls_us",
+                        lambda call, count: seen.append(kernels.active()) or np.ones(count))
+    times = bench_module.controller_step_us(30, ("numba", "numpy"), rounds=3)
+    assert seen == ["numba", "numpy"] * 3  # alternating, so that load moves both alike
+    assert {choice: len(t) for choice, t in times.items()} == {"numba": 30, "numpy": 30}
+
+
 @pytest.mark.slow
 def test_bench_json_prints_every_key() -> None:
     result = subprocess.run(
@@ -71,6 +83,7 @@ def test_bench_json_prints_every_key() -> None:
     assert report["loop_viewer_messages"][0] > 0  # the viewer read the stream
     assert report["loop_viewer_scene_frames"][0] > 0  # and the 3D scene
     assert report["reference_step_us_median"] > 0
+    assert report["controller_step_kernels"] == "numba"  # the test extra installs it
     # Each viewer count, the first also under the keys above.
     assert report["loop_viewer_counts"] == [1, 0] and report["loop_viewers"] == 1
     for count in (1, 0):
