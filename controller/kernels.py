@@ -1,4 +1,4 @@
-"""The learning step's array work, on numpy or compiled: the RBF features S(q) of five
+"""The adaptive step's array work, on numpy or compiled: the RBF features S(q) of five
 joints on a full grid, W + G S^T (Eq. 23's rank-one update) and kappa = W S + b.
 
 The numpy functions here are the reference; `controller.kernels_numba` has the same
@@ -57,6 +57,12 @@ def kappa(weights: np.ndarray, bias: np.ndarray, features: np.ndarray) -> np.nda
     return (rows @ features).reshape(bias.shape) + bias
 
 
+def numpy_kappa_at(q_mm: np.ndarray, axes_mm: np.ndarray, scale: float,
+                   weights: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """kappa = W S(q) + b at q (numpy_features's q_mm, axes_mm, scale)."""
+    return kappa(weights, bias, numpy_features(q_mm, axes_mm, scale))
+
+
 def numpy_learned(q_mm: np.ndarray, axes_mm: np.ndarray, scale: float,
                   weights: np.ndarray, bias: np.ndarray, tau_xyz_mN: Sequence[float],
                   jac_translation: Sequence[Sequence[float]],
@@ -85,6 +91,19 @@ def features(q_mm: np.ndarray, axes_mm: np.ndarray, scale: float) -> np.ndarray:
         except TypeError:  # no compiled signature for these arrays
             pass
     return numpy_features(q_mm, axes_mm, scale)
+
+
+def kappa_at(q_mm: np.ndarray, axes_mm: np.ndarray, scale: float, weights: np.ndarray,
+             bias: np.ndarray) -> np.ndarray:
+    """numpy_kappa_at, compiled (S(q) and one read of W) when the choice allows and the
+    arrays are float64 and contiguous."""
+    module = compiled()
+    if module is not None:
+        try:
+            return module.kappa_at(q_mm, axes_mm, scale, weights, bias)
+        except TypeError:  # no compiled signature for these arrays
+            pass
+    return numpy_kappa_at(q_mm, axes_mm, scale, weights, bias)
 
 
 def learned(q_mm: np.ndarray, axes_mm: np.ndarray, scale: float, weights: np.ndarray,
@@ -187,8 +206,10 @@ def _agrees(module: ModuleType) -> bool:
         weights = rng.normal(size=(5, 2, p**5))
         bias = rng.normal(size=(5, 2))
         for q_mm in rng.uniform(-12.0, 12.0, size=(4, 5)):
+            at_q = (q_mm, axes, scale, weights, bias)
             if (module.features(q_mm, axes, scale).tobytes()
-                    != numpy_features(q_mm, axes, scale).tobytes()):
+                    != numpy_features(q_mm, axes, scale).tobytes()
+                    or module.kappa_at(*at_q).tobytes() != numpy_kappa_at(*at_q).tobytes()):
                 return False
             tau = tuple(rng.normal(0.0, 100.0, 3).tolist())
             jac = tuple(tuple(row) for row in rng.normal(size=(3, 5)).tolist())

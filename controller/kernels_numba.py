@@ -1,12 +1,13 @@
-"""The learning step's array work compiled with numba: the RBF features S(q) on a full
-grid of five joints, and W + G S^T (Eq. 23's rank-one update) with kappa = W S + b.
+"""The adaptive step's array work compiled with numba: the RBF features S(q) on a full
+grid of five joints, W + G S^T (Eq. 23's rank-one update) and kappa = W S + b.
 
-Each is the arithmetic of its numpy reference in `controller.kernels`, operation for
-operation and in the same grouping, so the numbers are the same bit for bit: no
-fastmath, no contraction of a product and a sum into one rounding, and the exponentials
-are the C library's `exp`, which numpy's float64 exp calls too on a CPU without AVX-512.
-`controller.kernels` decides whether these run, and checks first that they agree. Importing this
-module imports numba and compiles the functions (or loads them from numba's cache).
+Each gives its numpy reference in `controller.kernels` bit for bit. The features and the
+update repeat numpy's operations in the same order and grouping (no fastmath, no product
+and sum contracted into one rounding; the exponentials are the C library's `exp`, which
+numpy's float64 exp calls too on a CPU without AVX-512); kappa's dot products are summed
+as OpenBLAS's dgemv sums them (below). `controller.kernels` decides whether these run,
+and checks first that they agree. Importing this module imports numba and compiles the
+functions (or loads them from numba's cache).
 """
 
 from __future__ import annotations
@@ -76,11 +77,12 @@ _F64 = ir.DoubleType()
 _I32 = ir.IntType(32)
 
 
-def _row_pass(rows: int, lanes: int, fused: bool) -> Any:
+def _row_pass(rows: int, lanes: int, fused: bool, update: bool) -> Any:
     """An intrinsic (out, w, s, g, r, k, lo, hi) -> the rows' sums: for rows r to
     r + rows - 1 of the flat (10 k) arrays and elements lo to hi (a multiple of lanes),
-    out = g_r s + w, and each row's dot of out with s in `lanes` partial sums (fused:
-    multiply-adds, else a product and a sum), summed as OpenBLAS does."""
+    (update) out = g_r s + w, and each row's dot of out (update) or w with s in `lanes`
+    partial sums (fused: multiply-adds, else a product and a sum), summed as OpenBLAS
+    does. Without update, out and g are not touched."""
     vector = ir.VectorType(_F64, lanes)
 
     @intrinsic
@@ -104,20 +106,22 @@ def _row_pass(rows: int, lanes: int, fused: bool) -> Any:
             for row in range(rows):
                 index = builder.add(r, r.type(row))
                 bases.append(builder.mul(index, k))
-                factor = builder.load(builder.gep(g_p, [index]))
-                splat = ir.Constant(vector, None)
-                for lane in range(lanes):
-                    splat = builder.insert_element(splat, factor, _I32(lane))
-                factors.append(splat)
+                if update:
+                    factor = builder.load(builder.gep(g_p, [index]))
+                    splat = ir.Constant(vector, None)
+                    for lane in range(lanes):
+                        splat = builder.insert_element(splat, factor, _I32(lane))
+                    factors.append(splat)
                 sums.append(cgutils.alloca_once_value(builder, ir.Constant(vector, None)))
                 builder.store(ir.Constant(vector, [0.0] * lanes), sums[-1])
             with cgutils.for_range_slice(builder, lo, hi, lo.type(lanes)) as (i, _):
                 s_v = builder.load(at_vector(s_p, i), align=8)
                 for row in range(rows):
                     at = builder.add(bases[row], i)
-                    w_v = builder.load(at_vector(w_p, at), align=8)
-                    updated = builder.fadd(builder.fmul(factors[row], s_v), w_v)
-                    builder.store(updated, at_vector(out_p, at), align=8)
+                    updated = builder.load(at_vector(w_p, at), align=8)
+                    if update:
+                        updated = builder.fadd(builder.fmul(factors[row], s_v), updated)
+                        builder.store(updated, at_vector(out_p, at), align=8)
                     total = builder.load(sums[row])
                     total = (builder.call(fma, [updated, s_v, total]) if fused
                              else builder.fadd(total, builder.fmul(updated, s_v)))
@@ -136,8 +140,10 @@ def _row_pass(rows: int, lanes: int, fused: bool) -> Any:
     return row_pass
 
 
-_rows_4x4 = _row_pass(4, 4, fused=True)
-_rows_4x2 = _row_pass(2, 2, fused=False)
+_rows_4x4 = _row_pass(4, 4, fused=True, update=True)
+_rows_4x2 = _row_pass(2, 2, fused=False, update=True)
+_reads_4x4 = _row_pass(4, 4, fused=True, update=False)
+_reads_4x2 = _row_pass(2, 2, fused=False, update=False)
 
 
 @intrinsic
@@ -147,6 +153,57 @@ def _fma(typingctx: Any, a: Any, b: Any, c: Any) -> Any:
         return builder.fma(*args)
 
     return types.float64(types.float64, types.float64, types.float64), codegen
+
+
+@njit(cache=True)
+def _sums(out: np.ndarray, w: np.ndarray, s: np.ndarray, g: np.ndarray, k: int,
+          update: bool) -> np.ndarray:
+    """The ten dots of (update: out = g_r s + w, written) or w's rows with s, as OpenBLAS's
+    dgemv sums them: blocks of NBMAX elements, then the k mod 4 last ones."""
+    sums = np.zeros(10)
+    tail = k & 3
+    remaining = k & -4
+    last = (k & (NBMAX - 1)) - tail
+    block = NBMAX
+    lo = 0
+    while block == NBMAX:
+        remaining -= block
+        if remaining < 0:
+            if last == 0:
+                break
+            block = last
+        for r in (0, 4):
+            if update:
+                s0, s1, s2, s3 = _rows_4x4(out, w, s, g, r, k, lo, lo + block)
+            else:
+                s0, s1, s2, s3 = _reads_4x4(out, w, s, g, r, k, lo, lo + block)
+            sums[r] = sums[r] + s0 * 1.0
+            sums[r + 1] = sums[r + 1] + s1 * 1.0
+            sums[r + 2] = sums[r + 2] + s2 * 1.0
+            sums[r + 3] = sums[r + 3] + s3 * 1.0
+        if update:
+            s8, s9 = _rows_4x2(out, w, s, g, 8, k, lo, lo + block)
+        else:
+            s8, s9 = _reads_4x2(out, w, s, g, 8, k, lo, lo + block)
+        sums[8] = sums[8] + s8 * 1.0
+        sums[9] = sums[9] + s9 * 1.0
+        lo += block
+    for r in range(10):
+        base = r * k
+        if update:
+            for n in range(lo, k):
+                out[base + n] = g[r] * s[n] + w[base + n]
+        if tail == 0:
+            continue
+        a = out[base + lo:base + k] if update else w[base + lo:base + k]
+        if tail == 1:
+            sums[r] = _fma(a[0], s[lo], sums[r])
+        else:
+            partial = _fma(a[0], s[lo], a[1] * s[lo + 1])
+            if tail == 3:
+                partial = _fma(a[2], s[lo + 2], partial)
+            sums[r] = sums[r] + partial
+    return sums
 
 
 _TRIPLE = types.UniTuple(types.float64, 3)
@@ -181,41 +238,20 @@ def learned(q_mm: np.ndarray, axes_mm: np.ndarray, scale: float, weights: np.nda
         projected = tx * j0[j] + ty * j1[j] + tz * j2[j]
         g[2 * j] = projected * rate_1
         g[2 * j + 1] = projected * rate_2
-    w = weights.reshape(10 * k)
     out = np.empty(10 * k)
-    sums = np.zeros(10)
-    tail = k & 3
-    remaining = k & -4
-    last = (k & (NBMAX - 1)) - tail
-    block = NBMAX
-    lo = 0
-    while block == NBMAX:
-        remaining -= block
-        if remaining < 0:
-            if last == 0:
-                break
-            block = last
-        for r in (0, 4):
-            s0, s1, s2, s3 = _rows_4x4(out, w, s, g, r, k, lo, lo + block)
-            sums[r] = sums[r] + s0 * 1.0
-            sums[r + 1] = sums[r + 1] + s1 * 1.0
-            sums[r + 2] = sums[r + 2] + s2 * 1.0
-            sums[r + 3] = sums[r + 3] + s3 * 1.0
-        s8, s9 = _rows_4x2(out, w, s, g, 8, k, lo, lo + block)
-        sums[8] = sums[8] + s8 * 1.0
-        sums[9] = sums[9] + s9 * 1.0
-        lo += block
-    for r in range(10):
-        base = r * k
-        for n in range(lo, k):
-            out[base + n] = g[r] * s[n] + w[base + n]
-        if tail == 1:
-            sums[r] = _fma(out[base + lo], s[lo], sums[r])
-        elif tail == 2:
-            sums[r] = sums[r] + _fma(out[base + lo], s[lo], out[base + lo + 1] * s[lo + 1])
-        elif tail == 3:
-            sums[r] = sums[r] + _fma(out[base + lo + 2], s[lo + 2],
-                                     _fma(out[base + lo], s[lo],
-                                          out[base + lo + 1] * s[lo + 1]))
+    sums = _sums(out, weights.reshape(10 * k), s, g, k, True)
     new_bias = bias + g.reshape((rows, columns))
     return out.reshape((rows, columns, k)), new_bias, sums.reshape((rows, columns)) + new_bias
+
+
+@njit(_NEW_MATRIX(_VECTOR, _MATRIX, types.float64, _WEIGHTS, _MATRIX), cache=True)
+def kappa_at(q_mm: np.ndarray, axes_mm: np.ndarray, scale: float, weights: np.ndarray,
+             bias: np.ndarray) -> np.ndarray:
+    """kappa = W S(q) + b for W (5, 2, k): numpy_kappa_at, reading W once."""
+    rows, columns, k = weights.shape
+    if rows * columns != 10:
+        raise ValueError("kappa_at: W must be (5, 2, k)")
+    s = features(q_mm, axes_mm, scale)
+    # update False: out (empty here) and g (s here) are not read.
+    return _sums(np.empty(0), weights.reshape(10 * k), s, s, k,
+                 False).reshape((rows, columns)) + bias

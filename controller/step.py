@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.forces import human_caused_rates, sensor_to_base_floats
-from controller.kernels import kappa, learned
+from controller.kernels import kappa, kappa_at, learned
 from controller.kinematics import JacobianRows, Pose, RobotKinematics
 from controller.params import ControllerParams
 from controller.rbf import RbfApproximator
@@ -215,6 +215,8 @@ def controller_step(params: ControllerParams, robot: RobotKinematics,
                 weights, bias = d_weights, state.bias + d_bias
                 kappa_now = kappa(weights, bias, features)
             new_state = LearningState(weights, bias)
+        elif grid is not None:
+            kappa_now = kappa_at(q_mm, *grid, state.weights, state.bias)
         else:
             kappa_now = kappa(state.weights, state.bias, approximator.features(q_mm))
     elif params.strategy == "airs" and tau_norm > params.beta_mN:

@@ -1,7 +1,7 @@
-"""controller.kernels: the compiled features and learning step give numpy's numbers bit
-for bit (grids whose k = p^5 takes each of OpenBLAS's block and tail paths), and the
-switch falls back to numpy when numba is missing, when its numbers differ, or for
-arguments it has no compiled signature for."""
+"""controller.kernels: the compiled features, kappa and learning step give numpy's
+numbers bit for bit (grids whose k = p^5 takes each of OpenBLAS's block and tail
+paths), and the switch falls back to numpy when numba is missing, when its numbers
+differ, or for arguments it has no compiled signature for."""
 
 import importlib
 import logging
@@ -38,7 +38,7 @@ def compiled():
 
 # k = 32, 243, 1024, 3125, 7776: k mod 4 = 0, 3, 0, 1, 0, and 1 to 4 blocks of NBMAX.
 @pytest.mark.parametrize("p", [2, 3, 4, 5, 6])
-def test_compiled_features_and_learning_step_are_numpys_bit_for_bit(compiled, p: int
+def test_compiled_features_kappa_and_learning_step_are_numpys_bit_for_bit(compiled, p: int
                                                                      ) -> None:
     rng = np.random.default_rng(p)
     for _ in range(20):
@@ -46,6 +46,8 @@ def test_compiled_features_and_learning_step_are_numpys_bit_for_bit(compiled, p:
         q_mm, axes, scale = arguments[:3]
         assert (compiled.features(q_mm, axes, scale).tobytes()
                 == kernels.numpy_features(q_mm, axes, scale).tobytes())
+        at_q = (*arguments[:5],)
+        assert compiled.kappa_at(*at_q).tobytes() == kernels.numpy_kappa_at(*at_q).tobytes()
         now, expected = compiled.learned(*arguments), kernels.numpy_learned(*arguments)
         for name, a, b in zip(("weights", "bias", "kappa"), now, expected, strict=True):
             assert a.shape == b.shape and a.tobytes() == b.tobytes(), name
@@ -58,13 +60,14 @@ def test_learning_step_keeps_its_input_state(compiled) -> None:
     assert np.array_equal(arguments[3], weights) and np.array_equal(arguments[4], bias)
 
 
-def test_the_twin_runs_its_learning_steps_compiled(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_twin_runs_its_adaptive_steps_compiled(monkeypatch: pytest.MonkeyPatch) -> None:
     def refused(*args: object) -> None:
         raise AssertionError("numpy's path ran")
 
     with kernels.using("numba"):
         monkeypatch.setattr(kernels, "numpy_features", refused)
         monkeypatch.setattr(kernels, "numpy_learned", refused)
+        monkeypatch.setattr(kernels, "numpy_kappa_at", refused)
         samples = run_scenario(load_scenario("phantom-master-slave"), "adaptive")
     assert sum(sample.learning for sample in samples) > 10
 
@@ -123,7 +126,7 @@ def test_compiled_numbers_that_differ_are_not_used(monkeypatch: pytest.MonkeyPat
     # As numpy's own AVX-512 exp would: one last bit off.
     off = SimpleNamespace(
         features=lambda *a: np.nextafter(kernels.numpy_features(*a), np.inf),
-        learned=kernels.numpy_learned)
+        learned=kernels.numpy_learned, kappa_at=kernels.numpy_kappa_at)
     monkeypatch.setattr(kernels.importlib, "import_module", lambda name: off)
     with caplog.at_level(logging.WARNING, logger=kernels.__name__), \
             kernels.using("auto") as active:
