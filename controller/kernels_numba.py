@@ -37,6 +37,8 @@ def features(q_mm: np.ndarray, axes_mm: np.ndarray, scale: float) -> np.ndarray:
     As numpy_features: e_j = exp((q_j - c)^2 scale), then the p^2 head e0 e1, the p^3
     tail e2 (e3 e4), and the p^5 product head x tail.
     """
+    if q_mm.shape[0] != 5 or axes_mm.shape[0] != 5:
+        raise ValueError("features: q must have five joints and the grid five axes")
     p = axes_mm.shape[1]
     factors = np.empty((5, p))
     for j in range(5):

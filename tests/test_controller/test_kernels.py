@@ -134,3 +134,9 @@ def test_compiled_numbers_that_differ_are_not_used(monkeypatch: pytest.MonkeyPat
     assert "differ from numpy's" in caplog.text
     with pytest.raises(RuntimeError, match="differ from numpy's"), kernels.using("numba"):
         pass
+
+
+def test_a_q_of_another_length_is_refused(compiled) -> None:
+    q_mm, axes, scale = _case(np.random.default_rng(3), 5)[:3]
+    with pytest.raises(ValueError, match="five joints"):
+        compiled.features(q_mm[:3], axes, scale)
