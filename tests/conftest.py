@@ -13,6 +13,15 @@ from support.browser import CHROMIUM, CHROMIUM_ARGS, console_page, playwright_sy
 from support.cli import RunningConsole
 from support.console import Served, served_console
 
+from controller import kernels
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile the adaptive step's kernels (or load them from numba's cache) before any
+    test: on a fresh machine the first compilation takes ~9 s, which would otherwise fall
+    within a test's timeout, a subprocess console's start for one."""
+    kernels.prepare()
+
 
 @pytest.fixture(scope="module")
 def console(tmp_path_factory: pytest.TempPathFactory) -> Iterator[RunningConsole]:
