@@ -66,9 +66,9 @@ def features(q_mm: np.ndarray, axes_mm: np.ndarray, scale: float) -> np.ndarray:
 
 # ---- W + G S^T and kappa = W S + b in one pass ---------------------------------------
 #
-# numpy's kappa is OpenBLAS's dgemv on the (10, k) rows of W: its Haswell kernel
-# (kernel/x86_64/dgemv_t_4.c and dgemv_t_microk_haswell-4.c in OpenBLAS) takes the k
-# elements in blocks of NBMAX; in a block, rows 0-7 four at a time, each row's dot in
+# numpy's kappa is OpenBLAS's dgemv on the (10, k) rows of W: its transposed kernel for
+# Haswell and Zen (dgemv_t with the Haswell micro-kernel) takes the k elements in blocks
+# of NBMAX; in a block, rows 0-7 four at a time, each row's dot in
 # four lanes of fused multiply-adds (lanes j, j+4, ... summed as (l0 + l2) + (l1 + l3)),
 # rows 8-9 in two lanes of a product and a sum (l0 + l1); then k mod 4 elements last.
 # The functions below sum in that order, so that the update and the dot need one pass
