@@ -617,15 +617,15 @@
   // ---- status header ---------------------------------------------------------------
 
   function showState(s) {
-    $("chip-strategy").textContent = `strategy ${s.strategy}`;
-    $("chip-module").textContent = `module ${s.module}`;
+    $("chip-strategy").textContent = s.strategy;
+    $("chip-module").textContent = s.module;
     const force = $("chip-force");
     force.textContent = `|τ| ${s.force_mN.norm.toFixed(0)} mN`;
     const beta = s.params.beta_mN;
     const level = s.force_mN.norm > beta + s.params.c_mN ? 2 : s.force_mN.norm > beta ? 1 : 0;
     force.className = `chip chip-force level-${level}`;
-    $("chip-rate").textContent = `loop ${s.loop.rate_hz.toFixed(0)} Hz`;
-    $("chip-time").textContent = `t ${s.t_s.toFixed(1)} s`;
+    $("chip-rate").textContent = `${s.loop.rate_hz.toFixed(0)} Hz`;
+    $("chip-time").textContent = `${s.t_s.toFixed(1)} s`;
     // The e-stop and the safety supervisor's trips share the alarm chip and the reset.
     const tripped = s.safety ? s.safety.tripped : [];
     const loopDead = Boolean(s.loop && s.loop.process && !s.loop.process.alive);
@@ -1002,7 +1002,7 @@
       await new Promise((resolve) => setTimeout(resolve, ESTOP_RETRY_MS));
     }
     estop.pending = false;
-    estop.delivered = new Date().toLocaleTimeString();
+    estop.delivered = new Date().toLocaleTimeString([], { hour12: false });
     showEstop();
   }
 
@@ -1162,6 +1162,7 @@
 
   fetch("/api/info").then((r) => r.json()).then((info) => {
     $("scenario").textContent = `· ${info.scenario}`;
+    document.querySelector(".brand").title = `scenario: ${info.scenario}`;
     $("chip-rate").title = `control loop rate; period ${(info.period_s * 1000).toFixed(0)} ms`;
   }).catch(() => {});
   checkToken();

@@ -103,7 +103,7 @@ def test_rotate_eye_force_rises_then_falls_under_adaptive(
     assert modules.get("human-caused", 0) > 0, modules  # the adaptive strategy acted
     header = page.locator("#chip-force").inner_text()
     assert header.startswith("|τ|") and header.endswith("mN")
-    assert page.locator("#chip-strategy").inner_text() == "strategy adaptive"
+    assert page.locator("#chip-strategy").inner_text() == "adaptive"
 
     # The traces are live: they keep growing with the twin's time.
     length = page.evaluate("window.rcmConsole.columns.t.length")

@@ -176,6 +176,26 @@ def test_escape_in_a_scene_that_loaded_before_the_script(
     api(console.url, "/api/estop/reset", method="POST")
 
 
+# In the page: the header chips shown that do not fit in the chips' box (cut off).
+CHIPS_CUT_OFF = """() => { const box = document.querySelector('.chips').getBoundingClientRect();
+  return [...document.querySelectorAll('.chips .chip')].filter((c) => !c.hidden &&
+    c.getBoundingClientRect().right > box.right + 0.5).map((c) => c.id); }"""
+
+
+def test_at_1280_px_a_latched_stop_leaves_every_header_chip_whole(
+        console: RunningConsole, browser: Any) -> None:
+    with fresh_page(browser, console.url) as page:
+        assert page.viewport_size["width"] == VIEWPORT["width"] == 1280
+        api(console.url, "/api/estop/reset", method="POST")
+        assert page.evaluate(CHIPS_CUT_OFF) == []
+        page.click("#estop")
+        wait_for(lambda: page.locator("#estop-status").inner_text().startswith(
+            "stop delivered"), 15, "the page to say the stop was delivered")
+        wait_for(lambda: page.locator("#chip-estop").is_visible(), 5, "E-STOP LATCHED")
+        assert page.evaluate(CHIPS_CUT_OFF) == []  # E-STOP LATCHED, |tau|, the loop, t
+        api(console.url, "/api/estop/reset", method="POST")
+
+
 def test_a_stop_that_fails_is_retried_until_delivered(
         console: RunningConsole, browser: Any) -> None:
     with fresh_page(browser, console.url) as page:
