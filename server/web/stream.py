@@ -162,10 +162,10 @@ REPLAY_TICK = ReplayTick()
 
 class StreamFeed:
     """What `WS /api/stream` sends, drained by the hub as it drains a SampleBuffer: the
-    loop's samples, or while a replay is on, a replay tick whenever the loop stepped or
-    the replay moved (so a replay streams at the live rate, and also while the live
-    loop is paused). When the loop's process has died, its last sample once more, so
-    that every page learns it (`loop.process.alive` is then false)."""
+    loop's samples (while it is paused, its last one again, so that the page keeps
+    learning the status), or while a replay is on, a replay tick at each of them. When
+    the loop's process has died, its last sample once more, so that every page learns
+    it (`loop.process.alive` is then false)."""
 
     def __init__(self, loop: LoopProcess, live: SampleBuffer[Any],
                  player: ConsolePlayer) -> None:
@@ -177,6 +177,11 @@ class StreamFeed:
 
     def drain(self) -> list[Any]:
         live = self.live.drain()
+        if not live and self.loop.running and self.loop.status.paused and \
+                self.loop.latest is not None:
+            # Paused: no sample is made, but the status can change (an e-stop, a trip):
+            # the last sample again, which the page takes as "nothing new" on its traces.
+            live = [self.loop.latest]
         if not live and not self._death_told and self.loop.died:
             self._death_told = True
             live = [self.loop.latest] if self.loop.latest is not None else []

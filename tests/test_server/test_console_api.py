@@ -252,3 +252,20 @@ def test_clients_that_vanish_or_stop_reading_hold_up_nobody(server: Server) -> N
         stalled.socket.close()
     wait_for(lambda: server.console.hub.clients == base_clients)
     assert len(read_stream(server, 3)) == 3
+
+
+def test_while_paused_the_stream_goes_on_and_shows_a_stop_latched_then(
+        server: Server) -> None:
+    server.post("/api/pause")
+    try:
+        with ws_client.connect(f"{server.ws_url}/api/stream", open_timeout=10,
+                               proxy=None) as socket:
+            socket.recv(timeout=5)
+            server.post("/api/estop")
+            # The page takes a second without a message as a lost link.
+            messages = [json.loads(socket.recv(timeout=1.0)) for _ in range(10)]
+        assert messages[-1]["estop"] and messages[-1]["paused"]
+        assert len({m["step"] for m in messages}) == 1  # the same sample: nothing new
+    finally:
+        server.post("/api/estop/reset")
+        server.post("/api/resume")
