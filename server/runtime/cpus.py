@@ -10,7 +10,8 @@ import os
 # The nice value of a process that keeps a period (the loop's child, the fake robot).
 REAL_TIME_NICE = -10
 # The SCHED_FIFO priority of a process that sleeps most of each period (the fake robot;
-# the loop's child when it spins little): 1-99, low, below the kernel's own threads.
+# the loop's child when it spins little): 1-99, low (above every SCHED_OTHER thread, the
+# kernel's workers included; below its interrupt and migration threads).
 FIFO_PRIORITY = 10
 
 
@@ -36,17 +37,17 @@ def pin_process(cpus: set[int]) -> None:
             os.sched_setaffinity(int(thread_id), cpus)
 
 
-def raise_priority(fifo: bool = False) -> None:
+def raise_priority(fifo: bool = False, fifo_priority: int = FIFO_PRIORITY) -> None:
     """Best effort, for a process that keeps a period: nice REAL_TIME_NICE and a 1 us
     timer slack (Linux's default slack of 50 us shows in every period); fifo: also
-    SCHED_FIFO at FIFO_PRIORITY for the calling thread and the threads it starts later,
+    SCHED_FIFO at fifo_priority for the calling thread and the threads it starts later,
     for a process that sleeps most of each period, never for one that spins through it
     (it would starve its CPU). Each may be refused; nothing else changes."""
     with contextlib.suppress(OSError):
         os.setpriority(os.PRIO_PROCESS, 0, REAL_TIME_NICE)
     if fifo and hasattr(os, "sched_setscheduler"):
         with contextlib.suppress(OSError):
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(FIFO_PRIORITY))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
     with contextlib.suppress(OSError, AttributeError):
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(29, 1000, 0, 0, 0)  # PR_SET_TIMERSLACK, in ns

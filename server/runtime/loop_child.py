@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from controller.simulation import Sample
-from server.runtime.cpus import pin_process, raise_priority
+from server.runtime.cpus import FIFO_PRIORITY, pin_process, raise_priority
 from server.runtime.loop import (
     CommandRejectedError,
     ControlLoop,
@@ -139,13 +139,19 @@ class _DataWriter:
         return True
 
 
+def _at_fifo(loop: ControlLoop) -> bool:
+    """Whether `loop` runs at SCHED_FIFO: it spins for at most FIFO_MAX_SPIN_SHARE of
+    its period."""
+    return loop.spin_s <= FIFO_MAX_SPIN_SHARE * loop.period_s
+
+
 def _tighten_timing(cpu: int | None, loop: ControlLoop) -> None:
     """Best effort: the CPU `cpu` for every thread of this process, and a real-time
-    process's priority (SCHED_FIFO for a `loop` that spins for at most
-    FIFO_MAX_SPIN_SHARE of its period). None of these is needed; each may be refused."""
+    process's priority (SCHED_FIFO when `_at_fifo`). None of these is needed; each may
+    be refused."""
     if cpu is not None:
         pin_process({cpu})
-    raise_priority(fifo=loop.spin_s <= FIFO_MAX_SPIN_SHARE * loop.period_s)
+    raise_priority(fifo=_at_fifo(loop))
 
 
 def child_entry() -> None:
@@ -193,6 +199,11 @@ def _child_main(spec: LoopSpec, cpu: int | None,
     sender = threading.Thread(target=_send_forever, args=(requests, outbox),
                               name="loop-sender", daemon=True)
     loop.start()
+    if _at_fifo(loop):
+        # FIFO threads of one priority do not share a CPU: this thread (the requests,
+        # an e-stop among them) and the sender it starts run above the loop's thread, so
+        # that a tick that overruns again and again, never sleeping, cannot hold them off.
+        raise_priority(fifo=True, fifo_priority=FIFO_PRIORITY + 1)
     outbox.put(pickle.dumps(("ready", state())))
     sender.start()
     try:

@@ -418,7 +418,10 @@ class LoopProcess:
             self._status, self._safety, self._stats = status, safety, stats
             if changed:
                 for listener in self._status_listeners:
-                    listener()
+                    try:
+                        listener()
+                    except Exception:  # one bad listener must not stop the reader
+                        log.exception("status listener %r failed", listener)
 
     def _take_frames(self, pending: bytearray) -> None:
         offset = 0

@@ -16,8 +16,9 @@ from server.web.close_codes import (
     CLOSE_UNSUPPORTED_DATA,
 )
 
-# Largest websocket message a browser may send. The stream expects none (a small one is
-# ignored); viser's client sends its camera and panel values, a few hundred bytes.
+# Largest websocket message a browser may send. On the stream a page says only its 3D
+# view mode (server.web.scene_demand; another small message is ignored); viser's client
+# sends its camera and panel values, a few hundred bytes.
 MAX_STREAM_CLIENT_MESSAGE_BYTES = 4 * 1024
 
 
@@ -53,12 +54,13 @@ def _size(message: Mapping[str, Any]) -> tuple[bytes | None, str | None, int]:
 
 
 def stream_message_refusal(message: Mapping[str, Any]) -> Refusal | None:
-    """A received ASGI websocket message on /api/stream: the stream takes no input, so a
-    small message is ignored and a large one refused."""
+    """A received ASGI websocket message on /api/stream: the stream takes only a page's
+    3D view mode, so a small message is read (and ignored unless it is one) and a large
+    one refused."""
     _, _, size = _size(message)
     if size > MAX_STREAM_CLIENT_MESSAGE_BYTES:
-        return Refusal(CLOSE_MESSAGE_TOO_BIG, f"the stream takes no input; message of "
-                                              f"{size} bytes refused")
+        return Refusal(CLOSE_MESSAGE_TOO_BIG, f"the stream takes only a page's 3D view "
+                                              f"mode; message of {size} bytes refused")
     return None
 
 

@@ -207,7 +207,8 @@ def api_router(console: LiveConsole) -> APIRouter:
     @router.websocket("/stream")
     async def stream(websocket: WebSocket) -> None:
         """The state (as GET /api/state) as one JSON text message per new sample, at up
-        to the hub's rate; a client that reads slowly gets the newest state only."""
+        to the hub's rate; a client that reads slowly gets the newest state only. The
+        page may send its 3D view mode ({"scene_mode": ...}, server.web.scene_demand)."""
         await websocket.accept()
         with console.stream_slots.held(client_address(websocket)) as free:
             if not free:

@@ -13,6 +13,7 @@ motion controls are disabled; the live loop keeps running unseen.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -26,7 +27,7 @@ from controller.twin.eye import EyeParams
 from server.runtime.loop_process import LoopProcess
 from server.web.auth import OPEN_ACCESS, OperatorAccess
 from server.web.panel import ConsolePanel, PanelView
-from server.web.scene_demand import SceneDemand
+from server.web.scene_demand import OFF_POSE_RATE_HZ, SceneDemand
 from server.web.twin_view import TwinView
 from server.web.viser_loop import ViserLoop
 from sessions.live import LiveRecording
@@ -34,7 +35,7 @@ from sessions.player import ConsolePlayer, PlayerFrame
 
 log = logging.getLogger(__name__)
 
-# The newest samples the scene keeps between two poses (the trail takes them all).
+# The newest samples the scene's buffer keeps between two frames.
 HELD_SAMPLES = 64
 
 
@@ -56,7 +57,9 @@ class ConsoleScene:
         self.demand = demand
         self.server = server
         self.buffer: SampleBuffer[Sample] = loop.subscribe("scene", maxlen=HELD_SAMPLES)
-        self._held: deque[Sample] = deque(maxlen=HELD_SAMPLES)  # drained, not yet shown
+        # Drained, not yet shown: the samples between two poses at the slowest pose rate.
+        self._held: deque[Sample] = deque(maxlen=max(
+            HELD_SAMPLES, math.ceil(1.0 / (OFF_POSE_RATE_HZ * loop.period_s))))
         self._frames = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None

@@ -1,7 +1,7 @@
 """How often the 3D scene's poses are worth sending: the pages' 3D view modes.
 
-Each console page says on its state stream how its browser draws the 3D view
-(web_assets/scene_pacing.js: live, light or off); `SceneDemand` keeps what every open
+Each console page says on its state stream how its browser draws the 3D view (the scene
+frame's pacer, `rcmScenePacing`: live, light or off); `SceneDemand` keeps what every open
 stream said and gives the rate the scene's poses need (`pose_rate_hz`). Why:
 docs/modules.md, "The 3D view in a software-rendered browser".
 """

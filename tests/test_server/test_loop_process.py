@@ -31,7 +31,7 @@ from controller.requests import (
     SetParams,
 )
 from controller.scenario import load_scenario
-from server.runtime.cpus import dedicated_cpu
+from server.runtime.cpus import FIFO_PRIORITY, dedicated_cpu
 from server.runtime.loop import CommandRejectedError, LoopSpec
 from server.runtime.loop_child import STATE_PERIOD_S
 from server.runtime.loop_process import LoopProcess
@@ -280,13 +280,19 @@ def test_a_loop_that_spins_little_runs_at_fifo_with_all_its_threads(
     process.start()
     try:
         pid = process.stats()["process"]["pid"]
-        policies = {os.sched_getscheduler(int(t)) for t in os.listdir(f"/proc/{pid}/task")}
+        threads = [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+        policies = {os.sched_getscheduler(t) for t in threads}
         if policy == os.SCHED_FIFO and policies == {os.SCHED_OTHER}:
             with contextlib.suppress(OSError):  # is it refused to this user?
                 os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(1))
                 pytest.fail("SCHED_FIFO is allowed, yet the loop's process is not at it")
             pytest.skip("this user may not use SCHED_FIFO")
         assert policies == {policy}
+        if policy == os.SCHED_FIFO:
+            # The loop's thread below the threads that carry requests and replies.
+            priorities = sorted(os.sched_getparam(t).sched_priority for t in threads)
+            assert priorities.count(FIFO_PRIORITY) == 1
+            assert set(priorities) == {FIFO_PRIORITY, FIFO_PRIORITY + 1}
     finally:
         process.stop()
 
