@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
+from server.web.app import web_assets_dir
 from server.web.scene_demand import (
     LIGHT_POSE_RATE_HZ,
     MAX_SCENE_MESSAGE_BYTES,
     OFF_POSE_RATE_HZ,
+    SCENE_MODES,
     SceneDemand,
     scene_mode_of,
 )
@@ -77,3 +81,15 @@ def test_a_page_that_leaves_or_changes_its_mode_counts_no_more() -> None:
 
 def test_never_above_the_configured_rate() -> None:
     assert demand_of("light").pose_rate_hz(2.0, 1) == 2.0
+
+
+def test_the_page_and_its_pacer_name_the_same_modes() -> None:
+    # Three spellings across languages: the pacer's MODES, the header's options, ours.
+    assets = web_assets_dir()
+    pacer = re.search(r"const MODES = \[([^\]]*)\]", (assets / "scene_pacing.js").read_text())
+    assert pacer is not None
+    assert tuple(re.findall(r'"(\w+)"', pacer.group(1))) == SCENE_MODES
+    select = re.search(r'<select id="scene-mode".*?</select>',
+                       (assets / "index.html").read_text(), re.S)
+    assert select is not None
+    assert tuple(re.findall(r'<option value="(\w+)"', select.group(0))) == SCENE_MODES
