@@ -25,8 +25,9 @@ TARGETS = {
     "twin_step_us_median": ("<=", 15.0),
     "loop_period_error_us_p99": ("<=", 500.0),
     "loop_overrun_fraction": ("<=", 0.001),
-    "headless_realtime_factor": (">=", 1000.0),
-    # Issue 15, on a quiet 2-core machine: 5 viewers with recording; the UDP link.
+    # Issue 15 (the step's targets, 1000x before it), on a quiet 2-core machine: the
+    # headless factor; 5 viewers with recording; the UDP link.
+    "headless_realtime_factor": (">=", 2000.0),
     "loop_period_error_us_p99_5_viewers": ("<=", 500.0),
     "loop_overrun_fraction_5_viewers": ("<=", 0.001),
     "robot_link_latency_us_p99_udp": ("<=", 1000.0),
