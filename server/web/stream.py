@@ -76,7 +76,10 @@ class StreamHub:
     def client_dropped(self) -> int:
         """Messages superseded before a client took them, summed over every client since
         the hub started (those that have left included): what slow clients lost."""
-        return self._dropped_by_departed + sum(slot.dropped for slot in self._slots)
+        # Read from the web server's worker threads while its event loop adds and
+        # removes slots: a copy (one C call, under the GIL), not the set itself.
+        slots = tuple(self._slots)
+        return self._dropped_by_departed + sum(slot.dropped for slot in slots)
 
     def nudge(self) -> None:
         """Send the newest state now, not at the next period (any thread): a change an

@@ -5,11 +5,13 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import sys
+import threading
 
 import pytest
 
 from controller.sample_buffer import SampleBuffer
-from server.web.stream import StreamHub, cancel_task
+from server.web.stream import StreamHub, _LatestSlot, cancel_task
 
 
 def test_hub_sends_each_client_the_newest_state_and_survives_a_blocked_one() -> None:
@@ -108,3 +110,40 @@ def test_a_nudge_sends_the_next_sample_at_once_not_at_the_next_period() -> None:
 
     sent_in_s, late_sample_in_s = asyncio.run(scenario())
     assert sent_in_s < 1.0 and late_sample_in_s < 1.0  # not the 2 s period
+
+
+def test_client_dropped_can_be_read_while_clients_come_and_go() -> None:
+    # GET /api/stats reads it on a worker thread while the event loop adds and removes
+    # slots: iterating the set itself raised "Set changed size during iteration" (a 500).
+    hub = StreamHub(SampleBuffer("stream"), str)
+
+    async def make_slots() -> list[_LatestSlot]:
+        return [_LatestSlot() for _ in range(50)]
+
+    slots = asyncio.run(make_slots())
+    errors: list[RuntimeError] = []
+    done = threading.Event()
+
+    def read() -> None:
+        while not done.is_set():
+            try:
+                hub.client_dropped  # noqa: B018 - the read is the test
+            except RuntimeError as exc:
+                errors.append(exc)
+                return
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # hand the GIL over as often as possible
+    reader = threading.Thread(target=read)
+    reader.start()
+    try:
+        for i in range(200_000):
+            hub._slots.add(slots[i % 50])
+            hub._slots.discard(slots[(i * 7) % 50])
+            if errors:
+                break
+    finally:
+        done.set()
+        reader.join()
+        sys.setswitchinterval(interval)
+    assert errors == []
